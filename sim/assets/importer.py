@@ -1,0 +1,291 @@
+"""Import YCB meshes (official ``<key>/google_16k`` layout) into the hgac asset cache.
+
+For each object the importer
+
+1. validates ``textured.obj`` (exists, parses as a triangle mesh, closed, positive volume) and
+   the texture (``texture_map.png`` or ``.jpg``);
+2. converts the texture to a PNG of at most ``texture_size`` pixels a side (MuJoCo 4 loads no
+   JPEG), cached by content hash;
+3. computes exact mass properties from the mesh's signed volume and the catalog mass
+   (centre of mass and inertia about it, in the OBJ frame; the OBJ origin is not the COM);
+4. runs a CoACD convex decomposition for collision, cached by content hash;
+5. writes everything into ``<cache>/assets/ycb/<key>/`` through a temporary folder that is
+   renamed into place last, so a failed import leaves no half-written entry.
+
+Installed folder::
+
+    visual.obj      the source OBJ (metres, OBJ frame), used as the textured visual mesh
+    texture.png     RGB texture
+    surface.npz     vertices (V,3) float64 and faces (F,3) int64 of the merged surface mesh
+    collision.npz   CoACD hulls: ``vertices_<i>`` (n,3) float64, ``faces_<i>`` (m,3) int32
+    meta.json       source hashes, parameters, mass properties, hull count, versions
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sim.assets.cache import cached_file, sha256_file, sha256_parts, ycb_install_dir
+from sim.assets.catalog import CatalogEntry
+from sim.assets.errors import AssetError
+
+IMPORTER_VERSION = 1
+TEXTURE_NAMES = ("texture_map.png", "texture_map.jpg", "texture_map.jpeg")
+
+
+@dataclass(frozen=True)
+class ImportConfig:
+    """Parameters of an import. Changing any of them re-derives the affected cached files."""
+
+    texture_size: int = 1024
+    """Longest side of the converted texture in pixels (a 4096 texture adds compile time, not detail)."""
+    coacd_threshold: float = 0.05
+    """CoACD concavity threshold: lower is more parts and more faithful collision geometry."""
+    coacd_max_hull_vertices: int = 64
+    """Cap on vertices per convex part (CoACD hulls can otherwise reach thousands)."""
+    coacd_preprocess_resolution: int = 50
+    coacd_mcts_iterations: int = 150
+    coacd_seed: int = 0
+
+
+def source_dir(root: Path, key: str) -> Path:
+    return Path(root) / key / "google_16k"
+
+
+def find_texture(src: Path) -> Path:
+    for name in TEXTURE_NAMES:
+        if (src / name).is_file():
+            return src / name
+    raise AssetError(f"no texture in {src}: expected one of {', '.join(TEXTURE_NAMES)}")
+
+
+def load_surface_mesh(obj_path: Path):
+    """Load an OBJ as a merged triangle mesh (UV-seam duplicates joined) and validate it."""
+    import trimesh
+
+    if not obj_path.is_file():
+        raise AssetError(f"mesh file not found: {obj_path}")
+    if obj_path.stat().st_size == 0:
+        raise AssetError(f"mesh file is empty: {obj_path}")
+    try:
+        loaded = trimesh.load(obj_path, file_type="obj", process=False, force="mesh", skip_materials=True)
+    except Exception as exc:  # trimesh raises many types on garbage input
+        raise AssetError(f"cannot parse {obj_path} as an OBJ mesh: {exc}") from exc
+    vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
+    if len(vertices) < 4 or len(faces) < 4:
+        raise AssetError(f"{obj_path} holds no triangle mesh ({len(vertices)} vertices, {len(faces)} faces)")
+    if not np.isfinite(vertices).all():
+        raise AssetError(f"{obj_path} has non-finite vertex coordinates")
+    mesh = trimesh.Trimesh(vertices, faces, process=True)
+    mesh.merge_vertices()
+    _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+    boundary = int((counts == 1).sum())
+    if boundary:
+        raise AssetError(
+            f"{obj_path} is not a closed surface ({boundary} boundary edges): the file may be truncated; "
+            "re-download or re-export it"
+        )
+    if not mesh.volume > 0:
+        raise AssetError(f"{obj_path} has non-positive signed volume {mesh.volume:.3e} m^3 (inverted faces?)")
+    return mesh
+
+
+@dataclass(frozen=True)
+class MassProperties:
+    """Rigid-body properties in the OBJ frame (metres, kilograms)."""
+
+    mass: float
+    volume: float
+    """Signed volume of the mesh, m^3."""
+    com: tuple[float, float, float]
+    """Centre of mass, OBJ frame, metres."""
+    inertia: tuple[tuple[float, float, float], ...]
+    """3x3 inertia tensor about the COM, OBJ axes, kg m^2."""
+
+
+def mass_properties(mesh, mass: float) -> MassProperties:
+    """Uniform-density mass properties from the signed volume (valid for closed non-manifold scans)."""
+    props = mesh.mass_properties  # divergence theorem; needs no "watertight" flag
+    volume = float(props["volume"])
+    density = mass / volume
+    inertia = np.asarray(props["inertia"], dtype=np.float64) * density  # trimesh: unit density
+    com = np.asarray(props["center_mass"], dtype=np.float64)
+    principal = np.linalg.eigvalsh(inertia)
+    if principal.min() <= 0 or principal[0] + principal[1] < principal[2] * (1 - 1e-9):
+        raise AssetError(f"inertia of mesh is not physical (principal moments {principal})")
+    if not ((mesh.bounds[0] <= com) & (com <= mesh.bounds[1])).all():
+        raise AssetError(f"centre of mass {com} lies outside the mesh bounds")
+    return MassProperties(
+        mass=mass, volume=volume, com=tuple(com.tolist()), inertia=tuple(map(tuple, inertia.tolist()))
+    )
+
+
+def convert_texture(src: Path, size: int) -> Path:
+    """PNG copy of ``src``, longest side <= ``size``, cached by content hash."""
+    from PIL import Image
+
+    key = sha256_parts(sha256_file(src), f"png{size}")
+
+    def build(tmp: Path) -> None:
+        try:
+            with Image.open(src) as im:
+                im.load()
+                im = im.convert("RGB")
+                if max(im.size) > size:
+                    scale = size / max(im.size)
+                    im = im.resize((round(im.width * scale), round(im.height * scale)), Image.LANCZOS)
+                im.save(tmp, format="PNG")
+        except (OSError, ValueError) as exc:
+            raise AssetError(f"cannot read texture {src}: {exc}") from exc
+
+    path, _ = cached_file("texture", key, ".png", build)
+    return path
+
+
+def convex_decomposition(mesh, config: ImportConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """CoACD convex parts of ``mesh`` (OBJ frame), cached by mesh content and parameters."""
+    import coacd
+
+    vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    params = (
+        f"t{config.coacd_threshold}-v{config.coacd_max_hull_vertices}-r{config.coacd_preprocess_resolution}"
+        f"-i{config.coacd_mcts_iterations}-s{config.coacd_seed}-coacd{getattr(coacd, '__version__', '?')}"
+    )
+    key = sha256_parts(vertices.tobytes(), faces.tobytes(), params)
+
+    def build(tmp: Path) -> None:
+        coacd.set_log_level("error")
+        parts = coacd.run_coacd(
+            coacd.Mesh(vertices, faces),
+            threshold=config.coacd_threshold,
+            preprocess_resolution=config.coacd_preprocess_resolution,
+            mcts_iterations=config.coacd_mcts_iterations,
+            decimate=True,
+            max_ch_vertex=config.coacd_max_hull_vertices,
+            seed=config.coacd_seed,
+        )
+        if not parts:
+            raise AssetError("CoACD returned no convex parts")
+        arrays = {}
+        for i, (v, f) in enumerate(parts):
+            arrays[f"vertices_{i}"] = np.asarray(v, dtype=np.float64)
+            arrays[f"faces_{i}"] = np.asarray(f, dtype=np.int32)
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+    path, _ = cached_file("coacd", key, ".npz", build)
+    return load_hulls(path)
+
+
+def load_hulls(path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    with np.load(path) as z:
+        n = sum(1 for k in z.files if k.startswith("vertices_"))
+        return [(z[f"vertices_{i}"], z[f"faces_{i}"]) for i in range(n)]
+
+
+def save_hulls(path: Path, hulls: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    arrays = {}
+    for i, (v, f) in enumerate(hulls):
+        arrays[f"vertices_{i}"], arrays[f"faces_{i}"] = v, f
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+def installed_meta(key: str, install_root: Path | None = None) -> dict | None:
+    meta = (install_root or ycb_install_dir()) / key / "meta.json"
+    if not meta.is_file():
+        return None
+    return json.loads(meta.read_text())
+
+
+def import_object(
+    entry: CatalogEntry,
+    source_root: Path,
+    config: ImportConfig | None = None,
+    install_root: Path | None = None,
+    force: bool = False,
+) -> dict:
+    """Import one object; returns its ``meta.json`` content. Skips work already installed.
+
+    An object already installed from the same source bytes with the same config is left as it
+    is unless ``force``.
+    """
+    import coacd
+    import trimesh
+
+    config = config or ImportConfig()
+    install_root = Path(install_root or ycb_install_dir())
+    src = source_dir(source_root, entry.key)
+    obj_path = src / "textured.obj"
+    if not src.is_dir():
+        raise AssetError(f"object folder not found: {src} (expected <root>/{entry.key}/google_16k/)")
+    if not obj_path.is_file():
+        raise AssetError(f"mesh file not found: {obj_path}")
+    texture_src = find_texture(src)
+    obj_sha, tex_sha = sha256_file(obj_path), sha256_file(texture_src)
+
+    existing = installed_meta(entry.key, install_root)
+    if (
+        not force
+        and existing is not None
+        and existing.get("importer_version") == IMPORTER_VERSION
+        and existing.get("source_sha256") == {"obj": obj_sha, "texture": tex_sha}
+        and existing.get("config") == asdict(config)
+        and existing.get("mass_kg") == entry.mass_kg
+    ):
+        return existing
+
+    t0 = time.perf_counter()
+    mesh = load_surface_mesh(obj_path)
+    props = mass_properties(mesh, entry.mass_kg)
+    texture_png = convert_texture(texture_src, config.texture_size)
+    hulls = convex_decomposition(mesh, config)
+
+    final = install_root / entry.key
+    install_root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{entry.key}.", suffix=".tmp", dir=install_root))
+    try:
+        shutil.copyfile(obj_path, tmp / "visual.obj")
+        shutil.copyfile(texture_png, tmp / "texture.png")
+        with open(tmp / "surface.npz", "wb") as fh:
+            np.savez(fh, vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces, dtype=np.int64))
+        save_hulls(tmp / "collision.npz", hulls)
+        meta = {
+            "key": entry.key,
+            "importer_version": IMPORTER_VERSION,
+            "source": str(src),
+            "source_sha256": {"obj": obj_sha, "texture": tex_sha},
+            "config": asdict(config),
+            "mass_kg": props.mass,
+            "volume_m3": props.volume,
+            "com_m": list(props.com),
+            "inertia_kgm2": [list(r) for r in props.inertia],
+            "bounds_m": np.asarray(mesh.bounds).tolist(),
+            "n_vertices": int(len(mesh.vertices)),
+            "n_faces": int(len(mesh.faces)),
+            "n_hulls": len(hulls),
+            "versions": {"trimesh": trimesh.__version__, "coacd": getattr(coacd, "__version__", "unknown")},
+            "import_seconds": round(time.perf_counter() - t0, 2),
+        }
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+        old = None
+        if final.exists():
+            old = install_root / f".{entry.key}.old.{os.getpid()}"
+            os.replace(final, old)
+        os.replace(tmp, final)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return meta

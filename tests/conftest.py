@@ -1,0 +1,37 @@
+"""Shared fixtures.
+
+Tests that need the real YCB meshes are marked ``ycb``. They skip when the meshes are not
+installed, unless ``HGAC_REQUIRE_YCB=1`` (set by ``.ci/run``), which turns a missing install
+into a failure so CI can never pass by skipping them.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _require_ycb(keys=None) -> None:
+    from sim.assets import missing_objects
+
+    missing = missing_objects(keys)
+    if missing:
+        msg = f"YCB meshes not installed: {', '.join(missing)} (python -m sim.assets install --from DIR)"
+        if os.environ.get("HGAC_REQUIRE_YCB") == "1":
+            pytest.fail(msg)
+        pytest.skip(msg)
+
+
+@pytest.fixture
+def ycb():
+    """Call ``ycb(keys)`` to require those objects (all 21 when None)."""
+    return _require_ycb
+
+
+@pytest.fixture(scope="session")
+def ycb_all():
+    """Require all 21 objects (for module- or session-scoped fixtures)."""
+    _require_ycb()

@@ -1,0 +1,129 @@
+"""The importer on small synthetic meshes in the official YCB layout (fast; no real scans needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from sim.assets import AssetError, CatalogEntry, ImportConfig, import_object
+from sim.assets.__main__ import main as assets_main
+from sim.assets.install import install_objects
+
+BOX = CatalogEntry(id="900", name="test_box", mass_kg=0.5, split="known")
+EXTENTS = np.array([0.10, 0.06, 0.04])
+OFFSET = np.array([0.2, -0.1, 0.05])  # the OBJ origin is not the centre of mass
+FAST = ImportConfig(texture_size=64, coacd_mcts_iterations=20, coacd_preprocess_resolution=20)
+
+
+def write_object(root, entry=BOX, mesh=None, texture_size=256, texture_ext="jpg"):
+    folder = root / entry.key / "google_16k"
+    folder.mkdir(parents=True)
+    mesh = mesh if mesh is not None else trimesh.creation.box(extents=EXTENTS).apply_translation(OFFSET)
+    (folder / "textured.obj").write_text(trimesh.exchange.obj.export_obj(mesh, include_texture=False))
+    (folder / "textured.mtl").write_text(f"newmtl material_0\nmap_Kd texture_map.{texture_ext}\n")
+    rgb = (np.random.default_rng(0).random((texture_size, texture_size, 3)) * 255).astype(np.uint8)
+    Image.fromarray(rgb).save(folder / f"texture_map.{texture_ext}")
+    return folder
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("HGAC_CACHE_DIR", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def test_import_gives_exact_mass_properties_png_texture_and_hulls(tmp_path, cache):
+    write_object(tmp_path / "src")
+    meta = import_object(BOX, tmp_path / "src", FAST)
+    folder = cache / "assets" / "ycb" / BOX.key
+    a, b, c = EXTENTS
+    m = BOX.mass_kg
+    assert meta["mass_kg"] == m
+    assert np.allclose(meta["com_m"], OFFSET, atol=1e-9)
+    expected_inertia = m / 12 * np.diag([b * b + c * c, a * a + c * c, a * a + b * b])
+    assert np.allclose(meta["inertia_kgm2"], expected_inertia, rtol=1e-6, atol=1e-12)
+    assert meta["volume_m3"] == pytest.approx(a * b * c, rel=1e-9)
+    with Image.open(folder / "texture.png") as im:
+        assert im.format == "PNG" and im.size == (64, 64)
+    with np.load(folder / "collision.npz") as z:
+        hull_vertices = np.concatenate([z[k] for k in z.files if k.startswith("vertices_")])
+    # the hulls cover the box and stay on it (CoACD may round corners a little)
+    assert np.allclose(hull_vertices.min(0), OFFSET - EXTENTS / 2, atol=5e-3)
+    assert np.allclose(hull_vertices.max(0), OFFSET + EXTENTS / 2, atol=5e-3)
+    assert meta["n_hulls"] >= 1
+    with np.load(folder / "surface.npz") as z:
+        assert z["faces"].shape == (12, 3)
+
+
+def test_png_sources_are_accepted_and_reimport_reuses_the_content_cache(tmp_path, cache, monkeypatch):
+    import coacd
+
+    write_object(tmp_path / "src", texture_ext="png")
+    import_object(BOX, tmp_path / "src", FAST)
+    calls = []
+    real = coacd.run_coacd
+    monkeypatch.setattr(coacd, "run_coacd", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again = import_object(BOX, tmp_path / "src", FAST, force=True)
+    assert calls == [], "CoACD ran again although its result is cached by content hash"
+    assert again["n_hulls"] >= 1
+    import_object(BOX, tmp_path / "src", ImportConfig(texture_size=64, coacd_threshold=0.2,
+                                                      coacd_mcts_iterations=20, coacd_preprocess_resolution=20))
+    assert calls == [1], "a new CoACD parameter must re-derive the hulls"
+
+
+def test_truncated_obj_is_refused_naming_the_file_and_leaves_no_entry(tmp_path, cache):
+    folder = write_object(tmp_path / "src", mesh=trimesh.creation.icosphere(subdivisions=2, radius=0.05))
+    obj = folder / "textured.obj"
+    text = obj.read_text()
+    obj.write_text(text[: int(len(text) * 0.8)])
+    with pytest.raises(AssetError, match="textured.obj"):
+        import_object(BOX, tmp_path / "src", FAST)
+    install_dir = cache / "assets" / "ycb"
+    assert not install_dir.exists() or list(install_dir.iterdir()) == []
+
+
+@pytest.mark.parametrize("content", ["hello, this is not a mesh\n", ""])
+def test_non_mesh_file_is_refused_naming_the_file(tmp_path, cache, content):
+    folder = write_object(tmp_path / "src")
+    (folder / "textured.obj").write_text(content)
+    with pytest.raises(AssetError, match=r"textured\.obj"):
+        import_object(BOX, tmp_path / "src", FAST)
+
+
+def test_missing_files_and_broken_texture_are_named(tmp_path, cache):
+    with pytest.raises(AssetError, match="900_test_box/google_16k"):
+        import_object(BOX, tmp_path / "src", FAST)
+    folder = write_object(tmp_path / "src")
+    (folder / "texture_map.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    with pytest.raises(AssetError, match="texture_map.jpg"):
+        import_object(BOX, tmp_path / "src", FAST)
+    (folder / "texture_map.jpg").unlink()
+    with pytest.raises(AssetError, match="no texture"):
+        import_object(BOX, tmp_path / "src", FAST)
+    install_dir = cache / "assets" / "ycb"
+    assert not install_dir.exists() or list(install_dir.iterdir()) == []
+
+
+def test_install_reports_failures_per_object_and_installs_the_rest(tmp_path, cache):
+    other = CatalogEntry(id="901", name="broken", mass_kg=0.1, split="known")
+    write_object(tmp_path / "src")
+    write_object(tmp_path / "src", entry=other)
+    (tmp_path / "src" / other.key / "google_16k" / "textured.obj").write_text("v 0 0 0\n")
+    results = install_objects([BOX, other], tmp_path / "src", FAST, workers=1)
+    assert isinstance(results[BOX.key], dict)
+    assert isinstance(results[other.key], AssetError)
+    assert (cache / "assets" / "ycb" / BOX.key / "meta.json").is_file()
+    assert not (cache / "assets" / "ycb" / other.key).exists()
+
+
+def test_download_fails_fast_offline_and_names_install_from(cache, capsys):
+    import time
+
+    t0 = time.perf_counter()
+    rc = assets_main(["download", "--objects", "025_mug", "--base-url", "http://127.0.0.1:9/", "--timeout", "3"])
+    assert rc == 2
+    assert time.perf_counter() - t0 < 10
+    err = capsys.readouterr().err
+    assert "could not download" in err and "install --from" in err
