@@ -1,0 +1,16 @@
+"""Geometry ops on batched point clouds: FPS, gathering, k-NN, Chamfer distance and F-score."""
+
+from .chamfer import chamfer_distance, f_score
+from .knn import check_points, knn, nearest_neighbor
+from .sampling import farthest_point_sample, fps_numpy, gather_points
+
+__all__ = [
+    "chamfer_distance",
+    "check_points",
+    "f_score",
+    "farthest_point_sample",
+    "fps_numpy",
+    "gather_points",
+    "knn",
+    "nearest_neighbor",
+]
