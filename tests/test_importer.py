@@ -127,3 +127,19 @@ def test_download_fails_fast_offline_and_names_install_from(cache, capsys):
     assert time.perf_counter() - t0 < 10
     err = capsys.readouterr().err
     assert "could not download" in err and "install --from" in err
+
+
+def test_generator_without_meshes_says_how_to_install_them(tmp_path, cache, capsys):
+    from sim.generate import main as generate_main
+
+    rc = generate_main(["--out", str(tmp_path / "d"), "--objects", "025_mug", "--samples-per-object", "1"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "025_mug" in err and "python -m sim.assets install --from" in err
+    assert not (tmp_path / "d" / "samples").exists()
+
+
+def test_list_shows_missing_objects(cache, capsys):
+    assert assets_main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert sum(line.endswith("missing") for line in out.splitlines()) == 21 and "025_mug" in out

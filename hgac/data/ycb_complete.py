@@ -1,0 +1,125 @@
+"""Reader of the YCB-Complete-style datasets written by ``python -m sim.generate``.
+
+The format (``docs/dataset.md``)::
+
+    DIR/dataset.json                 schema version, generator settings, objects
+    DIR/samples/<key>/<index>.npz    one sample: rgb, partial, complete, poses, ...
+
+Clouds are stored in the world frame (metres); ``frame="camera"`` returns them in the
+OpenCV camera frame of the sample's view instead.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+SCHEMA_VERSION = 1
+REQUIRED_KEYS = (
+    "rgb", "partial", "complete", "partial_unique", "occlusion_ratio", "K_rgb", "T_world_camera",
+    "T_world_object", "object_key", "class_index", "sample_index", "split", "object_split",
+)
+SPLITS = ("train", "test", "all")
+OBJECT_SPLITS = ("known", "unknown")
+
+
+def load_sample(path: str | Path) -> dict[str, np.ndarray]:
+    """All arrays of one sample file; raises ``ValueError`` naming the file when it is unreadable."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            sample = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"cannot read dataset sample {path}: {exc}") from exc
+    missing = [k for k in REQUIRED_KEYS if k not in sample]
+    if missing:
+        raise ValueError(f"dataset sample {path} lacks {', '.join(missing)}")
+    return sample
+
+
+def _to_frame(points: np.ndarray, T_world_camera: np.ndarray, frame: str) -> np.ndarray:
+    if frame == "world":
+        return points
+    R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
+    return ((points - t) @ R).astype(np.float32)  # R^T (p - t), row-vector form
+
+
+class YCBCompleteDataset(Dataset):
+    """Samples of a generated dataset as tensors.
+
+    Args:
+        root: dataset folder (holds ``dataset.json``).
+        split: ``train``, ``test`` (the 80/20 split per object) or ``all``.
+        objects: catalog keys to keep (default: all in the dataset).
+        object_split: ``known`` or ``unknown`` to keep one side of the paper's object split.
+        frame: ``world`` or ``camera`` for the returned clouds.
+        transform: optional callable applied to each item dict.
+
+    Each item is a dict: ``partial`` (N, 3) and ``complete`` (M, 3) float32 metres, ``rgb``
+    (3, H, W) float32 in [0, 1], ``class_index`` int64, ``object_key`` str, ``sample_index``
+    int, ``occlusion_ratio`` float, ``partial_unique`` int (the first ``partial_unique``
+    points of ``partial`` are distinct; the rest are duplicates), ``K_rgb`` (3, 3) and
+    ``T_world_camera`` (4, 4) float32, ``path`` str.
+    """
+
+    def __init__(self, root: str | Path, split: str = "train", objects: Sequence[str] | None = None,
+                 object_split: str | None = None, frame: str = "world",
+                 transform: Callable[[dict], dict] | None = None):
+        self.root = Path(root)
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        if object_split is not None and object_split not in OBJECT_SPLITS:
+            raise ValueError(f"object_split must be one of {OBJECT_SPLITS} or None, got {object_split!r}")
+        if frame not in ("world", "camera"):
+            raise ValueError(f"frame must be 'world' or 'camera', got {frame!r}")
+        header = self.root / "dataset.json"
+        if not header.is_file():
+            raise FileNotFoundError(f"{self.root} is not a dataset made by `python -m sim.generate` "
+                                    f"(no {header.name})")
+        self.info = json.loads(header.read_text())
+        if self.info.get("schema_version") != SCHEMA_VERSION:
+            raise ValueError(f"{header}: schema version {self.info.get('schema_version')}, "
+                             f"this reader understands {SCHEMA_VERSION}")
+        test_every = int(self.info["test_every"])
+        known = {o["key"]: o for o in self.info["objects"]}
+        keys = list(objects) if objects else sorted(known, key=lambda k: known[k]["class_index"])
+        for k in keys:
+            if k not in known:
+                raise ValueError(f"object {k!r} is not in dataset {self.root} (has {', '.join(sorted(known))})")
+        if object_split is not None:
+            keys = [k for k in keys if known[k]["split"] == object_split]
+        self.files: list[Path] = []
+        for k in keys:
+            for f in sorted((self.root / "samples" / k).glob("[0-9]*.npz")):
+                index = int(f.stem)
+                in_test = index % test_every == test_every - 1
+                if split == "all" or (split == "test") == in_test:
+                    self.files.append(f)
+        self.split, self.frame, self.transform = split, frame, transform
+        self.objects = keys
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, i: int) -> dict:
+        s = load_sample(self.files[i])
+        T = s["T_world_camera"]
+        item = {
+            "partial": torch.from_numpy(_to_frame(s["partial"], T, self.frame)),
+            "complete": torch.from_numpy(_to_frame(s["complete"], T, self.frame)),
+            "rgb": torch.from_numpy(np.ascontiguousarray(s["rgb"].transpose(2, 0, 1))).float() / 255.0,
+            "class_index": torch.tensor(int(s["class_index"]), dtype=torch.int64),
+            "object_key": str(s["object_key"]),
+            "sample_index": int(s["sample_index"]),
+            "occlusion_ratio": float(s["occlusion_ratio"]),
+            "partial_unique": int(s["partial_unique"]),
+            "K_rgb": torch.from_numpy(s["K_rgb"].astype(np.float32)),
+            "T_world_camera": torch.from_numpy(T.astype(np.float32)),
+            "path": str(self.files[i]),
+        }
+        return self.transform(item) if self.transform else item

@@ -1,0 +1,336 @@
+"""``python -m sim.generate``: a YCB-Complete-style completion dataset rendered in MuJoCo.
+
+    python -m sim.generate --out DIR [--objects KEY ...] [--samples-per-object N] [--seed S] [--workers W]
+
+Each sample is one settled pose of one YCB object seen by one camera (sometimes behind an
+occluder): a 224x224 RGB image, the partial cloud back-projected from the (optionally noisy)
+depth of the object's visible pixels, a ground-truth complete cloud sampled on the mesh at
+the same pose, and the camera and object poses. The format is specified in
+``docs/dataset.md``.
+
+Sample ``i`` of object ``o`` is drawn from its own seed (``seed``, class index of ``o``, ``i``),
+so a run can be split over workers, interrupted and resumed, or extended with more samples,
+and gives the same bytes. Every sample is written to a temporary file and renamed into place.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from hgac.data.ycb_complete import SCHEMA_VERSION
+
+TEST_EVERY = 5
+"""Sample ``i`` is in the test split when ``i % TEST_EVERY == TEST_EVERY - 1``: 80/20 per object."""
+
+
+def split_of(sample_index: int) -> str:
+    return "test" if sample_index % TEST_EVERY == TEST_EVERY - 1 else "train"
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """What a dataset is made of. Every field but ``out``, ``objects``, ``samples_per_object`` and
+    ``workers`` defines the samples: resuming into a folder made with other values is refused."""
+
+    out: Path
+    objects: tuple[str, ...] = ()
+    """Catalog keys; empty = all 21."""
+    samples_per_object: int = 200
+    seed: int = 0
+    workers: int = 1
+    n_points: int = 2048
+    """Points in each partial and complete cloud."""
+    rgb_size: int = 224
+    depth_size: int = 448
+    """Depth/segmentation resolution (square). Denser than RGB so most views have >= n_points pixels."""
+    camera_fovy_deg: float = 45.0
+    depth_noise: str = "realsense"
+    """``realsense`` (see sim.noise) or ``none``."""
+    occluder_probability: float = 0.5
+    n_ycb_occluders: int = 2
+    """YCB objects compiled into each object's scene as possible occluders."""
+    save_depth: bool = False
+    """Also store depth (uint16 mm) and segmentation (uint8) images."""
+
+    RUN_FIELDS = ("out", "objects", "samples_per_object", "workers")
+
+    def identity(self) -> dict:
+        """The fields that determine the samples' content."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in self.RUN_FIELDS}
+
+
+@dataclass
+class SampleTask:
+    key: str
+    class_index: int
+    index: int
+    occluders: tuple[str, ...] = field(default=())
+
+
+def occluder_pool(config: GenerateConfig, class_index: int, keys: Sequence[str]) -> tuple[str, ...]:
+    """YCB occluders of one object's scene, drawn from the seed (not from which objects are generated)."""
+    rng = np.random.default_rng([config.seed, class_index, 1_000_003])
+    others = [k for k in keys if k != keys[class_index]]
+    n = min(config.n_ycb_occluders, len(others))
+    return tuple(others[i] for i in sorted(rng.choice(len(others), size=n, replace=False))) if n else ()
+
+
+def sample_path(out: Path, key: str, index: int) -> Path:
+    return out / "samples" / key / f"{index:05d}.npz"
+
+
+class SampleWriter:
+    """Builds scenes lazily (one per object) and writes samples. One per worker process."""
+
+    def __init__(self, config: GenerateConfig):
+        self.config = config
+        self._scene = None
+        self._renderer = None
+        self._key = None
+
+    def _scene_for(self, task: SampleTask):
+        from sim.render import RenderConfig, SceneRenderer
+        from sim.scene import Scene, SceneConfig
+
+        if self._key != task.key:
+            self.close()
+            c = self.config
+            self._scene = Scene(SceneConfig(task.key, occluder_objects=task.occluders,
+                                            camera_fovy_deg=c.camera_fovy_deg,
+                                            max_image_size=max(c.rgb_size, c.depth_size)))
+            self._renderer = SceneRenderer(self._scene, RenderConfig(rgb_size=(c.rgb_size, c.rgb_size),
+                                                                     depth_size=(c.depth_size, c.depth_size)))
+            self._key = task.key
+        return self._scene, self._renderer
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+        self._scene = self._renderer = self._key = None
+
+    def make_sample(self, task: SampleTask) -> dict[str, np.ndarray]:
+        """The arrays of one sample (see docs/dataset.md)."""
+        from sim.noise import DepthNoiseConfig
+        from sim.observe import complete_cloud, resample_to
+        from sim.views import ViewDistribution, sample_view
+
+        c = self.config
+        scene, renderer = self._scene_for(task)
+        rng = np.random.default_rng([c.seed, task.class_index, task.index])
+        noise = DepthNoiseConfig() if c.depth_noise == "realsense" else None
+        view = sample_view(scene, renderer, ViewDistribution(occluder_probability=c.occluder_probability), rng,
+                           noise=noise)
+        obs = view.observation
+        partial = resample_to(obs.partial_world, c.n_points, rng).astype(np.float32)
+        complete = complete_cloud(scene, c.n_points, rng)
+        pos, quat = scene.target_pose()
+        from sim.assets import load_catalog
+
+        sample = {
+            "rgb": obs.rgb,
+            "partial": partial,
+            "complete": complete,
+            "partial_unique": np.int32(min(len(obs.partial_world), c.n_points)),
+            "n_visible_points": np.int32(len(obs.partial_world)),
+            "occlusion_ratio": np.float32(obs.occlusion_ratio),
+            "K_rgb": obs.K_rgb,
+            "K_depth": obs.K_depth,
+            "T_world_camera": obs.T_world_camera,
+            "T_world_object": obs.T_world_object,
+            "object_pos": pos,
+            "object_quat_wxyz": quat,
+            "camera_distance": np.float64(view.camera.distance),
+            "camera_azimuth_deg": np.float64(view.camera.azimuth_deg),
+            "camera_elevation_deg": np.float64(view.camera.elevation_deg),
+            "camera_look_at": np.asarray(view.camera.target),
+            "occluder": np.str_(view.occluder_key or ""),
+            "object_key": np.str_(task.key),
+            "class_index": np.int32(task.class_index),
+            "sample_index": np.int32(task.index),
+            "split": np.str_(split_of(task.index)),
+            "object_split": np.str_(load_catalog().get(task.key).split),
+        }
+        if c.save_depth:
+            sample["depth_mm"] = np.clip(np.round(obs.depth * 1000), 0, 65535).astype(np.uint16)
+            sample["segmentation"] = obs.segmentation.astype(np.uint8)
+        return sample
+
+    def write(self, task: SampleTask) -> Path:
+        path = sample_path(self.config.out, task.key, task.index)
+        if path.is_file():
+            return path
+        sample = self.make_sample(task)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, **sample)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+
+_WORKER: SampleWriter | None = None
+
+
+def _worker_init(config: GenerateConfig) -> None:
+    global _WORKER
+    _WORKER = SampleWriter(config)
+
+
+def _worker_write(task: SampleTask) -> str:
+    assert _WORKER is not None
+    return str(_WORKER.write(task))
+
+
+def _dataset_header(config: GenerateConfig, keys: Sequence[str]) -> dict:
+    from sim.assets import installed_meta, load_catalog
+
+    catalog = load_catalog()
+    objects = []
+    for key in keys:
+        e = catalog.get(key)
+        meta = installed_meta(key) or {}
+        objects.append({"key": key, "class_index": catalog.index(key), "split": e.split,
+                        "mass_kg": e.mass_kg, "mesh_sha256": meta.get("source_sha256", {}).get("obj")})
+    identity = {k: (str(v) if isinstance(v, Path) else v) for k, v in config.identity().items()}
+    return {"schema_version": SCHEMA_VERSION, "format": "hgac-ycb-complete-sim", "generator": identity,
+            "test_every": TEST_EVERY, "objects": objects}
+
+
+def _check_or_write_header(config: GenerateConfig, keys: Sequence[str]) -> None:
+    from sim.assets.cache import write_json_atomic
+
+    path = config.out / "dataset.json"
+    new = _dataset_header(config, keys)
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old.get("schema_version") != SCHEMA_VERSION or old.get("generator") != new["generator"]:
+            raise SystemExit(
+                f"error: {config.out} holds a dataset made with other settings:\n"
+                f"  there: {old.get('generator')}\n  now:   {new['generator']}\n"
+                "Use the same settings to resume or extend it, or another --out."
+            )
+        by_key = {o["key"]: o for o in old["objects"]}
+        for o in new["objects"]:
+            if o["key"] in by_key and by_key[o["key"]]["mesh_sha256"] != o["mesh_sha256"]:
+                raise SystemExit(f"error: the installed mesh of {o['key']} differs from the one {config.out} "
+                                 "was generated with; use another --out")
+            by_key[o["key"]] = o
+        new["objects"] = sorted(by_key.values(), key=lambda o: o["class_index"])
+    config.out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, new)
+
+
+def remove_stale_temporaries(out: Path) -> int:
+    """Delete temporary files a killed run left behind; returns how many."""
+    n = 0
+    for tmp in (out / "samples").glob("*/.*.tmp"):
+        tmp.unlink(missing_ok=True)
+        n += 1
+    return n
+
+
+def plan_tasks(config: GenerateConfig) -> list[SampleTask]:
+    from sim.assets import load_catalog
+
+    catalog = load_catalog()
+    keys = catalog.keys
+    tasks = []
+    for e in catalog.resolve(list(config.objects)):
+        ci = catalog.index(e.key)
+        pool = occluder_pool(config, ci, keys)
+        tasks.extend(SampleTask(e.key, ci, i, pool) for i in range(config.samples_per_object))
+    return tasks
+
+
+def generate(config: GenerateConfig, progress: bool = True) -> list[Path]:
+    """Write every missing sample of ``config``; returns the paths of all its samples."""
+    from tqdm import tqdm
+
+    from sim.assets import require_installed
+
+    tasks = plan_tasks(config)
+    keys = list(dict.fromkeys(t.key for t in tasks))
+    require_installed(sorted(set(keys) | {k for t in tasks for k in t.occluders}))
+    _check_or_write_header(config, keys)
+    remove_stale_temporaries(config.out)
+    todo = [t for t in tasks if not sample_path(config.out, t.key, t.index).is_file()]
+    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="generating samples", unit="sample",
+               disable=not progress)
+    if config.workers <= 1:
+        writer = SampleWriter(config)
+        try:
+            for t in todo:
+                writer.write(t)
+                bar.update()
+        finally:
+            writer.close()
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch threads
+        with ctx.Pool(config.workers, initializer=_worker_init, initargs=(config,)) as pool:
+            for _ in pool.imap_unordered(_worker_write, todo, chunksize=4):
+                bar.update()
+    bar.close()
+    return [sample_path(config.out, t.key, t.index) for t in tasks]
+
+
+def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
+    d = GenerateConfig(out=Path("."))
+    p = argparse.ArgumentParser(prog="python -m sim.generate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True, help="dataset folder (created; resumed if it exists)")
+    p.add_argument("--objects", nargs="*", default=[], help="catalog keys (default: all 21 YCB-Video objects)")
+    p.add_argument("--samples-per-object", type=int, default=d.samples_per_object)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--workers", type=int, default=d.workers, help="parallel processes (one scene each)")
+    p.add_argument("--n-points", type=int, default=d.n_points)
+    p.add_argument("--rgb-size", type=int, default=d.rgb_size)
+    p.add_argument("--depth-size", type=int, default=d.depth_size)
+    p.add_argument("--depth-noise", choices=("realsense", "none"), default=d.depth_noise)
+    p.add_argument("--occluder-probability", type=float, default=d.occluder_probability)
+    p.add_argument("--save-depth", action="store_true", help="also store depth and segmentation images")
+    a = p.parse_args(None if argv is None else list(argv))
+    from sim.assets import load_catalog
+
+    objects = tuple(load_catalog().get(k).key for k in a.objects)
+    if a.samples_per_object < 1:
+        p.error("--samples-per-object must be >= 1")
+    return GenerateConfig(out=a.out, objects=objects, samples_per_object=a.samples_per_object, seed=a.seed,
+                          workers=max(1, a.workers), n_points=a.n_points, rgb_size=a.rgb_size,
+                          depth_size=a.depth_size, depth_noise=a.depth_noise,
+                          occluder_probability=a.occluder_probability, save_depth=a.save_depth)
+
+
+def main(argv: Iterable[str] | None = None) -> int:
+    from sim.assets import AssetNotInstalledError
+
+    try:
+        config = parse_args(argv)
+    except KeyError as exc:
+        print(f"error: {exc.args[0]}", file=sys.stderr)
+        return 2
+    try:
+        paths = generate(config)
+    except AssetNotInstalledError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"{len(paths)} samples in {config.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

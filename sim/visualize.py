@@ -1,0 +1,89 @@
+"""``python -m sim.visualize``: pictures of generated data.
+
+    python -m sim.visualize montage --data DIR --out montage.png [--samples 6] [--seed 0]
+
+A montage row per sample: the RGB image, the partial cloud and the complete cloud, both
+clouds drawn from the sample's camera azimuth so they compare with the image.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _scatter(ax, points: np.ndarray, azimuth_deg: float, elevation_deg: float, limits, title: str,
+             color: str) -> None:
+    ax.scatter(points[:, 0], points[:, 1], points[:, 2], s=0.6, c=color, depthshade=True, linewidths=0)
+    ax.view_init(elev=elevation_deg, azim=azimuth_deg)
+    for setter, (lo, hi) in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), limits, strict=True):
+        setter(lo, hi)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=8)
+
+
+def montage(data: Path, out: Path, n_samples: int = 6, seed: int = 0) -> Path:
+    """Write a PNG montage of ``n_samples`` samples (spread over objects) of dataset ``data``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hgac.data import YCBCompleteDataset, load_sample
+
+    ds = YCBCompleteDataset(data, split="all")
+    if len(ds) == 0:
+        raise ValueError(f"dataset {data} has no samples")
+    rng = np.random.default_rng(seed)
+    by_object: dict[str, list[Path]] = {}
+    for f in ds.files:
+        by_object.setdefault(f.parent.name, []).append(f)
+    keys = sorted(by_object)
+    chosen = [keys[i] for i in sorted(rng.choice(len(keys), size=min(n_samples, len(keys)), replace=False))]
+    files = [by_object[k][int(rng.integers(len(by_object[k])))] for k in chosen]
+
+    fig = plt.figure(figsize=(7.5, 2.5 * len(files)), dpi=110)
+    for row, f in enumerate(files):
+        s = load_sample(f)
+        complete, partial = s["complete"], s["partial"][: int(s["partial_unique"])]
+        centre = complete.mean(0)
+        half = np.abs(complete - centre).max() * 1.05
+        limits = [(c - half, c + half) for c in centre]
+        az, el = float(s["camera_azimuth_deg"]), float(s["camera_elevation_deg"])
+        ax = fig.add_subplot(len(files), 3, 3 * row + 1)
+        ax.imshow(s["rgb"])
+        occ = str(s["occluder"]) or "none"
+        ax.set_title(f"{s['object_key']} #{int(s['sample_index'])}\noccluder: {occ}, "
+                     f"{float(s['occlusion_ratio']):.0%} hidden", fontsize=8)
+        ax.set_axis_off()
+        _scatter(fig.add_subplot(len(files), 3, 3 * row + 2, projection="3d"), partial, az, el, limits,
+                 f"partial ({len(partial)} unique pts)", "tab:orange")
+        _scatter(fig.add_subplot(len(files), 3, 3 * row + 3, projection="3d"), complete, az, el, limits,
+                 "complete (ground truth)", "tab:blue")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim.visualize", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    m = sub.add_parser("montage", help="RGB + partial + complete for a few samples, as a PNG")
+    m.add_argument("--data", type=Path, required=True)
+    m.add_argument("--out", type=Path, required=True)
+    m.add_argument("--samples", type=int, default=6)
+    m.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    print(montage(a.data, a.out, a.samples, a.seed))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,63 @@
+import numpy as np
+import pytest
+
+from sim.camera import CameraPose, backproject, camera_to_world, intrinsics_from_fovy, transform_points
+from sim.noise import DepthNoiseConfig, apply_depth_noise
+
+
+def test_intrinsics_follow_fovy_and_image_size():
+    K = intrinsics_from_fovy(90.0, 200, 100)
+    assert K[0, 0] == pytest.approx(50.0) and K[1, 1] == pytest.approx(50.0)
+    assert (K[0, 2], K[1, 2]) == (100.0, 50.0)
+
+
+def test_backprojection_inverts_projection_at_pixel_centres():
+    K = intrinsics_from_fovy(45.0, 64, 48)
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.3, 1.0, size=(48, 64))
+    mask = rng.random((48, 64)) < 0.3
+    pts, pix = backproject(depth, mask, K)
+    uv = pts[:, :2] / pts[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    assert np.allclose(uv, pix[:, ::-1] + 0.5)
+    assert np.allclose(pts[:, 2], depth[mask])
+
+
+def test_camera_pose_looks_at_its_target_and_world_transform_is_rigid():
+    pose = CameraPose(distance=0.6, azimuth_deg=30, elevation_deg=40, target=(0.1, 0.0, 0.05))
+    R = pose.mujoco_rotation()
+    assert np.allclose(R.T @ R, np.eye(3))
+    T = camera_to_world(pose.position(), R)
+    # the OpenCV optical axis (+z) points from the eye to the target
+    axis = T[:3, 2]
+    to_target = np.asarray(pose.target) - pose.position()
+    assert np.allclose(axis, to_target / np.linalg.norm(to_target))
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)
+    # a point on the optical axis maps back onto the target
+    assert np.allclose(transform_points(T, np.array([[0, 0, 0.6]])), [pose.target])
+    # image "down" (+y, OpenCV) points down in the world when the camera is level-ish
+    assert T[2, 1] < 0
+
+
+def test_depth_noise_is_seeded_distance_dependent_and_drops_edges():
+    cfg = DepthNoiseConfig(random_dropout_prob=0.0, depth_unit_m=0.0)
+    depth = np.full((100, 100), 0.5)
+    depth[:, 50:] = 1.0  # a depth edge between columns 49 and 50
+    a = apply_depth_noise(depth, cfg, np.random.default_rng(1))
+    b = apply_depth_noise(depth, cfg, np.random.default_rng(1))
+    assert np.array_equal(a, b)
+    near, far = a[:, 5:40], a[:, 60:95]
+    assert np.std(near - 0.5) == pytest.approx(cfg.sigma(0.5), rel=0.1)
+    assert np.std(far - 1.0) == pytest.approx(cfg.sigma(1.0), rel=0.1)
+    assert cfg.sigma(1.0) == pytest.approx(4 * cfg.sigma(0.5))
+    edge = a[:, 49:51]
+    assert 0.3 < np.mean(edge == 0) < 0.7  # edge_dropout_prob = 0.5
+    assert np.all(a[:, 5:40] > 0)
+
+
+def test_depth_noise_quantises_and_keeps_background():
+    cfg = DepthNoiseConfig(random_dropout_prob=0.0, edge_dropout_prob=0.0)
+    depth = np.full((10, 10), 0.6123)
+    depth[0, 0] = 5.0
+    out = apply_depth_noise(depth, cfg, np.random.default_rng(0), far=5.0)
+    assert np.allclose(out[1:, 1:] * 1000, np.round(out[1:, 1:] * 1000), atol=1e-3)
+    assert out[0, 0] == 5.0

@@ -1,0 +1,127 @@
+"""The dataset generator and its reader: content, determinism, resume after a kill, refusal of mixed settings."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hgac.data import YCBCompleteDataset, load_sample
+from sim.generate import GenerateConfig, generate, sample_path, split_of
+
+pytestmark = pytest.mark.ycb
+OBJECTS = ("061_foam_brick", "009_gelatin_box")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def config(out: Path, n: int = 3, **kw) -> GenerateConfig:
+    return GenerateConfig(out=out, objects=OBJECTS, samples_per_object=n, **kw)
+
+
+def arrays_equal(a: Path, b: Path) -> bool:
+    x, y = load_sample(a), load_sample(b)
+    return x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, ycb_all):
+    out = tmp_path_factory.mktemp("reference")
+    generate(config(out, n=5), progress=False)
+    return out
+
+
+def test_samples_have_the_documented_content(reference):
+    files = sorted((reference / "samples").glob("*/*.npz"))
+    assert len(files) == 10
+    for f in files:
+        s = load_sample(f)
+        assert s["rgb"].shape == (224, 224, 3) and s["rgb"].dtype == np.uint8
+        assert s["partial"].shape == s["complete"].shape == (2048, 3)
+        assert s["partial"].dtype == s["complete"].dtype == np.float32
+        assert np.isfinite(s["partial"]).all() and np.isfinite(s["complete"]).all()
+        assert str(s["split"]) == split_of(int(s["sample_index"]))
+        assert str(s["object_split"]) == "known"
+        assert 0 <= float(s["occlusion_ratio"]) <= 0.7
+        n_unique = int(s["partial_unique"])
+        assert n_unique == min(2048, int(s["n_visible_points"]))
+        assert len(np.unique(s["partial"][:n_unique], axis=0)) == n_unique
+        # the partial cloud is a view of the complete object: within noise of its surface samples
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(s["complete"]).query(s["partial"])
+        assert np.median(d) < 0.01
+        # the object sits on the table and the camera looks at it from above
+        assert s["complete"][:, 2].min() > -0.005
+        assert s["T_world_camera"][2, 3] > s["complete"][:, 2].max()
+        # the camera looks at the object: its points project inside the RGB image
+        T, K = s["T_world_camera"], s["K_rgb"]
+        cam = (s["partial"] - T[:3, 3]) @ T[:3, :3]
+        uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        assert (cam[:, 2] > 0).all() and ((uv > -1) & (uv < 225)).mean() > 0.99
+
+
+def test_rerun_is_a_no_op_and_extension_keeps_old_samples(reference, tmp_path):
+    first = sample_path(reference, OBJECTS[0], 0)
+    mtime = first.stat().st_mtime_ns
+    generate(config(reference, n=5), progress=False)
+    assert first.stat().st_mtime_ns == mtime
+    small = tmp_path / "small"
+    generate(config(small, n=2), progress=False)
+    generate(config(small, n=3), progress=False)
+    for key in OBJECTS:
+        for i in range(3):
+            assert arrays_equal(sample_path(small, key, i), sample_path(reference, key, i)), (key, i)
+
+
+def test_other_settings_are_refused(reference):
+    with pytest.raises(SystemExit, match="other settings"):
+        generate(config(reference, n=5, seed=1), progress=False)
+
+
+def test_killed_parallel_run_resumes_to_the_same_bytes(reference, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "sim.generate", "--out", str(out), "--objects", *OBJECTS,
+           "--samples-per-object", "5", "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and len(list((out / "samples").glob("*/[0-9]*.npz"))) < 2:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = list((out / "samples").glob("*/[0-9]*.npz"))
+    assert 2 <= len(done) < 10, "the run should have been killed part-way"
+    for f in done:  # whatever survived under a final name is complete and right
+        assert arrays_equal(f, reference / f.relative_to(out))
+    generate(config(out, n=5), progress=False)
+    assert not list((out / "samples").glob("*/.*.tmp")), "temporary files must be cleaned up"
+    for key in OBJECTS:
+        for i in range(5):
+            assert arrays_equal(sample_path(out, key, i), sample_path(reference, key, i)), (key, i)
+
+
+def test_reader_splits_filters_and_changes_frame(reference):
+    train = YCBCompleteDataset(reference, split="train")
+    test = YCBCompleteDataset(reference, split="test")
+    assert len(train) == 8 and len(test) == 2
+    assert {Path(p).stem for p in test.files} == {"00004"}
+    item = train[0]
+    assert item["partial"].shape == (2048, 3) and item["rgb"].shape == (3, 224, 224)
+    assert 0.0 <= float(item["rgb"].min()) and float(item["rgb"].max()) <= 1.0
+    cam = YCBCompleteDataset(reference, split="train", frame="camera")[0]
+    T = item["T_world_camera"].double()
+    back = cam["partial"].double() @ T[:3, :3].T + T[:3, 3]
+    assert np.allclose(back.numpy(), item["partial"].numpy(), atol=1e-5)
+    assert (cam["partial"][:, 2] > 0).all()
+    assert len(YCBCompleteDataset(reference, split="all", objects=["009_gelatin_box"])) == 5
+    assert len(YCBCompleteDataset(reference, split="all", object_split="unknown")) == 0
+    with pytest.raises(ValueError, match="not in dataset"):
+        YCBCompleteDataset(reference, objects=["025_mug"])
+    with pytest.raises(FileNotFoundError, match="sim.generate"):
+        YCBCompleteDataset(reference / "samples")

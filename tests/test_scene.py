@@ -1,0 +1,128 @@
+"""Scenes, rendering and observations on the real YCB scans."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sim.assets import load_catalog
+from sim.camera import CameraPose, transform_points
+from sim.geometry import point_to_mesh_distance
+from sim.observe import complete_cloud, observe
+from sim.render import LABEL_OCCLUDER, LABEL_TARGET, RenderConfig, SceneRenderer
+from sim.scene import Scene, SceneConfig
+
+pytestmark = pytest.mark.ycb
+
+
+def settled_scene(key: str, seed: int, **config) -> Scene:
+    scene = Scene(SceneConfig(key, **config))
+    rng = np.random.default_rng(seed)
+    scene.drop_target(Rotation.random(random_state=rng).as_matrix())
+    scene.settle()
+    return scene
+
+
+def look_at_target(scene: Scene, azimuth=30.0, elevation=35.0, distance=0.6) -> CameraPose:
+    pose = CameraPose(distance, azimuth, elevation, tuple(scene.target_com()))
+    scene.set_camera(pose)
+    return pose
+
+
+def test_model_carries_the_exact_mass_properties(ycb):
+    ycb(["025_mug"])
+    scene = Scene(SceneConfig("025_mug", primitive_occluders=False))
+    m, a = scene.model, scene.target_asset
+    b = scene.target_body
+    assert m.body_mass[b] == pytest.approx(0.118)
+    # MuJoCo stores the COM in the body frame (= OBJ frame) and the inertia as principal moments
+    assert np.allclose(m.body_ipos[b], a.com, atol=1e-9)
+    assert np.allclose(np.sort(m.body_inertia[b]), np.sort(np.linalg.eigvalsh(a.inertia)), rtol=1e-6)
+    # the mug is hollow: a convex-hull fallback would put its volume near 600 cm^3
+    assert a.mass / (0.118 / 138.1e-6) == pytest.approx(138.1e-6, rel=0.02)
+
+
+@pytest.mark.slow
+def test_partial_cloud_lies_on_the_mesh_for_every_object(ycb):
+    """Noise-free back-projection of the segmented depth lands on the scan at the body pose."""
+    ycb()
+    report = {}
+    for i, entry in enumerate(load_catalog()):
+        scene = settled_scene(entry.key, seed=i, primitive_occluders=False)
+        # settled: resting on the table, lowest collision vertex at z ~ 0
+        T = scene.target_transform()
+        lowest = min(transform_points(T, v)[:, 2].min() for v, _ in scene.target_asset.hulls)
+        assert abs(lowest) < 3e-3, f"{entry.key} is not resting on the table (lowest point {lowest:.4f} m)"
+        look_at_target(scene, azimuth=37.0 * i, elevation=30 + i)
+        with SceneRenderer(scene, RenderConfig(rgb_size=(224, 224))) as renderer:
+            obs = observe(scene, renderer)
+        assert len(obs.partial_world) > 100, f"{entry.key}: only {len(obs.partial_world)} points"
+        a = scene.target_asset
+        d = point_to_mesh_distance(obs.partial_world, transform_points(T, a.surface_vertices), a.surface_faces)
+        report[entry.key] = (len(d), d.mean(), np.percentile(d, 99))
+        assert d.mean() < 1e-5, f"{entry.key}: mean surface distance {d.mean() * 1e3:.4f} mm"
+        assert np.percentile(d, 99) < 1e-4, f"{entry.key}: p99 surface distance {np.percentile(d, 99):.2e} m"
+        # camera frame and world frame agree
+        assert np.allclose(transform_points(obs.T_world_camera, obs.partial_camera), obs.partial_world, atol=1e-5)
+    assert len(report) == 21
+
+
+def test_occluder_removes_exactly_the_pixels_behind_it(ycb):
+    ycb(["006_mustard_bottle"])
+    scene = settled_scene("006_mustard_bottle", seed=3)
+    pose = look_at_target(scene, azimuth=0.0, elevation=25.0)
+    box = next(o for o in scene.occluders if o.kind == "box")
+    with SceneRenderer(scene, RenderConfig(rgb_size=(224, 224))) as renderer:
+        clear_seg = renderer.segmentation()
+        clear_depth = renderer.depth()
+        # a 6 cm wide, 12 cm tall box halfway between camera and bottle, offset sideways
+        com, eye = scene.target_com(), pose.position()
+        xy = com[:2] + 0.45 * (eye[:2] - com[:2]) + np.array([0.0, 0.03])
+        scene.place_primitive_occluder(box, xy, yaw=0.3, half_extent=0.03, half_height=0.06)
+        scene.forward()
+        seg, depth = renderer.segmentation(), renderer.depth()
+        hidden_view = renderer.segmentation(occluders=False)
+        obs = observe(scene, renderer)
+    clear, visible, occ = clear_seg == LABEL_TARGET, seg == LABEL_TARGET, seg == LABEL_OCCLUDER
+    lost = clear & ~visible
+    assert lost.sum() > 50 and visible.sum() > 50, "the test occluder should hide part of the bottle"
+    assert np.array_equal(lost, clear & occ), "lost pixels must be exactly the target pixels under the occluder"
+    assert not (visible & ~clear).any(), "an occluder cannot reveal target pixels"
+    assert (depth[lost] < clear_depth[lost]).all(), "the occluder is in front of every pixel it hides"
+    assert np.array_equal(hidden_view, clear_seg), "hiding occluders restores the clear view"
+    assert obs.unoccluded_pixels == clear.sum() and obs.visible_pixels == visible.sum()
+    assert obs.occlusion_ratio == pytest.approx(lost.sum() / clear.sum())
+
+
+def test_complete_cloud_is_on_the_surface_and_covers_it(ycb):
+    ycb(["025_mug"])
+    scene = settled_scene("025_mug", seed=0, primitive_occluders=False)
+    rng = np.random.default_rng(0)
+    cloud = complete_cloud(scene, 2048, rng)
+    assert cloud.shape == (2048, 3) and cloud.dtype == np.float32
+    a, T = scene.target_asset, scene.target_transform()
+    surface = transform_points(T, a.surface_vertices)
+    d = point_to_mesh_distance(cloud, surface, a.surface_faces, candidates=64)
+    assert d.max() < 1e-5
+    # even coverage: every surface vertex has a sample within 1 cm (the mug is ~12 cm across)
+    from scipy.spatial import cKDTree
+
+    gap, _ = cKDTree(cloud).query(surface)
+    assert gap.max() < 0.01
+    again = complete_cloud(scene, 2048, np.random.default_rng(0))
+    assert np.array_equal(cloud, again)
+
+
+def test_rgb_is_rendered_without_shadows_by_default_and_sized_as_configured(ycb):
+    ycb(["003_cracker_box"])
+    scene = settled_scene("003_cracker_box", seed=1)
+    look_at_target(scene)
+    with SceneRenderer(scene, RenderConfig(rgb_size=(96, 128), depth_size=(192, 256))) as r:
+        rgb, depth, seg = r.rgb(), r.depth(), r.segmentation()
+    assert rgb.shape == (96, 128, 3) and rgb.dtype == np.uint8
+    assert depth.shape == seg.shape == (192, 256)
+    assert (seg == LABEL_TARGET).any() and rgb.std() > 5
+    with SceneRenderer(scene, RenderConfig(rgb_size=(96, 128), shadows=True)) as r:
+        shadowed = r.rgb()
+    assert not np.array_equal(rgb, shadowed), "the shadow flag must reach the renderer"
