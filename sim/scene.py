@@ -253,34 +253,43 @@ class Scene:
         self.model.cam_quat[self.camera_id] = rotation_to_quat_wxyz(pose.mujoco_rotation())
         mujoco.mj_forward(self.model, self.data)
 
-    def settle(self, max_seconds: float = 4.0, linear_tol: float = 5e-3, angular_tol: float = 5e-2,
-               still_seconds: float = 0.1) -> float:
-        """Step until every free body is still for ``still_seconds``; returns the simulated time.
+    def settle(self, max_seconds: float = 4.0, window_seconds: float = 0.1, max_shift: float = 5e-4,
+               max_turn: float = 1e-2) -> float:
+        """Step until no free body moves more than ``max_shift`` metres or turns more than
+        ``max_turn`` radians over a ``window_seconds`` window; returns the simulated time.
 
-        Raises :class:`SimulationError` on NaN, a body below the table or no rest within
-        ``max_seconds``.
+        Judging rest by displacement over a window, not by instantaneous velocity, ignores the
+        contact chatter of light objects. Raises :class:`SimulationError` on NaN, the target
+        below the table, or no rest within ``max_seconds``.
         """
         m, d = self.model, self.data
-        free_dofs = [int(m.jnt_dofadr[j]) for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
-        need = max(1, int(round(still_seconds / m.opt.timestep)))
-        still, steps = 0, int(round(max_seconds / m.opt.timestep))
-        for step in range(steps):
-            mujoco.mj_step(m, d)
-            v = np.stack([d.qvel[a:a + 6] for a in free_dofs]) if free_dofs else np.zeros((0, 6))
-            if not np.isfinite(v).all():
-                raise SimulationError(f"physics diverged (NaN velocity) after {step} steps")
-            if (np.abs(v[:, :3]).max(initial=0) < linear_tol) and (np.abs(v[:, 3:]).max(initial=0) < angular_tol):
-                still += 1
-                if still >= need:
-                    break
-            else:
-                still = 0
+        free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        adr = np.array([m.jnt_qposadr[j] for j in free], dtype=int)
+        window = max(1, int(round(window_seconds / m.opt.timestep)))
+        n_windows = max(1, int(np.ceil(max_seconds / (window * m.opt.timestep))))
+
+        def poses():
+            return d.qpos[adr[:, None] + np.arange(7)].copy() if len(adr) else np.zeros((0, 7))
+
+        before = poses()
+        for w in range(n_windows):
+            for _ in range(window):
+                mujoco.mj_step(m, d)
+            after = poses()
+            if not np.isfinite(after).all():
+                raise SimulationError(f"physics diverged (NaN state) after {(w + 1) * window} steps")
+            shift = np.linalg.norm(after[:, :3] - before[:, :3], axis=1)
+            dot = np.abs(np.sum(after[:, 3:] * before[:, 3:], axis=1)).clip(0, 1)
+            turn = 2 * np.arccos(dot)
+            before = after
+            if (shift <= max_shift).all() and (turn <= max_turn).all():
+                break
         else:
             raise SimulationError(f"objects did not come to rest within {max_seconds} s")
         if self.target_com()[2] < -0.01:
             raise SimulationError("target fell through the table")
         mujoco.mj_forward(m, d)
-        return (step + 1) * m.opt.timestep
+        return (w + 1) * window * m.opt.timestep
 
     # ------------------------------------------------------------------ readout
     def target_pose(self) -> tuple[np.ndarray, np.ndarray]:
