@@ -102,3 +102,33 @@ def backproject(depth: np.ndarray, mask: np.ndarray, K: np.ndarray) -> tuple[np.
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 rigid transform to (N, 3) points."""
     return points @ T[:3, :3].T + T[:3, 3]
+
+
+def object_crop(image: np.ndarray, mask: np.ndarray, K: np.ndarray, out_size: int = 224,
+                margin: float = 0.15, min_side: int = 32) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Square crop of ``image`` around the bounding box of ``mask``, resized to ``out_size``.
+
+    This is the image a completion network sees: the object centred and filling the frame, as
+    a real pipeline crops by instance mask. The square's side is the box's longer side plus
+    ``margin`` on each side (at least ``min_side`` pixels); parts outside the image are black.
+
+    Returns the crop (out_size, out_size, C), its OpenCV intrinsics (the crop is an exact
+    scale + shift of the camera's pixel coordinates) and the box (x0, y0, side) in camera
+    pixels (x0, y0 may be negative).
+    """
+    from PIL import Image
+
+    rows, cols = np.nonzero(mask)
+    if len(rows) == 0:
+        raise ValueError("cannot crop around an empty mask")
+    top, bottom, left, right = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    side = max(min_side, int(np.ceil(max(bottom - top, right - left) * (1 + 2 * margin))))
+    x0 = int(round((left + right) / 2 - side / 2))
+    y0 = int(round((top + bottom) / 2 - side / 2))
+    crop = Image.fromarray(image).crop((x0, y0, x0 + side, y0 + side))
+    crop = np.asarray(crop.resize((out_size, out_size), Image.BILINEAR))
+    scale = out_size / side
+    K_crop = np.array([[K[0, 0] * scale, 0.0, (K[0, 2] - x0) * scale],
+                       [0.0, K[1, 1] * scale, (K[1, 2] - y0) * scale],
+                       [0.0, 0.0, 1.0]])
+    return crop, K_crop, np.array([x0, y0, side], dtype=np.int32)

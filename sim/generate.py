@@ -50,8 +50,10 @@ class GenerateConfig:
     n_points: int = 2048
     """Points in each partial and complete cloud."""
     rgb_size: int = 224
-    depth_size: int = 448
-    """Depth/segmentation resolution (square). Denser than RGB so most views have >= n_points pixels."""
+    """Side of the stored RGB image: a square crop around the object, resized (see sim.camera.object_crop)."""
+    camera_height: int = 480
+    camera_width: int = 640
+    """Resolution of the simulated camera (RGB, depth and segmentation), VGA like a RealSense."""
     camera_fovy_deg: float = 45.0
     depth_noise: str = "realsense"
     """``realsense`` (see sim.noise) or ``none``."""
@@ -106,9 +108,9 @@ class SampleWriter:
             c = self.config
             self._scene = Scene(SceneConfig(task.key, occluder_objects=task.occluders,
                                             camera_fovy_deg=c.camera_fovy_deg,
-                                            max_image_size=max(c.rgb_size, c.depth_size)))
-            self._renderer = SceneRenderer(self._scene, RenderConfig(rgb_size=(c.rgb_size, c.rgb_size),
-                                                                     depth_size=(c.depth_size, c.depth_size)))
+                                            max_image_size=max(c.camera_height, c.camera_width)))
+            size = (c.camera_height, c.camera_width)
+            self._renderer = SceneRenderer(self._scene, RenderConfig(rgb_size=size, depth_size=size))
             self._key = task.key
         return self._scene, self._renderer
 
@@ -119,6 +121,7 @@ class SampleWriter:
 
     def make_sample(self, task: SampleTask) -> dict[str, np.ndarray]:
         """The arrays of one sample (see docs/dataset.md)."""
+        from sim.camera import object_crop
         from sim.noise import DepthNoiseConfig
         from sim.observe import complete_cloud, resample_to
         from sim.views import ViewDistribution, sample_view
@@ -130,20 +133,23 @@ class SampleWriter:
         view = sample_view(scene, renderer, ViewDistribution(occluder_probability=c.occluder_probability), rng,
                            noise=noise)
         obs = view.observation
+        rgb, K_rgb, crop_box = object_crop(obs.rgb, obs.target_mask, obs.K_rgb, out_size=c.rgb_size)
         partial = resample_to(obs.partial_world, c.n_points, rng).astype(np.float32)
         complete = complete_cloud(scene, c.n_points, rng)
         pos, quat = scene.target_pose()
         from sim.assets import load_catalog
 
         sample = {
-            "rgb": obs.rgb,
+            "rgb": rgb,
             "partial": partial,
             "complete": complete,
             "partial_unique": np.int32(min(len(obs.partial_world), c.n_points)),
             "n_visible_points": np.int32(len(obs.partial_world)),
             "occlusion_ratio": np.float32(obs.occlusion_ratio),
-            "K_rgb": obs.K_rgb,
-            "K_depth": obs.K_depth,
+            "K_rgb": K_rgb,
+            "crop_box": crop_box,
+            "K_camera": obs.K_depth,
+            "camera_size": np.array([c.camera_height, c.camera_width], dtype=np.int32),
             "T_world_camera": obs.T_world_camera,
             "T_world_object": obs.T_world_object,
             "object_pos": pos,
@@ -298,8 +304,9 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--workers", type=int, default=d.workers, help="parallel processes (one scene each)")
     p.add_argument("--n-points", type=int, default=d.n_points)
-    p.add_argument("--rgb-size", type=int, default=d.rgb_size)
-    p.add_argument("--depth-size", type=int, default=d.depth_size)
+    p.add_argument("--rgb-size", type=int, default=d.rgb_size, help="side of the stored RGB crop, pixels")
+    p.add_argument("--camera-size", type=int, nargs=2, default=(d.camera_height, d.camera_width),
+                   metavar=("HEIGHT", "WIDTH"), help="resolution of the simulated camera")
     p.add_argument("--depth-noise", choices=("realsense", "none"), default=d.depth_noise)
     p.add_argument("--occluder-probability", type=float, default=d.occluder_probability)
     p.add_argument("--save-depth", action="store_true", help="also store depth and segmentation images")
@@ -311,7 +318,7 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
         p.error("--samples-per-object must be >= 1")
     return GenerateConfig(out=a.out, objects=objects, samples_per_object=a.samples_per_object, seed=a.seed,
                           workers=max(1, a.workers), n_points=a.n_points, rgb_size=a.rgb_size,
-                          depth_size=a.depth_size, depth_noise=a.depth_noise,
+                          camera_height=a.camera_size[0], camera_width=a.camera_size[1], depth_noise=a.depth_noise,
                           occluder_probability=a.occluder_probability, save_depth=a.save_depth)
 
 

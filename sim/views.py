@@ -33,7 +33,7 @@ class ViewDistribution:
     """Given an occluder, the chance it is a YCB object (when the scene has any) rather than a primitive."""
     occlusion_range: tuple[float, float] = (0.05, 0.7)
     """An occluder placement is kept only if it hides this fraction of the target's silhouette."""
-    occluder_attempts: int = 6
+    occluder_attempts: int = 4
     min_partial_points: int = 256
     """Views whose partial cloud has fewer points are redrawn (a new pose and camera)."""
     view_attempts: int = 8
@@ -54,32 +54,112 @@ def _uniform(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:
     return float(rng.uniform(lo_hi[0], lo_hi[1]))
 
 
-def _place_occluder(scene: Scene, occ: Occluder, camera: CameraPose, rng: np.random.Generator) -> None:
-    """Stand ``occ`` on the table between the camera and the target, partly in the line of sight."""
-    com = scene.target_com()
-    eye = camera.position()
-    toward = eye[:2] - com[:2]
-    horizontal = float(np.linalg.norm(toward))
-    toward = toward / max(horizontal, 1e-9)
-    side = np.array([-toward[1], toward[0]])
-    r_target = scene.target_asset.radius
+def _footprint_radius(vertices_world: np.ndarray, centre_xy: np.ndarray) -> float:
+    return float(np.linalg.norm(vertices_world[:, :2] - centre_xy, axis=1).max())
+
+
+@dataclass(frozen=True)
+class _SightLine:
+    """The line of sight from the eye down to the target's COM, seen from above."""
+
+    com: np.ndarray
+    toward: np.ndarray
+    """Unit xy direction from the target towards the camera."""
+    side: np.ndarray
+    horizontal: float
+    slope: float
+    """Rise of the line per metre of horizontal distance from the target."""
+    target_footprint: float
+    target_radius: float
+
+    @classmethod
+    def of(cls, scene: Scene, camera: CameraPose) -> _SightLine:
+        com, eye = scene.target_com(), camera.position()
+        toward = eye[:2] - com[:2]
+        horizontal = max(float(np.linalg.norm(toward)), 1e-6)
+        toward = toward / horizontal
+        T = scene.target_transform()
+        verts = np.concatenate([v for v, _ in scene.target_asset.hulls]) @ T[:3, :3].T + T[:3, 3]
+        return cls(com, toward, np.array([-toward[1], toward[0]]), horizontal, (eye[2] - com[2]) / horizontal,
+                   _footprint_radius(verts, com[:2]), scene.target_asset.radius)
+
+
+def _ycb_geometry(occ: Occluder) -> tuple[float, float]:
+    """Footprint radius about the COM and height of a YCB occluder standing upright (OBJ z up)."""
+    a = occ.asset
+    verts = np.concatenate([v for v, _ in a.hulls])
+    return _footprint_radius(verts, a.com[:2]), float(verts[:, 2].max() - verts[:, 2].min())
+
+
+def _ycb_can_occlude(occ: Occluder, line: _SightLine) -> bool:
+    """Whether the occluder's top can reach the sight line at a distance where it does not touch the target."""
+    footprint, height = _ycb_geometry(occ)
+    gap = line.target_footprint + footprint + 0.01
+    return line.com[2] + gap * line.slope - 0.5 * line.target_radius < height
+
+
+def _place_occluder(scene: Scene, occ: Occluder, line: _SightLine, rng: np.random.Generator) -> None:
+    """Stand ``occ`` on the table between the camera and the target, partly in the line of sight.
+
+    At horizontal distance ``s`` from the target the sight line is ``s * slope`` above the
+    target's COM. A primitive is placed at a random ``s`` and sized so its top meets that line
+    within a fraction of the target's radius (so it hides part, not all, of the object); a YCB
+    occluder, whose height is fixed, is placed where the line passes near its top.
+    """
     if occ.kind == "ycb":
-        r_occ = occ.asset.radius
-        height = None
+        footprint, height = _ycb_geometry(occ)
     else:
-        r_occ = float(rng.uniform(0.015, 0.05))
-        top = com[2] + r_target * float(rng.uniform(0.0, 1.0))
-        height = float(np.clip(top, 0.03, 2 * 0.15))
-    gap = r_target + r_occ + 0.01
-    dist = gap + float(rng.uniform(0.0, max(0.02, 0.5 * horizontal - gap)))
-    lateral = float(rng.uniform(-1.0, 1.0)) * (r_target + 0.5 * r_occ)
-    xy = com[:2] + dist * toward + lateral * side
+        footprint, height = float(rng.uniform(0.015, 0.05)), 0.0
+    gap = line.target_footprint + footprint + 0.01
+    far = max(gap + 0.01, 0.6 * line.horizontal)
+    jitter = line.target_radius * float(rng.uniform(-0.5, 0.6))
+    if occ.kind == "ycb":
+        dist = float(np.clip((height - line.com[2] - jitter) / max(line.slope, 1e-3), gap, far))
+    else:
+        dist = float(rng.uniform(gap, far))
+        height = float(np.clip(line.com[2] + dist * line.slope + jitter, 0.02, 2 * 0.15))
+    lateral = float(rng.uniform(-0.6, 0.6)) * line.target_radius
+    xy = line.com[:2] + dist * line.toward + lateral * line.side
     yaw = float(rng.uniform(-np.pi, np.pi))
     if occ.kind == "ycb":
         scene.place_ycb_occluder(occ, xy, yaw)
     else:
-        scene.place_primitive_occluder(occ, xy, yaw, r_occ / (np.sqrt(2) if occ.kind == "box" else 1.0),
-                                       height / 2)
+        half_extent = footprint / (np.sqrt(2) if occ.kind == "box" else 1.0)
+        scene.place_primitive_occluder(occ, xy, yaw, half_extent, height / 2)
+
+
+def _add_occluder(scene: Scene, renderer: SceneRenderer, camera: CameraPose, dist: ViewDistribution,
+                  rng: np.random.Generator) -> tuple[Occluder | None, float]:
+    """Try to place an occluder hiding a fraction in ``dist.occlusion_range`` of the target.
+
+    Returns the occluder kept (None if every attempt failed; it is then parked) and the
+    simulated settling time spent.
+    """
+    line = _SightLine.of(scene, camera)
+    ycb = [o for o in scene.occluders if o.kind == "ycb"]
+    prim = [o for o in scene.occluders if o.kind != "ycb"]
+    use_ycb = bool(ycb) and (not prim or rng.random() < dist.ycb_occluder_fraction)
+    occ = (ycb if use_ycb else prim)[int(rng.integers(len(ycb if use_ycb else prim)))]
+    if occ.kind == "ycb" and prim and not _ycb_can_occlude(occ, line):
+        occ = prim[int(rng.integers(len(prim)))]  # too short for this view: a primitive can be sized to fit
+    full = int((renderer.segmentation(occluders=False) == LABEL_TARGET).sum())
+    settle = 0.0
+    for _ in range(dist.occluder_attempts):
+        _place_occluder(scene, occ, line, rng)
+        if occ.kind == "ycb":
+            pos0 = scene.target_com()
+            settle += scene.settle()
+            if np.linalg.norm(scene.target_com() - pos0) > 1e-3:  # pushed: the clear view changed
+                full = int((renderer.segmentation(occluders=False) == LABEL_TARGET).sum())
+        else:
+            scene.forward()
+        seen = int((renderer.segmentation() == LABEL_TARGET).sum())
+        ratio = 1.0 - seen / full if full else 1.0
+        if dist.occlusion_range[0] <= ratio <= dist.occlusion_range[1]:
+            return occ, settle
+        scene.park(occ)
+        scene.forward()
+    return None, settle
 
 
 def sample_view(scene: Scene, renderer: SceneRenderer, dist: ViewDistribution, rng: np.random.Generator,
@@ -105,24 +185,11 @@ def sample_view(scene: Scene, renderer: SceneRenderer, dist: ViewDistribution, r
         scene.set_camera(camera)
         occluder = None
         if scene.occluders and rng.random() < dist.occluder_probability:
-            ycb = [o for o in scene.occluders if o.kind == "ycb"]
-            prim = [o for o in scene.occluders if o.kind != "ycb"]
-            pool = ycb if (ycb and (not prim or rng.random() < dist.ycb_occluder_fraction)) else prim
-            occ = pool[int(rng.integers(len(pool)))]
-            for _attempt in range(dist.occluder_attempts):
-                _place_occluder(scene, occ, camera, rng)
-                if occ.kind == "ycb":
-                    settle += scene.settle()
-                else:
-                    scene.forward()
-                full = int((renderer.segmentation(occluders=False) == LABEL_TARGET).sum())
-                seen = int((renderer.segmentation() == LABEL_TARGET).sum())
-                ratio = 1.0 - seen / full if full else 1.0
-                if dist.occlusion_range[0] <= ratio <= dist.occlusion_range[1]:
-                    occluder = occ
-                    break
-                scene.park(occ)
-                scene.forward()
+            try:
+                occluder, extra = _add_occluder(scene, renderer, camera, dist, rng)
+            except SimulationError:
+                continue  # e.g. a YCB occluder that rolls away: draw a new view
+            settle += extra
         obs = observe(scene, renderer, noise=noise, rng=rng)
         if len(obs.partial_world) >= dist.min_partial_points:
             key = None

@@ -44,7 +44,11 @@ def montage(data: Path, out: Path, n_samples: int = 6, seed: int = 0) -> Path:
         by_object.setdefault(f.parent.name, []).append(f)
     keys = sorted(by_object)
     chosen = [keys[i] for i in sorted(rng.choice(len(keys), size=min(n_samples, len(keys)), replace=False))]
-    files = [by_object[k][int(rng.integers(len(by_object[k])))] for k in chosen]
+    files = []
+    for row, k in enumerate(chosen):  # alternate clear and occluded views where the data has both
+        candidates = [by_object[k][i] for i in rng.permutation(len(by_object[k]))[:10]]
+        occluded = [f for f in candidates if str(load_sample(f)["occluder"])]
+        files.append(occluded[0] if (row % 2 and occluded) else candidates[0])
 
     fig = plt.figure(figsize=(7.5, 2.5 * len(files)), dpi=110)
     for row, f in enumerate(files):

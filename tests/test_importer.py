@@ -143,3 +143,40 @@ def test_list_shows_missing_objects(cache, capsys):
     assert assets_main(["list"]) == 0
     out = capsys.readouterr().out
     assert sum(line.endswith("missing") for line in out.splitlines()) == 21 and "025_mug" in out
+
+
+def test_download_fetches_unpacks_and_installs_from_a_mirror(tmp_path, cache, monkeypatch):
+    """The whole download path against an archive served on loopback (the YCB site's layout)."""
+    import functools
+    import http.server
+    import json
+    import tarfile
+    import threading
+
+    from sim.assets.catalog import _load_cached
+
+    write_object(tmp_path / "src")
+    mirror = tmp_path / "mirror"
+    (mirror / "google").mkdir(parents=True)
+    with tarfile.open(mirror / "google" / f"{BOX.key}_google_16k.tgz", "w:gz") as tar:
+        tar.add(tmp_path / "src" / BOX.key, arcname=BOX.key)
+    catalog = tmp_path / "catalog.json"
+    catalog.write_text(json.dumps({"objects": [{"id": BOX.id, "name": BOX.name, "mass_kg": BOX.mass_kg,
+                                                "split": "known"}]}))
+    monkeypatch.setenv("HGAC_YCB_CATALOG", str(catalog))
+    _load_cached.cache_clear()
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(mirror))
+    handler.log_message = lambda *a, **k: None
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/"
+        rc = assets_main(["download", "--base-url", url, "--workers", "1", "--texture-size", "64"])
+    finally:
+        server.shutdown()
+        _load_cached.cache_clear()
+    assert rc == 0
+    meta = json.loads((cache / "assets" / "ycb" / BOX.key / "meta.json").read_text())
+    assert np.allclose(meta["com_m"], OFFSET)
+    assert (cache / "downloads" / f"{BOX.key}_google_16k.tgz").is_file()
