@@ -1,0 +1,81 @@
+"""Training losses of HGACNet: ``L_total = lambda_cd * L_CD2 + lambda_contrast * L_contrast`` (0.8 / 0.2)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from hgac.ops import chamfer_distance
+
+if TYPE_CHECKING:
+    from hgac.models.config import HGACNetConfig
+
+__all__ = ["completion_loss", "contrastive_loss", "total_loss"]
+
+
+def contrastive_loss(point_emb: Tensor, image_emb: Tensor, temperature: float = 0.07) -> Tensor:
+    """C-Loss: symmetric InfoNCE between paired point and image embeddings over the batch.
+
+    ``logits[i, j] = cos(point_i, image_j) / temperature``; the loss is the mean of the cross-entropy of each
+    row against its diagonal (point -> image) and of each column (image -> point), i.e.
+    ``-(1/2) [mean_i log softmax_j logits[i, j]|_{j=i} + mean_i log softmax_j logits[j, i]|_{j=i}]``. The
+    paper writes sums over ``i``; the batch mean is used so the 0.8 / 0.2 weighting does not depend on B.
+
+    Args:
+        point_emb, image_emb: ``[B, D]`` with ``B >= 2`` (negatives come from the other samples).
+        temperature: ``tau > 0``.
+
+    Returns: scalar loss.
+
+    Raises:
+        ValueError: shapes differ / not 2-D, ``B < 2``, ``temperature <= 0``.
+    """
+    if not isinstance(point_emb, Tensor) or not isinstance(image_emb, Tensor):
+        raise ValueError("point_emb and image_emb must be tensors of shape [B, D]")
+    if point_emb.ndim != 2 or point_emb.shape != image_emb.shape:
+        raise ValueError(f"point_emb and image_emb must both be [B, D], got {tuple(point_emb.shape)} and "
+                         f"{tuple(image_emb.shape)}")
+    if point_emb.shape[0] < 2:
+        raise ValueError(f"contrastive_loss needs a batch of at least 2 pairs (negatives come from the batch), "
+                         f"got B={point_emb.shape[0]}")
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    p = F.normalize(point_emb, dim=-1)
+    i = F.normalize(image_emb, dim=-1)
+    logits = p @ i.t() / temperature
+    target = torch.arange(logits.shape[0], device=logits.device)
+    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.t(), target))
+
+
+def completion_loss(pred: Tensor, gt: Tensor) -> Tensor:
+    """``L_CD2`` (squared-L2 Chamfer, the two directional means summed), mean over the batch."""
+    return chamfer_distance(pred, gt, reduction="mean")
+
+
+def total_loss(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfig) -> dict[str, Tensor]:
+    """``loss = lambda_cd * L_CD2(completion, gt) + lambda_contrast * L_contrast`` (paper: 0.8 / 0.2).
+
+    The contrast term is dropped (not computed, ``contrast`` absent) when ``config.use_closs`` or
+    ``config.use_image`` is off; the CD term keeps its 0.8 weight then.
+
+    Args:
+        outputs: a model's output dict (``completion``; ``point_embedding`` / ``image_embedding`` with C-Loss).
+        gt: ``[B, M, 3]`` complete cloud.
+        config: the model's :class:`~hgac.models.config.HGACNetConfig`.
+
+    Returns: ``{"loss": scalar, "cd": L_CD2, "contrast": L_contrast (when active)}``.
+    """
+    cd = completion_loss(outputs["completion"], gt)
+    parts = {"cd": cd}
+    loss = config.lambda_cd * cd
+    if config.use_closs and config.use_image:
+        if "point_embedding" not in outputs or "image_embedding" not in outputs:
+            raise ValueError("C-Loss is active but outputs lack point_embedding / image_embedding")
+        contrast = contrastive_loss(outputs["point_embedding"], outputs["image_embedding"], config.closs_temperature)
+        parts["contrast"] = contrast
+        loss = loss + config.lambda_contrast * contrast
+    return {"loss": loss, **parts}

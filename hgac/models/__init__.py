@@ -1,0 +1,44 @@
+"""HGACNet and baselines: configs, blocks and the model factory.
+
+    >>> from hgac.models import create_model, list_models
+    >>> model = create_model("hgacnet-cpu")          # doctest: +SKIP
+    >>> out = model(partial, rgb)                    # doctest: +SKIP
+    >>> out["completion"].shape                      # doctest: +SKIP
+    torch.Size([B, 2048, 3])
+"""
+
+from .config import HGACNetConfig, get_config, list_configs, register_config
+from .decoder import AttentionDecoder, DecoderBranch
+from .factory import create_model, list_models, resolve_config
+from .hga_encoder import GraphAttentionDownsampling, GraphDescriptor, HGAEncoder, PositionalEncoding, SharedMLP
+from .hgacnet import CompletionModel, HGACNet, resample_partial
+from .image_encoder import RandomImageEncoderWarning, SwinImageEncoder
+from .mscf import MSCF, ContrastiveHead, CrossAttention, SelfAttention
+from .xmfnet import XMFNet
+
+__all__ = [
+    "MSCF",
+    "AttentionDecoder",
+    "CompletionModel",
+    "ContrastiveHead",
+    "CrossAttention",
+    "DecoderBranch",
+    "GraphAttentionDownsampling",
+    "GraphDescriptor",
+    "HGACNet",
+    "HGACNetConfig",
+    "HGAEncoder",
+    "PositionalEncoding",
+    "RandomImageEncoderWarning",
+    "SelfAttention",
+    "SharedMLP",
+    "SwinImageEncoder",
+    "XMFNet",
+    "create_model",
+    "get_config",
+    "list_configs",
+    "list_models",
+    "register_config",
+    "resample_partial",
+    "resolve_config",
+]

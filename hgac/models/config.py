@@ -1,0 +1,267 @@
+"""Configuration of HGACNet and its baselines: one frozen dataclass and a registry of named configs.
+
+Every size of the model lives in :class:`HGACNetConfig`; the named configs below are the only place where
+sizes are chosen. ``HGACNetConfig.to_dict`` / ``from_dict`` give a JSON-safe round trip for checkpoints.
+
+Named configs (:func:`list_configs`):
+
+* ``hgacnet``: paper scale. Shared MLP 64, graph descriptors 128/256/512, GAD 2048 -> 512 -> 128, K_1 = 20,
+  latent 256 with 8 heads, fused sets stacked along the token axis (128 + 128 + 512 + 128 + 512 = 1408 decoder
+  tokens), XMFNet-style decoder with 8 branches x 128 points, frozen Swin-T (``swin_tiny_patch4_window7_224``)
+  tokens from its last two stages (14 x 14 x 384 and 7 x 7 x 768).
+* ``hgacnet-cpu``: sized to train on a 2-core CPU: about half the widths, K_1 = 16, fused sets concatenated
+  along channels at the 128 global points (128 decoder tokens), 4 decoder branches x 256 points (the output is
+  still 1024 predicted + 1024 FPS = 2048 points). Same frozen Swin-T.
+* ablations ``hgacnet-no-local``, ``hgacnet-no-mscf``, ``hgacnet-no-closs``, ``hgacnet-no-image`` and their
+  ``-cpu`` variants: the same model with one switch off (``no-image`` turns the C-Loss off too, it needs the
+  image).
+* ``xmfnet`` / ``xmfnet-cpu``: XMFNet-style baseline (``arch="xmfnet"``): plain point encoder without the GAD
+  hierarchy, XMFNet's stacked cross-/self-attention fusion, the same decoder and image encoder, no C-Loss.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = [
+    "ARCHS",
+    "FUSION_LAYOUTS",
+    "IMAGE_FALLBACKS",
+    "HGACNetConfig",
+    "get_config",
+    "list_configs",
+    "register_config",
+]
+
+ARCHS = ("hgacnet", "xmfnet")
+FUSION_LAYOUTS = ("tokens", "channels")
+IMAGE_FALLBACKS = ("frozen-random", "trainable-small")
+KwargPairs = tuple[tuple[str, Any], ...]
+
+# reduced Swin of image_fallback="trainable-small": half of Swin-T's width (embed 48 instead of 96, same head
+# width 24) and 5 blocks instead of 12 (~3.2M parameters instead of 27.5M), trained with the rest of the model
+SMALL_SWIN_KWARGS: KwargPairs = (("embed_dim", 48), ("depths", (1, 1, 2, 1)), ("num_heads", (2, 4, 8, 16)))
+
+
+def _freeze(value: Any) -> Any:
+    """Lists (e.g. from JSON) -> tuples, recursively, so configs stay hashable and compare equal."""
+    if isinstance(value, (list, tuple)):
+        return tuple(_freeze(v) for v in value)
+    if isinstance(value, Mapping):
+        return tuple((str(k), _freeze(v)) for k, v in value.items())
+    return value
+
+
+def _thaw(value: Any) -> Any:
+    """Tuples -> lists, recursively (JSON-friendly)."""
+    if isinstance(value, tuple):
+        return [_thaw(v) for v in value]
+    return value
+
+
+@dataclass(frozen=True)
+class HGACNetConfig:
+    """All sizes and switches of HGACNet (and of the XMFNet-style baseline, ``arch="xmfnet"``).
+
+    Point clouds are ``[B, num_points, 3]``; every feature width below is a channel count.
+    """
+
+    name: str = "hgacnet"
+    arch: str = "hgacnet"
+
+    # --- input / output
+    num_points: int = 2048  # N_p, points of the (resampled) partial cloud
+    num_fps_points: int = 1024  # FPS subsample of the input appended to the prediction
+
+    # --- HGA encoder
+    k: int = 20  # K_1 neighbours of the graph descriptors (and of the GAD edge scores)
+    shared_mlp_dims: tuple[int, ...] = (64, 64)  # xyz -> F_p
+    gd_dims: tuple[int, int, int] = (128, 256, 512)  # GD widths at 2048, 512 and 128 points
+    gad_points: tuple[int, int] = (512, 128)  # GAD 2048 -> 512 (local set) -> 128 (global set)
+    pe_frequencies: int = 6  # sinusoidal gamma(p): sin/cos(2^f * pi * p), f < pe_frequencies
+    local_dim: int = 256  # D_l of F_l (independent projection of the 512-point level)
+    global_dim: int = 512  # D_g of F_g (independent projection of the 128-point level)
+    norm_groups: int = 8  # GroupNorm groups in the point branch
+    leaky_slope: float = 0.2
+
+    # --- MSCF
+    latent_dim: int = 256  # D of Psi_g, Psi_l, Psi_I
+    num_heads: int = 8
+    ffn_ratio: float = 2.0
+    attn_dropout: float = 0.0
+    fusion: str = "tokens"  # "tokens" (1408 decoder tokens) | "channels" (128 tokens x 5 D)
+
+    # --- decoder (XMFNet-style)
+    decoder_branches: int = 8
+    decoder_points: int = 128  # points per branch
+    decoder_mlp_dims: tuple[int, ...] = (512, 512, 512, 64)  # per-token MLP after the input width
+    decoder_attn_dim: int = 256  # hidden width of the 1x1-conv stack producing the attention maps
+
+    # --- C-Loss
+    closs_dim: int = 128  # embedding width of the contrastive heads
+    closs_temperature: float = 0.07
+    lambda_cd: float = 0.8
+    lambda_contrast: float = 0.2
+
+    # --- image encoder
+    image_encoder: str = "swin_tiny_patch4_window7_224"
+    image_stages: tuple[int, ...] = (2, 3)  # Swin stages whose feature maps become tokens
+    image_size: int = 224
+    image_pretrained: str | None = None  # "hub": timm pretrained weights (needs network)
+    image_weights_path: str | None = None  # local state-dict file for the image encoder
+    image_fallback: str = "frozen-random"  # used with neither weights source, see SwinImageEncoder
+    image_kwargs: KwargPairs = ()  # extra timm.create_model kwargs (e.g. a tiny Swin in tests)
+    image_small_kwargs: KwargPairs = SMALL_SWIN_KWARGS  # timm kwargs of the "trainable-small" fallback
+
+    # --- ablation switches
+    use_local: bool = True
+    use_mscf: bool = True
+    use_closs: bool = True
+    use_image: bool = True
+
+    # --- XMFNet-style baseline only (arch="xmfnet" ignores gd_dims[2], gad_points, fusion, use_mscf, use_local)
+    xmf_layers: int = 2  # stacked (cross-attention to image, self-attention) blocks
+    xmf_points: int = 128  # FPS centroids of the plain point encoder
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # JSON lists / dicts -> tuples
+            value = getattr(self, f.name)
+            frozen = _freeze(value)
+            if frozen is not value:
+                object.__setattr__(self, f.name, frozen)
+        self._validate()
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def closs_active(self) -> bool:
+        """C-Loss is used only with the image branch (it contrasts point and image embeddings)."""
+        return self.use_closs and self.use_image
+
+    @property
+    def num_predicted_points(self) -> int:
+        return self.decoder_branches * self.decoder_points
+
+    @property
+    def num_output_points(self) -> int:
+        return self.num_predicted_points + self.num_fps_points
+
+    # ------------------------------------------------------------------ checks
+    def _validate(self) -> None:
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise ValueError(f"HGACNetConfig {self.name!r}: {msg}")
+
+        need(self.arch in ARCHS, f"arch must be one of {ARCHS}, got {self.arch!r}")
+        need(self.fusion in FUSION_LAYOUTS, f"fusion must be one of {FUSION_LAYOUTS}, got {self.fusion!r}")
+        need(self.image_fallback in IMAGE_FALLBACKS,
+             f"image_fallback must be one of {IMAGE_FALLBACKS}, got {self.image_fallback!r}")
+        need(self.image_pretrained in (None, "hub"), f"image_pretrained must be None or 'hub', "
+             f"got {self.image_pretrained!r}")
+        need(not (self.image_pretrained and self.image_weights_path),
+             "give either image_pretrained='hub' or image_weights_path, not both")
+        need(self.num_points >= 1 and 1 <= self.num_fps_points <= self.num_points,
+             f"need 1 <= num_fps_points <= num_points, got {self.num_fps_points}, {self.num_points}")
+        n_local, n_global = self.gad_points
+        need(self.num_points >= n_local >= n_global >= 1,
+             f"gad_points must shrink: num_points >= local >= global >= 1, got {self.num_points}, {self.gad_points}")
+        need(1 <= self.k <= n_global, f"k must satisfy 1 <= k <= {n_global} (smallest level), got {self.k}")
+        need(1 <= self.xmf_points <= self.num_points, f"xmf_points must be in [1, num_points], got {self.xmf_points}")
+        need(len(self.shared_mlp_dims) >= 1, "shared_mlp_dims needs at least one width")
+        need(len(self.gd_dims) == 3, f"gd_dims needs 3 widths (2048, 512, 128 points), got {self.gd_dims}")
+        need(len(self.decoder_mlp_dims) >= 1, "decoder_mlp_dims needs at least one width")
+        for name in ("shared_mlp_dims", "gd_dims"):
+            for d in getattr(self, name):
+                need(d % self.norm_groups == 0, f"{name} widths must be divisible by norm_groups="
+                     f"{self.norm_groups}, got {d}")
+        need(self.latent_dim % self.num_heads == 0,
+             f"latent_dim={self.latent_dim} must be divisible by num_heads={self.num_heads}")
+        need(self.closs_temperature > 0, f"closs_temperature must be > 0, got {self.closs_temperature}")
+        need(len(self.image_stages) >= 1 and all(0 <= s <= 3 for s in self.image_stages)
+             and tuple(sorted(set(self.image_stages))) == self.image_stages,
+             f"image_stages must be increasing Swin stage indices in 0..3, got {self.image_stages}")
+        need(self.decoder_branches >= 1 and self.decoder_points >= 1, "decoder needs >= 1 branch and point")
+        need(self.pe_frequencies >= 1, "pe_frequencies must be >= 1")
+
+    # ------------------------------------------------------------------ (de)serialisation
+    def replace(self, **overrides: Any) -> HGACNetConfig:
+        """A copy with some fields changed (unknown names raise ``ValueError``)."""
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise ValueError(f"unknown HGACNetConfig field(s): {', '.join(unknown)}")
+        return dataclasses.replace(self, **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict of every field (tuples as lists)."""
+        return {f.name: _thaw(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> HGACNetConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` (a checkpoint of another version)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown HGACNetConfig field(s) in checkpoint config: {', '.join(unknown)}")
+        return cls(**dict(data))
+
+
+# ---------------------------------------------------------------------------------------------- registry
+_REGISTRY: dict[str, HGACNetConfig] = {}
+
+
+def register_config(config: HGACNetConfig) -> HGACNetConfig:
+    """Add a named config (its ``name`` is the key); re-registering a name raises ``ValueError``."""
+    if config.name in _REGISTRY:
+        raise ValueError(f"config {config.name!r} is already registered")
+    _REGISTRY[config.name] = config
+    return config
+
+
+def list_configs() -> list[str]:
+    """Names of the registered configs, sorted."""
+    return sorted(_REGISTRY)
+
+
+def get_config(name: str, **overrides: Any) -> HGACNetConfig:
+    """The registered config ``name``, with ``overrides`` applied (the result keeps ``name``)."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown model config {name!r}; known: {', '.join(list_configs())}")
+    cfg = _REGISTRY[name]
+    return cfg.replace(**overrides) if overrides else cfg
+
+
+_PAPER = HGACNetConfig()
+_CPU = HGACNetConfig(
+    name="hgacnet-cpu",
+    k=16,
+    shared_mlp_dims=(32, 32),
+    gd_dims=(64, 128, 256),
+    local_dim=128,
+    global_dim=256,
+    latent_dim=128,
+    num_heads=4,
+    fusion="channels",
+    decoder_branches=4,
+    decoder_points=256,
+    decoder_mlp_dims=(256, 256, 256, 32),
+    decoder_attn_dim=128,
+    closs_dim=64,
+)
+_ABLATIONS: dict[str, dict[str, bool]] = {
+    "no-local": {"use_local": False},
+    "no-mscf": {"use_mscf": False},
+    "no-closs": {"use_closs": False},
+    "no-image": {"use_image": False, "use_closs": False},
+}
+
+for _base in (_PAPER, _CPU):
+    register_config(_base)
+    for _suffix, _switches in _ABLATIONS.items():
+        _name = _base.name.replace("hgacnet", f"hgacnet-{_suffix}")
+        register_config(_base.replace(name=_name, **_switches))
+
+register_config(_PAPER.replace(name="xmfnet", arch="xmfnet", use_local=False, use_closs=False, xmf_layers=2))
+register_config(_CPU.replace(name="xmfnet-cpu", arch="xmfnet", use_local=False, use_closs=False, xmf_layers=2))

@@ -1,0 +1,56 @@
+"""Model factory: ``create_model("hgacnet-cpu", **overrides)`` and ``list_models()``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from .config import HGACNetConfig, get_config, list_configs
+from .hgacnet import HGACNet
+from .xmfnet import XMFNet
+
+__all__ = ["create_model", "list_models", "resolve_config"]
+
+_ARCH_CLASSES: dict[str, type[nn.Module]] = {"hgacnet": HGACNet, "xmfnet": XMFNet}
+
+
+def list_models() -> list[str]:
+    """Names accepted by :func:`create_model` (the registered configs), sorted."""
+    return list_configs()
+
+
+def resolve_config(name_or_config: str | HGACNetConfig | dict[str, Any], **overrides: Any) -> HGACNetConfig:
+    """A registered name, a config, or a ``config.to_dict()`` dict (e.g. from a checkpoint), with ``overrides``."""
+    if isinstance(name_or_config, HGACNetConfig):
+        config = name_or_config
+    elif isinstance(name_or_config, dict):
+        config = HGACNetConfig.from_dict(name_or_config)
+    elif isinstance(name_or_config, str):
+        config = get_config(name_or_config)
+    else:
+        raise ValueError(f"expected a model name, HGACNetConfig or config dict, got {type(name_or_config).__name__}")
+    return config.replace(**overrides) if overrides else config
+
+
+def create_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int | None = None,
+                 **overrides: Any) -> nn.Module:
+    """Build the model of a named config (see :func:`list_models`) or of a config / config dict.
+
+    Args:
+        name_or_config: registered name, :class:`HGACNetConfig`, or ``config.to_dict()`` output.
+        seed: if given, the weights are initialised from ``torch.manual_seed(seed)`` inside a forked RNG
+            state, so the global RNG is left untouched and equal seeds give equal weights.
+        **overrides: config fields to change, e.g. ``fusion="channels"``, ``use_image=False``.
+
+    Returns: an :class:`~hgac.models.hgacnet.HGACNet` or :class:`~hgac.models.xmfnet.XMFNet` in train mode
+    (``model.config`` is the resolved config).
+    """
+    config = resolve_config(name_or_config, **overrides)
+    cls = _ARCH_CLASSES[config.arch]
+    if seed is None:
+        return cls(config)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return cls(config)

@@ -1,0 +1,324 @@
+"""Hierarchical Graph Attention (HGA) encoder of HGACNet (paper Sec. "Point Cloud Encoding with HGA", Fig. 3).
+
+Pipeline (paper-scale sizes; all tensors channel-last ``[B, N, C]``)::
+
+    xyz [B, 2048, 3] --SharedMLP--> F_p [B, 2048, 64]
+      --GraphDescriptor(K_1)--> [B, 2048, 128] --GAD--> 512 points --PositionalEncoding--> [B, 512, 128]
+      --GraphDescriptor-->      [B, 512, 256]  ------------------------------------------> Proj_l -> F_l (512)
+                                               --GAD--> 128 points --PositionalEncoding--> [B, 128, 256]
+      --GraphDescriptor-->      [B, 128, 512]  ------------------------------------------> Proj_g -> F_g (128)
+
+The 128 global points are a subset of the 512 local points (GAD keeps points, it does not create them); the
+encoder returns the indices of the 128 in the 512 so later modules can line the two sets up.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from hgac.ops import gather_points, knn
+
+from .config import HGACNetConfig
+
+__all__ = [
+    "FeatureProjection",
+    "GADOutput",
+    "GraphAttentionDownsampling",
+    "GraphDescriptor",
+    "GroupNormLast",
+    "HGAEncoder",
+    "HGAEncoderOutput",
+    "PositionalEncoding",
+    "SharedMLP",
+    "gather_neighbours",
+    "knn_graph",
+    "neighbour_max",
+]
+
+
+class GroupNormLast(nn.GroupNorm):
+    """``nn.GroupNorm`` for channel-last tensors ``[B, *, C]`` (statistics over the channel group and all of ``*``)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x.movedim(-1, 1)).movedim(1, -1)
+
+
+def knn_graph(xyz: Tensor, k: int) -> Tensor:
+    """Indices ``[B, N, k]`` of the ``k`` nearest neighbours of every point of ``xyz`` ``[B, N, 3]`` among the same
+    cloud; each point is its own first neighbour (``hgac.ops.knn`` convention). No gradient."""
+    with torch.no_grad():
+        _, idx = knn(xyz.detach(), xyz.detach(), k)
+    return idx
+
+
+class SharedMLP(nn.Module):
+    """Per-point MLP ``[B, N, in_dim] -> [B, N, dims[-1]]``: (Linear -> GroupNorm -> LeakyReLU) per width."""
+
+    def __init__(self, in_dim: int, dims: tuple[int, ...], groups: int = 8, slope: float = 0.2) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for d in dims:
+            layers += [nn.Linear(in_dim, d), GroupNormLast(groups, d), nn.LeakyReLU(slope)]
+            in_dim = d
+        self.net = nn.Sequential(*layers)
+        self.out_dim = in_dim
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+def _flat_rows(idx: Tensor, n: int) -> Tensor:
+    """Batched row indices ``[B, ...]`` into ``[B, n, C]`` -> flat indices into the ``[B * n, C]`` view."""
+    offset = torch.arange(idx.shape[0], device=idx.device).view(-1, *([1] * (idx.ndim - 1))) * n
+    return (idx + offset).reshape(-1)
+
+
+def gather_neighbours(x: Tensor, idx: Tensor) -> Tensor:
+    """``x`` ``[B, N, C]``, ``idx`` ``[B, M, k]`` -> ``[B, M, k, C]`` (``out[b, m, j] = x[b, idx[b, m, j]]``).
+
+    Same result as :func:`hgac.ops.gather_points`; an ``index_select`` on the flattened rows, ~2x faster on CPU
+    for these sizes."""
+    b, n, c = x.shape
+    return x.reshape(b * n, c).index_select(0, _flat_rows(idx, n)).view(*idx.shape, c)
+
+
+class _NeighbourMax(torch.autograd.Function):
+    """``out[b, m, c] = max_j x[b, idx[b, m, j], c]``; saves only the arg-max rows ``[B, M, C]`` for backward."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, idx: Tensor) -> Tensor:  # type: ignore[override]
+        out, arg = gather_neighbours(x, idx).max(dim=2)
+        ctx.save_for_backward(idx.gather(2, arg))  # source row of each maximum
+        ctx.n = x.shape[1]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
+        (src,) = ctx.saved_tensors
+        b, _, c = grad.shape
+        return grad.new_zeros(b, ctx.n, c).scatter_add_(1, src, grad), None
+
+
+def neighbour_max(x: Tensor, idx: Tensor) -> Tensor:
+    """Channel-wise max of ``x`` ``[B, N, C]`` over the neighbours ``idx`` ``[B, M, k]`` -> ``[B, M, C]``.
+
+    Differentiable w.r.t. ``x`` (the gradient goes to the arg-max row, one of them at exact ties); the
+    ``[B, M, k, C]`` gathered tensor lives only inside the forward."""
+    return _NeighbourMax.apply(x, idx)
+
+
+class GraphDescriptor(nn.Module):
+    """Graph Descriptor (GD): kNN graph, edge features, Conv2d(1x1) -> GroupNorm -> LeakyReLU -> max over neighbours.
+
+    For every point ``i`` and each of its ``k`` nearest neighbours ``j`` (by xyz; ``i`` itself included) the edge
+    feature is ``e_ij = phi(p_i - p_j, f_i, f_j)`` with ``phi`` = concatenation followed by the 1x1 convolution
+    ``edge_conv`` (``3 + 2 C_in -> C_out``); then GroupNorm ``norm`` over ``[C_out, N, k]`` (statistics per sample
+    and channel group over all edges), LeakyReLU and the max over ``j``.
+
+    Computed exactly but without materialising the ``[B, N, k, C_out]`` edge responses for autograd:
+
+    * the convolution is linear: ``h_ij = a_i + n_j`` with ``a = W_p p + W_c f + b`` and ``n = W_n f - W_p p``;
+    * the GroupNorm statistics of ``h`` follow from per-point sums (``sum_j h_ij = k a_i + S_i`` with
+      ``S_i = sum_{j in N(i)} n_j``, the in-degrees of the points, and the matching second moments);
+    * GroupNorm (per channel an affine map with scale ``gamma_c / sigma_g``) and LeakyReLU are monotone, so the
+      max over ``j`` of the activated responses is the activation of ``a_i + max_j n_j`` (``min_j`` where
+      ``gamma_c < 0``), computed by :func:`neighbour_max`.
+
+    ``tests/test_model.py`` checks values and gradients against the brute-force pipeline on explicit edges.
+
+    Args:
+        in_dim: ``C_in``; out_dim: ``C_out``; k: ``K_1`` neighbours; groups / slope: GroupNorm groups, LeakyReLU
+        slope.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, k: int, groups: int = 8, slope: float = 0.2) -> None:
+        super().__init__()
+        self.in_dim, self.out_dim, self.k, self.slope = in_dim, out_dim, k, slope
+        self.edge_conv = nn.Conv2d(3 + 2 * in_dim, out_dim, kernel_size=1)  # phi's learnable part
+        self.norm = nn.GroupNorm(groups, out_dim)  # holds gamma / beta / eps; applied analytically
+
+    def edge_terms(self, xyz: Tensor, feats: Tensor) -> tuple[Tensor, Tensor]:
+        """``(a, n)``, both ``[B, N, C_out]``, with ``edge_conv(e_ij) = a_i + n_j``."""
+        w = self.edge_conv.weight.flatten(1)  # [C_out, 3 + 2 C_in]
+        w_p, w_c, w_n = w[:, :3], w[:, 3 : 3 + self.in_dim], w[:, 3 + self.in_dim :]
+        pos = xyz @ w_p.t()
+        return pos + feats @ w_c.t() + self.edge_conv.bias, feats @ w_n.t() - pos
+
+    def _group_stats(self, a: Tensor, nb: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and variance ``[B, G]`` of the edge responses ``a_i + n_j`` over all ``N k`` edges and the group."""
+        bsz, n, c = a.shape
+        k = idx.shape[-1]
+        shift_a, shift_n = a.detach().mean(1, keepdim=True), nb.detach().mean(1, keepdim=True)  # for precision
+        a0, n0 = a - shift_a, nb - shift_n
+        deg = torch.zeros(bsz, n, dtype=a.dtype, device=a.device)
+        deg.scatter_add_(1, idx.reshape(bsz, -1), torch.ones(1, dtype=a.dtype, device=a.device).expand(bsz, n * k))
+        deg = deg.unsqueeze(-1)  # in-degree of every point in the kNN graph
+        s = gather_neighbours(n0, idx).sum(2)  # S_i
+        count = n * k
+        m1 = (k * a0.sum(1) + (deg * n0).sum(1)) / count  # [B, C] per-channel mean of the shifted responses
+        m2 = (k * a0.square().sum(1) + 2.0 * (a0 * s).sum(1) + (deg * n0.square()).sum(1)) / count
+        var_c = (m2 - m1.square()).clamp_min(0.0)
+        mean_c = m1 + (shift_a + shift_n).squeeze(1)
+        g = self.norm.num_groups
+        mean_c, var_c = mean_c.view(bsz, g, -1), var_c.view(bsz, g, -1)
+        mu = mean_c.mean(-1)
+        var = (var_c + (mean_c - mu.unsqueeze(-1)).square()).mean(-1)
+        return mu, var
+
+    def forward(self, xyz: Tensor, feats: Tensor, idx: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Args: ``xyz`` ``[B, N, 3]``, ``feats`` ``[B, N, C_in]``, optional precomputed ``idx`` ``[B, N, k]``.
+
+        Returns: ``(out [B, N, C_out], idx [B, N, k])``; ``idx`` is the kNN graph used (reused by GAD).
+        """
+        if idx is None:
+            idx = knn_graph(xyz, self.k)
+        a, nb = self.edge_terms(xyz, feats)
+        mu, var = self._group_stats(a, nb, idx)
+        per_group = self.out_dim // self.norm.num_groups
+        rstd = (var + self.norm.eps).rsqrt().repeat_interleave(per_group, dim=1)  # [B, C]
+        mu = mu.repeat_interleave(per_group, dim=1)
+        scale = self.norm.weight * rstd
+        shift = self.norm.bias - mu * scale
+        sign = torch.where(self.norm.weight.detach() < 0, -1.0, 1.0).to(a.dtype)  # max where gamma >= 0, else min
+        extreme = sign * neighbour_max(nb * sign, idx)
+        out = F.leaky_relu(scale.unsqueeze(1) * (a + extreme) + shift.unsqueeze(1), self.slope)
+        return out, idx
+
+
+class GADOutput(NamedTuple):
+    """Result of :class:`GraphAttentionDownsampling` (``M`` kept of ``N`` points)."""
+
+    xyz: Tensor  # [B, M, 3] kept points
+    features: Tensor  # [B, M, C] kept features times tanh(score)
+    indices: Tensor  # [B, M] int64 indices of the kept points in the input, by descending score
+    scores: Tensor  # [B, N] scores of all input points
+
+
+class GraphAttentionDownsampling(nn.Module):
+    """Graph Attention Downsampling (GAD): learned score per point, keep the ``n_keep`` top-scoring points.
+
+    Score ``w_i = psi(f_i) = max_j score_conv([f_j - f_i, f_i])`` over the ``k`` graph neighbours ``j`` of ``i``
+    (the edge-feature score of XMFNet's EdgePooling), ``score_conv`` a 1x1 convolution ``2 C -> 1``. Being linear
+    it is evaluated as ``v . f_i + b + max_j u . f_j`` (``u`` / ``v`` = the two weight halves recombined).
+    The kept features are multiplied by ``tanh(w_i)`` so the scoring function receives gradient through the
+    selection.
+
+    Args:
+        in_dim: ``C``; n_keep: ``M`` points kept.
+    """
+
+    def __init__(self, in_dim: int, n_keep: int) -> None:
+        super().__init__()
+        self.in_dim, self.n_keep = in_dim, n_keep
+        self.score_conv = nn.Conv2d(2 * in_dim, 1, kernel_size=1)
+
+    def score(self, feats: Tensor, idx: Tensor) -> Tensor:
+        """``[B, N, C]`` features and ``[B, N, k]`` graph -> ``[B, N]`` scores."""
+        w = self.score_conv.weight.flatten()  # [2C]: w_d on (f_j - f_i), w_c on f_i
+        w_d, w_c = w[: self.in_dim], w[self.in_dim :]
+        u = feats @ w_d  # [B, N]
+        v = feats @ (w_c - w_d) + self.score_conv.bias
+        return v + gather_neighbours(u.unsqueeze(-1), idx).squeeze(-1).amax(dim=-1)
+
+    def forward(self, xyz: Tensor, feats: Tensor, idx: Tensor) -> GADOutput:
+        """Args: ``xyz`` ``[B, N, 3]``, ``feats`` ``[B, N, C]``, kNN graph ``idx`` ``[B, N, k]``."""
+        if self.n_keep > feats.shape[1]:
+            raise ValueError(f"GAD cannot keep {self.n_keep} of {feats.shape[1]} points")
+        scores = self.score(feats, idx)
+        keep = scores.topk(self.n_keep, dim=1, sorted=True).indices  # [B, M]
+        gate = torch.tanh(scores.gather(1, keep)).unsqueeze(-1)
+        return GADOutput(gather_points(xyz, keep), gather_points(feats, keep) * gate, keep, scores)
+
+
+class PositionalEncoding(nn.Module):
+    """``F'_ds = MLP(F_ds (+) gamma(P_ds))`` with ``gamma(p) = [p, sin(2^f pi p), cos(2^f pi p)]_{f < F}``.
+
+    ``[B, M, in_dim]`` features and ``[B, M, 3]`` xyz -> ``[B, M, out_dim]``. MLP: Linear -> GroupNorm ->
+    LeakyReLU -> Linear. Frequencies suit clouds normalised to the unit ball.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, n_freq: int = 6, groups: int = 8, slope: float = 0.2) -> None:
+        super().__init__()
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(n_freq, dtype=torch.float32), persistent=False)
+        self.gamma_dim = 3 + 6 * n_freq
+        self.mlp = nn.Sequential(
+            nn.Linear(in_dim + self.gamma_dim, out_dim), GroupNormLast(groups, out_dim), nn.LeakyReLU(slope),
+            nn.Linear(out_dim, out_dim),
+        )
+
+    def gamma(self, xyz: Tensor) -> Tensor:
+        """``[B, M, 3] -> [B, M, 3 + 6 F]`` sinusoidal encoding."""
+        ang = (xyz.unsqueeze(-1) * self.freqs.to(xyz.dtype)).flatten(-2)  # [B, M, 3F]
+        return torch.cat([xyz, ang.sin(), ang.cos()], dim=-1)
+
+    def forward(self, feats: Tensor, xyz: Tensor) -> Tensor:
+        return self.mlp(torch.cat([feats, self.gamma(xyz)], dim=-1))
+
+
+class FeatureProjection(nn.Module):
+    """Independent projection of one hierarchy level: Linear -> GroupNorm -> LeakyReLU, ``[B, M, C] -> [B, M, D]``."""
+
+    def __init__(self, in_dim: int, out_dim: int, groups: int = 8, slope: float = 0.2) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, out_dim), GroupNormLast(groups, out_dim), nn.LeakyReLU(slope))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+class HGAEncoderOutput(NamedTuple):
+    """Point-cloud features of :class:`HGAEncoder` (paper scale: ``N_l = 512``, ``N_g = 128``)."""
+
+    local_features: Tensor | None  # F_l [B, N_l, D_l]; None when use_local=False
+    local_xyz: Tensor  # [B, N_l, 3]
+    global_features: Tensor  # F_g [B, N_g, D_g]
+    global_xyz: Tensor  # [B, N_g, 3]
+    global_index: Tensor  # [B, N_g] int64: global point m is local point global_index[:, m]
+    scores: tuple[Tensor, Tensor]  # GAD scores [B, N_p] and [B, N_l]
+
+
+class HGAEncoder(nn.Module):
+    """HGA encoder: SharedMLP, then (GD -> GAD -> PositionalEncoding) twice and a last GD at the global level.
+
+    ``use_local=False`` (ablation "w/o local feature") drops the local projection ``local_proj``: the 512-point
+    level is still computed because the global level is selected from it, but no local feature set leaves
+    the encoder.
+    """
+
+    def __init__(self, config: HGACNetConfig) -> None:
+        super().__init__()
+        c = config
+        g, s = c.norm_groups, c.leaky_slope
+        d0, (d1, d2, d3) = c.shared_mlp_dims[-1], c.gd_dims
+        n_local, n_global = c.gad_points
+        self.shared_mlp = SharedMLP(3, c.shared_mlp_dims, g, s)
+        self.gd1 = GraphDescriptor(d0, d1, c.k, g, s)
+        self.gad1 = GraphAttentionDownsampling(d1, n_local)
+        self.pe1 = PositionalEncoding(d1, d1, c.pe_frequencies, g, s)
+        self.gd2 = GraphDescriptor(d1, d2, c.k, g, s)
+        self.gad2 = GraphAttentionDownsampling(d2, n_global)
+        self.pe2 = PositionalEncoding(d2, d2, c.pe_frequencies, g, s)
+        self.gd3 = GraphDescriptor(d2, d3, c.k, g, s)
+        self.local_proj = FeatureProjection(d2, c.local_dim, g, s) if c.use_local else None
+        self.global_proj = FeatureProjection(d3, c.global_dim, g, s)
+        self.local_dim = c.local_dim if c.use_local else None
+        self.global_dim = c.global_dim
+
+    def forward(self, xyz: Tensor) -> HGAEncoderOutput:
+        """``xyz`` ``[B, N_p, 3]`` (checked by the caller) -> :class:`HGAEncoderOutput`."""
+        f = self.shared_mlp(xyz)
+        h1, idx1 = self.gd1(xyz, f)
+        ds1 = self.gad1(xyz, h1, idx1)
+        f1 = self.pe1(ds1.features, ds1.xyz)
+        h2, idx2 = self.gd2(ds1.xyz, f1)
+        ds2 = self.gad2(ds1.xyz, h2, idx2)
+        f2 = self.pe2(ds2.features, ds2.xyz)
+        h3, _ = self.gd3(ds2.xyz, f2)
+        local = self.local_proj(h2) if self.local_proj is not None else None
+        return HGAEncoderOutput(local, ds1.xyz, self.global_proj(h3), ds2.xyz, ds2.indices,
+                                (ds1.scores, ds2.scores))

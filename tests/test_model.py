@@ -1,0 +1,544 @@
+"""Unit tests of hgac.models (HGACNet blocks, ablation switches, factory) and hgac.losses, at tiny sizes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hgac.losses import completion_loss, contrastive_loss, total_loss
+from hgac.models import (
+    MSCF,
+    AttentionDecoder,
+    GraphAttentionDownsampling,
+    GraphDescriptor,
+    HGACNet,
+    HGACNetConfig,
+    HGAEncoder,
+    PositionalEncoding,
+    RandomImageEncoderWarning,
+    SharedMLP,
+    SwinImageEncoder,
+    XMFNet,
+    create_model,
+    get_config,
+    list_models,
+    resample_partial,
+)
+from hgac.models.hga_encoder import knn_graph, neighbour_max
+from hgac.models.mscf import AttentionLayer
+from hgac.ops import chamfer_distance, farthest_point_sample
+
+pytestmark = pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
+
+TINY_SWIN = (("embed_dim", 16), ("depths", (1, 1, 1, 1)), ("num_heads", (1, 1, 2, 2)), ("mlp_ratio", 1.0))
+TINY = dict(
+    num_points=256, num_fps_points=64, k=4, shared_mlp_dims=(8,), gd_dims=(8, 16, 16), gad_points=(64, 16),
+    pe_frequencies=2, local_dim=16, global_dim=16, norm_groups=4, latent_dim=16, num_heads=2,
+    decoder_branches=2, decoder_points=32, decoder_mlp_dims=(16, 8), decoder_attn_dim=16, closs_dim=8,
+    image_kwargs=TINY_SWIN, image_small_kwargs=TINY_SWIN, xmf_points=16,
+)
+N_OUT = 2 * 32 + 64  # decoder branches x points + FPS points
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on a shared 2-core machine two threads are slower than one (platform notes)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny(name: str = "hgacnet", seed: int = 0, **overrides) -> nn.Module:
+    return create_model(name, seed=seed, **{**TINY, **overrides})
+
+
+def cloud(b: int = 2, n: int = 256, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(b, n, 3, generator=g)
+    return x / x.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
+
+
+def image(b: int = 2, seed: int = 1) -> torch.Tensor:
+    return torch.rand(b, 3, 224, 224, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.fixture(scope="module")
+def model() -> HGACNet:
+    return tiny().eval()
+
+
+@pytest.fixture(scope="module")
+def outputs(model):
+    with torch.no_grad():
+        return model(cloud(), image())
+
+
+# ----------------------------------------------------------------------------------------------- blocks
+def test_shared_mlp_shape():
+    assert SharedMLP(3, (8, 16), groups=4)(cloud()).shape == (2, 256, 16)
+
+
+def brute_force_gd(gd: GraphDescriptor, xyz, f, idx):
+    """Explicit edges [p_i - p_j, f_i, f_j] -> Conv2d -> GroupNorm -> LeakyReLU -> max over j, loops over b."""
+    b, n, k = idx.shape
+    pj = torch.stack([xyz[i][idx[i]] for i in range(b)])
+    fj = torch.stack([f[i][idx[i]] for i in range(b)])
+    pi, fi = xyz.unsqueeze(2).expand_as(pj), f.unsqueeze(2).expand_as(fj)
+    edges = torch.cat([pi - pj, fi, fj], dim=-1).permute(0, 3, 1, 2)  # [B, 3 + 2C, N, k]
+    h = F.leaky_relu(gd.norm(gd.edge_conv(edges)), gd.slope)
+    return h.amax(dim=-1).transpose(1, 2)
+
+
+def test_graph_descriptor_matches_brute_force():
+    torch.manual_seed(0)
+    gd = GraphDescriptor(5, 8, k=4, groups=2).double()
+    with torch.no_grad():  # include negative GroupNorm scales (max becomes min) and large offsets
+        gd.norm.weight.copy_(torch.tensor([-1.5, -0.7, 1.3, 0.04, -0.3, -0.1, 1.9, 3.1]))
+        gd.norm.bias.normal_()
+    xyz = torch.randn(2, 12, 3, dtype=torch.float64, requires_grad=True)
+    f = (torch.randn(2, 12, 5, dtype=torch.float64) + 3.0).requires_grad_()
+    out, idx = gd(xyz, f)
+    assert out.shape == (2, 12, 8) and idx.shape == (2, 12, 4)
+    assert torch.equal(idx[:, :, 0], torch.arange(12).expand(2, 12))  # each point is its own first neighbour
+    ref = brute_force_gd(gd, xyz, f, idx)
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+    w = torch.randn_like(out)
+    params = [xyz, f, gd.edge_conv.weight, gd.edge_conv.bias, gd.norm.weight, gd.norm.bias]
+    g_fast = torch.autograd.grad((out * w).sum(), params)
+    g_ref = torch.autograd.grad((ref * w).sum(), params)
+    for a, b in zip(g_fast, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+
+
+def test_neighbour_max_brute_force_and_grad():
+    x = torch.randn(2, 9, 4, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, 9, (2, 6, 3))
+    ref = torch.stack([x[b][idx[b]] for b in range(2)]).amax(dim=2)
+    torch.testing.assert_close(neighbour_max(x, idx), ref)
+    assert torch.autograd.gradcheck(lambda t: neighbour_max(t, idx), (x,))
+
+
+def test_gad_keeps_exactly_the_top_scoring_points():
+    torch.manual_seed(0)
+    gad = GraphAttentionDownsampling(16, n_keep=10)
+    xyz, feats = cloud(2, 40), torch.randn(2, 40, 16)
+    idx = knn_graph(xyz, 4)
+    out = gad(xyz, feats, idx)
+    assert out.xyz.shape == (2, 10, 3) and out.features.shape == (2, 10, 16) and out.scores.shape == (2, 40)
+    for b in range(2):
+        kept = set(out.indices[b].tolist())
+        assert kept == set(out.scores[b].argsort(descending=True)[:10].tolist())
+        rest = [i for i in range(40) if i not in kept]
+        assert out.scores[b, out.indices[b]].min() >= out.scores[b, rest].max()
+        assert torch.equal(out.xyz[b], xyz[b, out.indices[b]])
+        gate = torch.tanh(out.scores[b, out.indices[b]]).unsqueeze(-1)
+        torch.testing.assert_close(out.features[b], feats[b, out.indices[b]] * gate)
+    # the score is the edge-feature convolution [f_j - f_i, f_i], maxed over the graph neighbours
+    fj = torch.stack([feats[b][idx[b]] for b in range(2)])
+    fi = feats.unsqueeze(2).expand_as(fj)
+    ref = gad.score_conv(torch.cat([fj - fi, fi], -1).permute(0, 3, 1, 2)).squeeze(1).amax(-1)
+    torch.testing.assert_close(out.scores, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_gad_score_receives_gradient():
+    gad = GraphAttentionDownsampling(16, n_keep=10)
+    xyz, feats = cloud(2, 40), torch.randn(2, 40, 16)
+    gad(xyz, feats, knn_graph(xyz, 4)).features.square().sum().backward()
+    assert gad.score_conv.weight.grad is not None and gad.score_conv.weight.grad.abs().sum() > 0
+    assert gad.score_conv.bias.grad.abs().sum() > 0
+
+
+def test_positional_encoding():
+    pe = PositionalEncoding(16, 24, n_freq=3, groups=4)
+    xyz = cloud(2, 10)
+    gamma = pe.gamma(xyz)
+    assert gamma.shape == (2, 10, 3 + 18)
+    # layout [xyz, sin(coord-major, frequency-minor), cos(...)]: y (coord 1) at frequency 2 -> 3 + 1 * 3 + 2
+    torch.testing.assert_close(gamma[..., 3 + 5], torch.sin(4 * math.pi * xyz[..., 1]))
+    torch.testing.assert_close(gamma[..., 3 + 9 + 5], torch.cos(4 * math.pi * xyz[..., 1]))
+    assert pe(torch.randn(2, 10, 16), xyz).shape == (2, 10, 24)
+
+
+def test_hga_encoder_shapes_and_subset():
+    cfg = HGACNetConfig(**TINY)
+    out = HGAEncoder(cfg)(cloud())
+    assert out.local_features.shape == (2, 64, 16) and out.local_xyz.shape == (2, 64, 3)
+    assert out.global_features.shape == (2, 16, 16) and out.global_xyz.shape == (2, 16, 3)
+    # the global points are the local points at global_index (GAD keeps points, it creates none)
+    assert torch.equal(out.global_xyz, torch.stack([out.local_xyz[b, out.global_index[b]] for b in range(2)]))
+    assert out.scores[0].shape == (2, 256) and out.scores[1].shape == (2, 64)
+
+
+@pytest.mark.parametrize("use_mscf", [True, False])
+@pytest.mark.parametrize("layout", ["tokens", "channels"])
+def test_mscf_layouts(layout, use_mscf):
+    cfg = HGACNetConfig(**TINY, fusion=layout, use_mscf=use_mscf)
+    m = MSCF(cfg, 16, 16, [24, 32])
+    g, l = torch.randn(2, 16, 16), torch.randn(2, 64, 16)
+    img = [torch.randn(2, 49, 24), torch.randn(2, 9, 32)]
+    gi = torch.stack([torch.randperm(64)[:16] for _ in range(2)])
+    out = m(g, l, img, gi)
+    n_sets = 5 if use_mscf else 3
+    assert m.set_names == (("gg", "gl", "ll", "Ig", "Il") if use_mscf else ("g", "l", "I"))
+    if layout == "tokens":
+        n_tok = 16 + 16 + 64 + 16 + 64 if use_mscf else 16 + 64 + 58
+        assert out.tokens.shape == (2, n_tok, 16) and m.out_dim == 16
+    else:
+        assert out.tokens.shape == (2, 16, 16 * n_sets) and m.out_dim == 16 * n_sets
+        if not use_mscf:  # the local block is Psi_l(F_l) gathered at the global points' rows
+            local = m.psi_local(l)
+            ref = torch.stack([local[b, gi[b]] for b in range(2)])
+            torch.testing.assert_close(out.tokens[..., 16:32], ref)
+    assert out.image_latent.shape == (2, 58, 16)
+    has_attention = any(isinstance(x, (AttentionLayer, nn.MultiheadAttention)) for x in m.modules())
+    assert has_attention == use_mscf
+
+
+def test_mscf_paper_token_count():
+    """Paper scale, token layout: 128 + 128 + 512 + 128 + 512 = 1408 decoder tokens of width 256."""
+    cfg = get_config("hgacnet")
+    m = MSCF(cfg, cfg.global_dim, cfg.local_dim, [384, 768])
+    out = m(torch.randn(1, 128, 512), torch.randn(1, 512, 256), [torch.randn(1, 196, 384), torch.randn(1, 49, 768)],
+            torch.randperm(512)[:128].unsqueeze(0))
+    assert out.tokens.shape == (1, 1408, 256)
+
+
+def test_decoder_appends_fps_of_input_exactly():
+    dec = AttentionDecoder(16, branches=3, points_per_branch=20, mlp_dims=(16, 8), attn_dim=16, n_fps=50)
+    partial = cloud(2, 200)
+    out = dec(torch.randn(2, 30, 16), partial)
+    assert out.completion.shape == (2, 110, 3) and out.coarse.shape == (2, 60, 3)
+    assert torch.equal(out.fps_index, farthest_point_sample(partial, 50))
+    for b in range(2):
+        assert torch.equal(out.completion[b, 60:], partial[b, out.fps_index[b]])
+        assert torch.equal(out.completion[b, :60], out.coarse[b])
+
+
+def test_decoder_attention_maps_sum_to_one_over_tokens():
+    dec = AttentionDecoder(16, branches=1, points_per_branch=5, mlp_dims=(8,), attn_dim=8, n_fps=4)
+    a = dec.branches[0].attention_maps(torch.randn(2, 30, 16))
+    assert a.shape == (2, 30, 5)
+    torch.testing.assert_close(a.sum(dim=1), torch.ones(2, 5))
+
+
+# ------------------------------------------------------------------------------------------- full model
+def test_hgacnet_output_shapes(model, outputs):
+    assert outputs["completion"].shape == (2, N_OUT, 3)
+    assert outputs["coarse"].shape == (2, 64, 3)
+    assert outputs["point_embedding"].shape == (2, 8) and outputs["image_embedding"].shape == (2, 8)
+    partial = cloud()
+    for b in range(2):  # last rows = FPS subsample of the input, exactly
+        assert torch.equal(outputs["completion"][b, 64:], partial[b, outputs["fps_index"][b]])
+
+
+def test_gradient_reaches_gad_scores_in_full_model():
+    m = tiny().train()
+    out = m(cloud(), image())
+    total_loss(out, cloud(seed=5), m.config)["loss"].backward()
+    for gad in (m.point_encoder.gad1, m.point_encoder.gad2):
+        assert gad.score_conv.weight.grad is not None and gad.score_conv.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in m.image_encoder.parameters())
+
+
+def test_rgb_equals_cached_image_tokens(model):
+    partial, rgb = cloud(), image()
+    with torch.no_grad():
+        a = model(partial, rgb)
+        b = model(partial, image_tokens=model.image_encoder(rgb))
+        c = model(partial, image_tokens=list(model.image_encoder.encode(rgb)))
+    for key in ("completion", "point_embedding", "image_embedding"):
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+        torch.testing.assert_close(a[key], c[key], rtol=0, atol=0)
+
+
+def test_image_changes_output_only_with_image_branch(model):
+    partial = cloud()
+    no_img = tiny(use_image=False).eval()
+    with torch.no_grad():
+        full_a, full_b = model(partial, image(seed=1)), model(partial, image(seed=2))
+        abl_a, abl_b = no_img(partial, image(seed=1)), no_img(partial, image(seed=2))
+        abl_none = no_img(partial)
+    assert not torch.allclose(full_a["coarse"], full_b["coarse"])
+    assert torch.equal(abl_a["completion"], abl_b["completion"])
+    assert torch.equal(abl_a["completion"], abl_none["completion"])
+    assert no_img.image_encoder is None
+    assert not any("image" in n for n, _ in no_img.named_parameters())
+    assert "point_embedding" not in abl_a
+
+
+def test_no_mscf_has_no_attention():
+    m = tiny(use_mscf=False)
+    assert not any(isinstance(x, (AttentionLayer, nn.MultiheadAttention)) for x in m.modules())
+    assert any(isinstance(x, AttentionLayer) for x in tiny().modules())
+    assert m(cloud(), image())["completion"].shape == (2, N_OUT, 3)
+
+
+def test_no_local_has_no_local_branch():
+    m = tiny(use_local=False)
+    full = tiny()
+    assert not any("local" in n for n, _ in m.named_parameters())
+    assert any("local" in n for n, _ in full.named_parameters())
+    assert m.point_encoder.local_proj is None and m.fusion.set_names == ("gg", "Ig")
+    out = m(cloud(), image())
+    assert out["completion"].shape == (2, N_OUT, 3)
+
+
+def test_no_closs_drops_heads_and_term():
+    m = tiny(use_closs=False)
+    assert m.closs_point_head is None and not any("closs" in n for n, _ in m.named_parameters())
+    out = m(cloud(), image())
+    parts = total_loss(out, cloud(seed=3), m.config)
+    assert set(parts) == {"loss", "cd"}
+    torch.testing.assert_close(parts["loss"], 0.8 * parts["cd"])
+
+
+def test_frozen_swin_stays_frozen_and_in_eval():
+    m = tiny().train()
+    enc = m.image_encoder
+    assert isinstance(enc, SwinImageEncoder) and enc.frozen and enc.cacheable
+    assert not any(p.requires_grad for p in enc.parameters())
+    assert not enc.backbone.training and not any(x.training for x in enc.backbone.modules())
+    m.eval().train()
+    assert not any(x.training for x in enc.backbone.modules())
+    assert m.point_encoder.training and m.decoder.training
+    assert m.parameter_counts()["frozen"] == sum(p.numel() for p in enc.parameters())
+
+
+def test_xmfnet_baseline():
+    m = tiny("xmfnet")
+    assert isinstance(m, XMFNet)
+    out = m(cloud(), image())
+    assert out["completion"].shape == (2, N_OUT, 3) and "point_embedding" not in out
+    assert not any(isinstance(x, GraphAttentionDownsampling) for x in m.modules())
+    assert m.parameter_counts()["trainable"] > 0
+    with pytest.raises(ValueError, match="arch='xmfnet'"):
+        XMFNet(HGACNetConfig(**TINY))
+
+
+# ------------------------------------------------------------------------------------------ input checks
+@pytest.mark.parametrize(
+    "partial, match",
+    [
+        (torch.zeros(256, 3), r"partial of shape \[B, 256, 3\].*got shape \(256, 3\)"),
+        (torch.zeros(2, 256, 4), r"got shape \(2, 256, 4\)"),
+        (torch.zeros(2, 100, 3), r"got 100 points.*resample_partial"),
+        (torch.zeros(2, 256, 3, dtype=torch.int64), "got dtype torch.int64"),
+        (torch.full((2, 256, 3), float("nan")), "NaN or inf"),
+        (torch.tensor([[[float("inf"), 0.0, 0.0]] * 256] * 2), "NaN or inf"),
+        ([[0.0, 0.0, 0.0]], "got list"),
+    ],
+)
+def test_partial_checks(model, partial, match):
+    with pytest.raises(ValueError, match=match):
+        model(partial, image())
+
+
+@pytest.mark.parametrize(
+    "rgb, match",
+    [
+        ((image() * 255).to(torch.uint8), r"got dtype torch.uint8 \(convert with rgb.float\(\) / 255\)"),
+        (torch.rand(2, 3, 112, 112), r"rgb of shape \[2, 3, 224, 224\].*got shape \(2, 3, 112, 112\)"),
+        (torch.rand(1, 3, 224, 224), r"got shape \(1, 3, 224, 224\)"),
+        (torch.rand(2, 224, 224, 3), r"got shape \(2, 224, 224, 3\)"),
+        (image() * 255, r"values in \[.*0-255 or already normalised"),
+        (torch.full((2, 3, 224, 224), float("nan")), "NaN or inf"),
+    ],
+)
+def test_rgb_checks(model, rgb, match):
+    with pytest.raises(ValueError, match=match):
+        model(cloud(), rgb)
+
+
+def test_image_argument_checks(model):
+    tokens = model.image_encoder.encode(image())
+    with pytest.raises(ValueError, match="exactly one of rgb"):
+        model(cloud())
+    with pytest.raises(ValueError, match="exactly one of rgb"):
+        model(cloud(), image(), image_tokens=tokens)
+    want = r"expected image_tokens: \[2, 196, 64\], \[2, 49, 128\] float"
+    with pytest.raises(ValueError, match=want + r".*got 1 tensor\(s\): \[2, 49, 64\]"):
+        model(cloud(), image_tokens=torch.zeros(2, 49, 64))
+    with pytest.raises(ValueError, match=want + r".*got \[1, 196, 64\] torch.float32, \[2, 49, 128\]"):
+        model(cloud(), image_tokens=(tokens[0][:1], tokens[1]))
+    with pytest.raises(ValueError, match=want + r".*got \[2, 196, 64\] torch.int64"):
+        model(cloud(), image_tokens=(tokens[0].long(), tokens[1]))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        model(cloud(), image_tokens=(tokens[0] * float("nan"), tokens[1]))
+
+
+def test_resample_partial():
+    pts = cloud(1, 3000)[0]
+    out = resample_partial(pts, 2048)
+    assert out.shape == (2048, 3)
+    assert torch.equal(out, pts[farthest_point_sample(pts[None], 2048)[0]])
+    assert torch.equal(resample_partial(pts[:2048], 2048), pts[:2048])
+    few = pts[:100]
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    up = resample_partial(few, 2048, generator=g1)
+    assert up.shape == (2048, 3) and torch.equal(up[:100], few)
+    assert torch.equal(up, resample_partial(few, 2048, generator=g2))
+    assert ((up[100:, None] - few[None]).abs().sum(-1) == 0).any(dim=1).all()  # duplicates of input points
+    assert resample_partial(few.numpy(), 256).shape == (256, 3)
+    with pytest.raises(ValueError, match="N = 0"):
+        resample_partial(torch.zeros(0, 3))
+    with pytest.raises(ValueError, match=r"\[N, 3\]"):
+        resample_partial(torch.zeros(10, 2))
+
+
+# --------------------------------------------------------------------------------------------- losses
+def test_contrastive_loss_by_hand():
+    p = torch.tensor([[1.0, 0.0, 2.0, -1.0], [0.5, 1.5, -0.5, 0.0], [-1.0, 2.0, 0.0, 1.0]], dtype=torch.float64)
+    q = torch.tensor([[0.8, 0.1, 1.9, -0.7], [1.0, 1.0, 0.0, 0.5], [-0.2, 1.0, 1.0, 1.0]], dtype=torch.float64)
+    tau = 0.5
+
+    def cos(a, b):
+        dot = sum(x * y for x, y in zip(a, b, strict=True))
+        return dot / math.sqrt(sum(x * x for x in a)) / math.sqrt(sum(y * y for y in b))
+
+    pl, ql = p.tolist(), q.tolist()
+    sim = [[cos(pl[i], ql[j]) / tau for j in range(3)] for i in range(3)]
+    p2i = -sum(sim[i][i] - math.log(sum(math.exp(sim[i][j]) for j in range(3))) for i in range(3)) / 3
+    i2p = -sum(sim[i][i] - math.log(sum(math.exp(sim[j][i]) for j in range(3))) for i in range(3)) / 3
+    expected = 0.5 * (p2i + i2p)
+    assert contrastive_loss(p, q, tau).item() == pytest.approx(expected, rel=1e-12)
+    assert contrastive_loss(p, q, tau).item() == pytest.approx(contrastive_loss(q, p, tau).item(), rel=1e-12)
+    with pytest.raises(ValueError, match="at least 2"):
+        contrastive_loss(p[:1], q[:1], tau)
+    with pytest.raises(ValueError, match=r"\[B, D\]"):
+        contrastive_loss(p, q[:, :3], tau)
+    with pytest.raises(ValueError, match="temperature"):
+        contrastive_loss(p, q, 0.0)
+
+
+def test_total_loss_weights(outputs, model):
+    gt = cloud(seed=7)
+    parts = total_loss(outputs, gt, model.config)
+    torch.testing.assert_close(parts["cd"], chamfer_distance(outputs["completion"], gt))
+    torch.testing.assert_close(parts["cd"], completion_loss(outputs["completion"], gt))
+    cl = contrastive_loss(outputs["point_embedding"], outputs["image_embedding"], model.config.closs_temperature)
+    torch.testing.assert_close(parts["contrast"], cl)
+    torch.testing.assert_close(parts["loss"], 0.8 * parts["cd"] + 0.2 * cl)
+    no_img = model.config.replace(use_image=False)  # contrast dropped without the image branch too
+    assert set(total_loss(outputs, gt, no_img)) == {"loss", "cd"}
+
+
+# ------------------------------------------------------------------------------------ factory / configs
+def test_named_configs():
+    base = ["hgacnet", "xmfnet"] + [f"hgacnet-{a}" for a in ("no-local", "no-mscf", "no-closs", "no-image")]
+    assert set(list_models()) == set(base) | {f"{n}-cpu" for n in base}
+    paper, cpu = get_config("hgacnet"), get_config("hgacnet-cpu")
+    assert (paper.decoder_branches, paper.decoder_points, paper.num_output_points) == (8, 128, 2048)
+    assert (cpu.decoder_branches, cpu.decoder_points, cpu.num_output_points) == (4, 256, 2048)
+    assert paper.image_encoder == cpu.image_encoder == "swin_tiny_patch4_window7_224"
+    assert paper.gad_points == (512, 128) and paper.num_points == 2048
+    assert cpu.k == 16 and cpu.fusion == "channels" and paper.fusion == "tokens"
+    assert cpu.latent_dim * 2 == paper.latent_dim
+    assert not get_config("hgacnet-no-local-cpu").use_local and not get_config("hgacnet-no-mscf").use_mscf
+    assert not get_config("hgacnet-no-closs").use_closs and not get_config("hgacnet-no-image-cpu").use_image
+    assert get_config("xmfnet").arch == "xmfnet" and not get_config("xmfnet").closs_active
+    with pytest.raises(ValueError, match="unknown model config"):
+        get_config("nope")
+    with pytest.raises(ValueError, match="unknown HGACNetConfig field"):
+        create_model("hgacnet-cpu", nope=1)
+    with pytest.raises(ValueError, match="fusion must be one of"):
+        HGACNetConfig(fusion="sideways")
+
+
+@pytest.mark.parametrize("name", sorted(list_models()))
+def test_factory_builds_every_named_config(name):
+    m = tiny(name)
+    cfg = get_config(name)
+    assert m.config.name == name and m.config.arch == cfg.arch
+    for switch in ("use_local", "use_mscf", "use_closs", "use_image", "fusion"):
+        assert getattr(m.config, switch) == getattr(cfg, switch)
+    with torch.no_grad():
+        out = m(cloud(1), image(1))
+    assert out["completion"].shape == (1, N_OUT, 3)
+
+
+def test_paper_scale_parameter_counts():
+    paper = create_model("hgacnet", seed=0).parameter_counts()
+    cpu = create_model("hgacnet-cpu", seed=0).parameter_counts()
+    assert 8e6 < paper["trainable"] < 13e6  # ~10M (platform notes: 10.45M for the prototype)
+    assert 27e6 < paper["frozen"] < 28e6 and paper["frozen"] == cpu["frozen"]  # Swin-T without its head
+    assert 1.5e6 < cpu["trainable"] < 4e6
+
+
+def test_config_round_trip_and_checkpoint():
+    cfg = get_config("hgacnet-cpu", **TINY)
+    d = json.loads(json.dumps(cfg.to_dict()))
+    again = HGACNetConfig.from_dict(d)
+    assert again == cfg and hash(again) == hash(cfg)
+    assert again.image_kwargs == TINY_SWIN and isinstance(again.gd_dims, tuple)
+    m1 = create_model(cfg, seed=1)
+    m2 = create_model(d, seed=2)
+    m2.load_state_dict(m1.state_dict())  # checkpoint = config dict + state dict (frozen random Swin included)
+    m1.eval(), m2.eval()
+    with torch.no_grad():
+        assert torch.equal(m1(cloud(), image())["completion"], m2(cloud(), image())["completion"])
+    with pytest.raises(ValueError, match="unknown HGACNetConfig field"):
+        HGACNetConfig.from_dict({**d, "bogus": 1})
+
+
+def test_same_seed_same_weights_and_output():
+    rng_before = torch.random.get_rng_state()
+    a, b, c = tiny(seed=3).eval(), tiny(seed=3).eval(), tiny(seed=4).eval()
+    assert torch.equal(torch.random.get_rng_state(), rng_before)  # seeding does not touch the global RNG
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+    assert a.image_encoder.fingerprint() == b.image_encoder.fingerprint() != c.image_encoder.fingerprint()
+    with torch.no_grad():
+        assert torch.equal(a(cloud(), image())["completion"], b(cloud(), image())["completion"])
+
+
+# -------------------------------------------------------------------------------------- image encoder
+def test_image_encoder_tokens_warning_and_fingerprint():
+    with pytest.warns(RandomImageEncoderWarning, match="RANDOMLY INITIALISED.*image_weights_path"):
+        enc = SwinImageEncoder(stages=(2, 3), timm_kwargs=dict(TINY_SWIN))
+    assert enc.token_shapes == ((196, 64), (49, 128)) and enc.weights_source == "random"
+    tokens = enc.encode(image())
+    assert [tuple(t.shape) for t in tokens] == [(2, 196, 64), (2, 49, 128)]
+    fp = enc.fingerprint()
+    assert fp.startswith("swin_tiny_patch4_window7_224|stages=2,3|img=224|frozen|sha256=") and fp == enc.fingerprint()
+    with torch.no_grad():
+        enc.backbone.patch_embed.proj.bias.add_(1.0)
+    assert enc.fingerprint() != fp
+
+
+def test_image_encoder_weights_file(tmp_path):
+    src = SwinImageEncoder(stages=(3,), timm_kwargs=dict(TINY_SWIN))
+    import timm
+
+    full = timm.create_model("swin_tiny_patch4_window7_224", pretrained=False, **dict(TINY_SWIN))
+    path = tmp_path / "swin.pth"
+    torch.save(full.state_dict(), path)
+    loaded = SwinImageEncoder(stages=(3,), weights_path=path, timm_kwargs=dict(TINY_SWIN))
+    assert loaded.frozen and loaded.weights_source == f"file:{path}" and loaded.fingerprint() != src.fingerprint()
+    full.eval()
+    x = image(1)
+    with torch.no_grad():
+        ref = full.forward_features((x - loaded.mean) / loaded.std)  # [1, 7, 7, C] after the final norm
+    torch.testing.assert_close(loaded.encode(x)[0], ref.flatten(1, 2))
+    with pytest.raises(ValueError, match="swin.pth.*does not match.*shape mismatch"):
+        SwinImageEncoder(stages=(3,), weights_path=path, timm_kwargs={**dict(TINY_SWIN), "embed_dim": 32})
+    with pytest.raises(ValueError, match="missing.pth.*does not exist"):
+        SwinImageEncoder(weights_path=tmp_path / "missing.pth", timm_kwargs=dict(TINY_SWIN))
+
+
+def test_trainable_small_fallback():
+    m = tiny(image_fallback="trainable-small").train()
+    enc = m.image_encoder
+    assert not enc.frozen and not enc.cacheable and "|trainable|" in enc.fingerprint()
+    assert all(p.requires_grad for p in enc.parameters()) and enc.backbone.training
+    out = m(cloud(), image())
+    total_loss(out, cloud(seed=2), m.config)["loss"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in enc.parameters())
+    with pytest.raises(ValueError, match="TRAINABLE image encoder"):
+        m(cloud(), image_tokens=enc.encode(image()))
