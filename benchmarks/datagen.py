@@ -32,7 +32,7 @@ def run(objects: list[str], samples: int, out: Path) -> dict:
         ci = catalog.index(key)
         pool = occluder_pool(config, ci, catalog.keys)
         t0 = time.perf_counter()
-        scene, renderer = writer._scene_for(SampleTask(key, ci, 0, pool))
+        scene, renderer = writer.scene_for(SampleTask(key, ci, 0, pool))
         renderer.rgb(), renderer.depth(), renderer.segmentation()  # GL warm-up (texture upload)
         compile_s = time.perf_counter() - t0
         gen, floor = [], []

@@ -16,17 +16,21 @@ and gives the same bytes. Every sample is written to a temporary file and rename
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import os
 import sys
 import tempfile
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from hgac.data.ycb_complete import SCHEMA_VERSION
+from sim.noise import DepthNoiseConfig
+from sim.physics import PhysicsConfig
+from sim.views import ViewDistribution
 
 TEST_EVERY = 5
 """Sample ``i`` is in the test split when ``i % TEST_EVERY == TEST_EVERY - 1``: 80/20 per object."""
@@ -62,12 +66,42 @@ class GenerateConfig:
     """YCB objects compiled into each object's scene as possible occluders."""
     save_depth: bool = False
     """Also store depth (uint16 mm) and segmentation (uint8) images."""
+    view: ViewDistribution = field(default_factory=ViewDistribution)
+    """Ranges of poses, cameras and occluders."""
+    noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    """The depth noise model used when ``depth_noise == "realsense"``."""
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
 
     RUN_FIELDS = ("out", "objects", "samples_per_object", "workers")
 
+    def __post_init__(self) -> None:
+        checks = [
+            (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),
+            (self.samples_per_object >= 1, f"samples_per_object must be >= 1, got {self.samples_per_object}"),
+            (self.n_points >= 1, f"n_points must be >= 1, got {self.n_points}"),
+            (self.rgb_size >= 16, f"rgb_size must be >= 16 pixels, got {self.rgb_size}"),
+            (self.camera_height >= 16 and self.camera_width >= 16,
+             f"camera size must be >= 16 pixels, got {self.camera_height} x {self.camera_width}"),
+            (0 < self.camera_fovy_deg < 180, f"camera_fovy_deg must be in (0, 180), got {self.camera_fovy_deg}"),
+            (self.depth_noise in ("realsense", "none"),
+             f"depth_noise must be realsense or none, got {self.depth_noise!r}"),
+            (0 <= self.occluder_probability <= 1,
+             f"occluder_probability must be in [0, 1], got {self.occluder_probability}"),
+            (self.n_ycb_occluders >= 0, f"n_ycb_occluders must be >= 0, got {self.n_ycb_occluders}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
     def identity(self) -> dict:
-        """The fields that determine the samples' content."""
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in self.RUN_FIELDS}
+        """The settings that determine the samples' content (JSON-ready)."""
+        out = {}
+        for f in fields(self):
+            if f.name in self.RUN_FIELDS:
+                continue
+            v = getattr(self, f.name)
+            out[f.name] = json.loads(json.dumps(asdict(v))) if is_dataclass(v) else v
+        return out
 
 
 @dataclass
@@ -99,14 +133,15 @@ class SampleWriter:
         self._renderer = None
         self._key = None
 
-    def _scene_for(self, task: SampleTask):
+    def scene_for(self, task: SampleTask):
+        """The scene and renderer of ``task``'s object (built on first use, reused after)."""
         from sim.render import RenderConfig, SceneRenderer
         from sim.scene import Scene, SceneConfig
 
         if self._key != task.key:
             self.close()
             c = self.config
-            self._scene = Scene(SceneConfig(task.key, occluder_objects=task.occluders,
+            self._scene = Scene(SceneConfig(task.key, occluder_objects=task.occluders, physics=c.physics,
                                             camera_fovy_deg=c.camera_fovy_deg,
                                             max_image_size=max(c.camera_height, c.camera_width)))
             size = (c.camera_height, c.camera_width)
@@ -122,16 +157,19 @@ class SampleWriter:
     def make_sample(self, task: SampleTask) -> dict[str, np.ndarray]:
         """The arrays of one sample (see docs/dataset.md)."""
         from sim.camera import object_crop
-        from sim.noise import DepthNoiseConfig
         from sim.observe import complete_cloud, resample_to
-        from sim.views import ViewDistribution, sample_view
+        from sim.scene import SimulationError
+        from sim.views import sample_view
 
         c = self.config
-        scene, renderer = self._scene_for(task)
+        scene, renderer = self.scene_for(task)
         rng = np.random.default_rng([c.seed, task.class_index, task.index])
-        noise = DepthNoiseConfig() if c.depth_noise == "realsense" else None
-        view = sample_view(scene, renderer, ViewDistribution(occluder_probability=c.occluder_probability), rng,
-                           noise=noise)
+        noise = c.noise if c.depth_noise == "realsense" else None
+        try:
+            view = sample_view(scene, renderer, replace(c.view, occluder_probability=c.occluder_probability),
+                               rng, noise=noise)
+        except SimulationError as exc:
+            raise SimulationError(f"sample {task.index} of {task.key}: {exc}") from exc
         obs = view.observation
         rgb, K_rgb, crop_box = object_crop(obs.rgb, obs.target_mask, obs.K_rgb, out_size=c.rgb_size)
         partial = resample_to(obs.partial_world, c.n_points, rng).astype(np.float32)
@@ -180,6 +218,9 @@ class SampleWriter:
         try:
             with os.fdopen(fd, "wb") as fh:
                 np.savez_compressed(fh, **sample)
+                fh.flush()
+                os.fsync(fh.fileno())  # a file under its final name is complete, even after a power cut
+            os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; datasets are shared
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):
@@ -187,6 +228,8 @@ class SampleWriter:
         return path
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 _WORKER: SampleWriter | None = None
 
 
@@ -200,41 +243,57 @@ def _worker_write(task: SampleTask) -> str:
     return str(_WORKER.write(task))
 
 
-def _dataset_header(config: GenerateConfig, keys: Sequence[str]) -> dict:
-    from sim.assets import installed_meta, load_catalog
+def asset_fingerprint(key: str) -> str:
+    """Hash of what an installed object contributes to samples: source mesh, mass properties, hulls."""
+    from sim.assets import installed_meta, ycb_install_dir
+    from sim.assets.cache import sha256_file, sha256_parts
+
+    meta = installed_meta(key) or {}
+    hulls = ycb_install_dir() / key / "collision.npz"
+    return sha256_parts(json.dumps([meta.get("source_sha256"), meta.get("mass_kg"), meta.get("com_m"),
+                                    meta.get("inertia_kgm2")]), sha256_file(hulls) if hulls.is_file() else "")
+
+
+def _dataset_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> dict:
+    import hgac
+    from sim.assets import load_catalog
 
     catalog = load_catalog()
     objects = []
-    for key in keys:
+    for key in dict.fromkeys(t.key for t in tasks):
         e = catalog.get(key)
-        meta = installed_meta(key) or {}
-        objects.append({"key": key, "class_index": catalog.index(key), "split": e.split,
-                        "mass_kg": e.mass_kg, "mesh_sha256": meta.get("source_sha256", {}).get("obj")})
-    identity = {k: (str(v) if isinstance(v, Path) else v) for k, v in config.identity().items()}
-    return {"schema_version": SCHEMA_VERSION, "format": "hgac-ycb-complete-sim", "generator": identity,
-            "test_every": TEST_EVERY, "objects": objects}
+        pool = next(t.occluders for t in tasks if t.key == key)
+        objects.append({"key": key, "class_index": catalog.index(key), "split": e.split, "mass_kg": e.mass_kg,
+                        "occluders": list(pool),
+                        "assets_sha256": {k: asset_fingerprint(k) for k in (key, *pool)}})
+    return {"schema_version": SCHEMA_VERSION, "format": "hgac-ycb-complete-sim", "generator": config.identity(),
+            "catalog": list(catalog.keys), "test_every": TEST_EVERY, "objects": objects,
+            "created_with": {"hgac": hgac.__version__}}
 
 
-def _check_or_write_header(config: GenerateConfig, keys: Sequence[str]) -> None:
+def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> None:
+    """Write ``dataset.json``, or check that an existing one was made with the same settings and assets."""
     from sim.assets.cache import write_json_atomic
 
     path = config.out / "dataset.json"
-    new = _dataset_header(config, keys)
+    new = _dataset_header(config, tasks)
     if path.is_file():
         old = json.loads(path.read_text())
-        if old.get("schema_version") != SCHEMA_VERSION or old.get("generator") != new["generator"]:
-            raise SystemExit(
-                f"error: {config.out} holds a dataset made with other settings:\n"
-                f"  there: {old.get('generator')}\n  now:   {new['generator']}\n"
-                "Use the same settings to resume or extend it, or another --out."
-            )
+        for field_name in ("schema_version", "generator", "catalog"):
+            if old.get(field_name) != new[field_name]:
+                raise ValueError(
+                    f"{config.out} holds a dataset made with other settings ({field_name} differs):\n"
+                    f"  there: {old.get(field_name)}\n  now:   {new[field_name]}\n"
+                    "Use the same settings to resume or extend it, or another --out."
+                )
         by_key = {o["key"]: o for o in old["objects"]}
         for o in new["objects"]:
-            if o["key"] in by_key and by_key[o["key"]]["mesh_sha256"] != o["mesh_sha256"]:
-                raise SystemExit(f"error: the installed mesh of {o['key']} differs from the one {config.out} "
-                                 "was generated with; use another --out")
+            if o["key"] in by_key and by_key[o["key"]]["assets_sha256"] != o["assets_sha256"]:
+                raise ValueError(f"the installed assets of {o['key']} (or its occluders) differ from those "
+                                 f"{config.out} was generated with; use another --out")
             by_key[o["key"]] = o
         new["objects"] = sorted(by_key.values(), key=lambda o: o["class_index"])
+        new["created_with"] = old.get("created_with", new["created_with"])
     config.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, new)
 
@@ -262,15 +321,31 @@ def plan_tasks(config: GenerateConfig) -> list[SampleTask]:
 
 
 def generate(config: GenerateConfig, progress: bool = True) -> list[Path]:
-    """Write every missing sample of ``config``; returns the paths of all its samples."""
-    from tqdm import tqdm
+    """Write every missing sample of ``config``; returns the paths of all its samples.
 
+    Holds an exclusive lock on ``out/.lock`` while it runs: two runs cannot share a folder.
+    """
     from sim.assets import require_installed
 
     tasks = plan_tasks(config)
-    keys = list(dict.fromkeys(t.key for t in tasks))
-    require_installed(sorted(set(keys) | {k for t in tasks for k in t.occluders}))
-    _check_or_write_header(config, keys)
+    require_installed(sorted({t.key for t in tasks} | {k for t in tasks for k in t.occluders}))
+    config.out.mkdir(parents=True, exist_ok=True)
+    lock = open(config.out / ".lock", "w")  # noqa: SIM115 -- held for the whole run
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.close()
+        raise ValueError(f"another sim.generate run is writing to {config.out}") from None
+    try:
+        return _generate_locked(config, tasks, progress)
+    finally:
+        lock.close()
+
+
+def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: bool) -> list[Path]:
+    from tqdm import tqdm
+
+    _check_or_write_header(config, tasks)
     remove_stale_temporaries(config.out)
     todo = [t for t in tasks if not sample_path(config.out, t.key, t.index).is_file()]
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="generating samples", unit="sample",
@@ -303,27 +378,34 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
     p.add_argument("--samples-per-object", type=int, default=d.samples_per_object)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--workers", type=int, default=d.workers, help="parallel processes (one scene each)")
-    p.add_argument("--n-points", type=int, default=d.n_points)
+    p.add_argument("--n-points", type=int, default=d.n_points, help="points per partial and complete cloud")
     p.add_argument("--rgb-size", type=int, default=d.rgb_size, help="side of the stored RGB crop, pixels")
     p.add_argument("--camera-size", type=int, nargs=2, default=(d.camera_height, d.camera_width),
                    metavar=("HEIGHT", "WIDTH"), help="resolution of the simulated camera")
+    p.add_argument("--camera-fovy", type=float, default=d.camera_fovy_deg, help="vertical field of view, degrees")
     p.add_argument("--depth-noise", choices=("realsense", "none"), default=d.depth_noise)
     p.add_argument("--occluder-probability", type=float, default=d.occluder_probability)
+    p.add_argument("--ycb-occluders", type=int, default=d.n_ycb_occluders,
+                   help="other YCB objects available as occluders in each object's scene")
     p.add_argument("--save-depth", action="store_true", help="also store depth and segmentation images")
     a = p.parse_args(None if argv is None else list(argv))
     from sim.assets import load_catalog
 
     objects = tuple(load_catalog().get(k).key for k in a.objects)
-    if a.samples_per_object < 1:
-        p.error("--samples-per-object must be >= 1")
-    return GenerateConfig(out=a.out, objects=objects, samples_per_object=a.samples_per_object, seed=a.seed,
-                          workers=max(1, a.workers), n_points=a.n_points, rgb_size=a.rgb_size,
-                          camera_height=a.camera_size[0], camera_width=a.camera_size[1], depth_noise=a.depth_noise,
-                          occluder_probability=a.occluder_probability, save_depth=a.save_depth)
+    try:
+        return GenerateConfig(out=a.out, objects=objects, samples_per_object=a.samples_per_object, seed=a.seed,
+                              workers=max(1, a.workers), n_points=a.n_points, rgb_size=a.rgb_size,
+                              camera_height=a.camera_size[0], camera_width=a.camera_size[1],
+                              camera_fovy_deg=a.camera_fovy, depth_noise=a.depth_noise,
+                              occluder_probability=a.occluder_probability, n_ycb_occluders=a.ycb_occluders,
+                              save_depth=a.save_depth)
+    except ValueError as exc:
+        p.error(str(exc))
 
 
 def main(argv: Iterable[str] | None = None) -> int:
-    from sim.assets import AssetNotInstalledError
+    from sim.assets import AssetError
+    from sim.scene import SimulationError
 
     try:
         config = parse_args(argv)
@@ -332,7 +414,7 @@ def main(argv: Iterable[str] | None = None) -> int:
         return 2
     try:
         paths = generate(config)
-    except AssetNotInstalledError as exc:
+    except (AssetError, ValueError, SimulationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(f"{len(paths)} samples in {config.out}")

@@ -1,9 +1,9 @@
 """A RealSense-like depth noise model (active stereo), applied to a rendered depth image.
 
 * Axial noise: Gaussian with the stereo-matching standard deviation
-  sigma(z) = subpixel * z^2 / (focal_px * baseline)   [metres], e.g. 1.1 mm at 0.6 m with the
-  defaults (a D435-class camera: 50 mm baseline, ~640 px focal length at 1280x720, 0.08 px
-  subpixel accuracy).
+  sigma(z) = subpixel * z^2 / (focal_px * baseline)   [metres], e.g. 1.5 mm at 0.6 m with the
+  defaults (a D435-class camera: 50 mm baseline, ~385 px depth focal length at 640x480,
+  0.08 px subpixel accuracy).
 * Edge dropout: pixels at depth discontinuities (the 3x3 neighbourhood spans more than
   ``edge_threshold_m``) are lost with probability ``edge_dropout_prob`` — stereo matching
   fails at occlusion boundaries.
@@ -24,7 +24,7 @@ from scipy.ndimage import maximum_filter, minimum_filter
 @dataclass(frozen=True)
 class DepthNoiseConfig:
     baseline_m: float = 0.05
-    focal_px: float = 640.0
+    focal_px: float = 385.0
     subpixel_px: float = 0.08
     edge_threshold_m: float = 0.01
     edge_dropout_prob: float = 0.5

@@ -21,7 +21,7 @@ class PhysicsConfig:
     cone: int = int(mujoco.mjtCone.mjCONE_ELLIPTIC)
     impratio: float = 10.0
     object_friction: tuple[float, float, float] = (1.0, 0.01, 1e-4)
-    """Sliding, torsional (m), rolling (m) friction of objects and the table."""
+    """Sliding, torsional (m), rolling (m) friction of objects and the table (rolling acts only with condim 6)."""
     object_condim: int = 4
     contact_solref: tuple[float, float] = (0.01, 1.0)
     """Contact time constant (s) and damping ratio."""

@@ -35,7 +35,7 @@ CAMERA_NAME = "observer"
 
 
 class SimulationError(RuntimeError):
-    """Physics became unstable (NaN, penetration, energy blow-up) or never settled."""
+    """Physics became unstable (NaN state, the target below the table) or never came to rest."""
 
 
 @dataclass(frozen=True)
@@ -142,8 +142,10 @@ class Scene:
     def __init__(self, config: SceneConfig, assets: dict[str, ObjectAsset] | None = None,
                  spec: mujoco.MjSpec | None = None):
         self.config = config
-        self.assets = {k: load_object(k) for k in (config.target, *config.occluder_objects)}
-        self.assets.update(assets or {})
+        self.assets = dict(assets or {})
+        for key in (config.target, *config.occluder_objects):
+            if key not in self.assets:
+                self.assets[key] = load_object(key)
         self.spec = spec if spec is not None else build_spec(config, self.assets)
         self.model = self.spec.compile()
         self.data = mujoco.MjData(self.model)
@@ -164,6 +166,7 @@ class Scene:
                 self.occluders.append(Occluder(f"occluder_{kind}", kind, bid, self._body_geoms(bid)))
         self._primitive_size0 = {o.name: m.geom_size[o.geom_ids[0]].copy() for o in self.occluders
                                  if o.kind != "ycb"}
+        self._camera0 = (m.cam_pos[self.camera_id].copy(), m.cam_quat[self.camera_id].copy())
         self.reset()
 
     def _body_geoms(self, body_id: int) -> tuple[int, ...]:
@@ -175,8 +178,11 @@ class Scene:
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
-        """Back to the compiled state: every object and occluder parked, nothing moving."""
+        """Back to the compiled state: every object and occluder parked, nothing moving, the
+        primitive occluders at their compiled size and the camera where it was compiled."""
         mujoco.mj_resetData(self.model, self.data)
+        self.restore_primitive_sizes()
+        self.model.cam_pos[self.camera_id], self.model.cam_quat[self.camera_id] = self._camera0
         self.park_all()
         mujoco.mj_forward(self.model, self.data)
 
@@ -219,11 +225,13 @@ class Scene:
         mujoco.mj_forward(self.model, self.data)
 
     def place_ycb_occluder(self, occ: Occluder, xy, yaw: float, clearance: float = 0.003) -> None:
-        """Stand a YCB occluder upright (its OBJ frame z up) at ``xy`` with ``yaw`` radians."""
+        """Stand a YCB occluder upright (its OBJ frame z up), ``yaw`` radians about z, with its
+        centre of mass above ``xy`` (the OBJ origin of a scan is not its COM)."""
         c, s = np.cos(yaw), np.sin(yaw)
         rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        origin_xy = np.asarray(xy, dtype=np.float64) - (rot @ occ.asset.com)[:2]
         z = self._rest_height(occ.asset, rot) + clearance
-        self._set_free_pose(occ.body_id, [xy[0], xy[1], z], rotation_to_quat_wxyz(rot))
+        self._set_free_pose(occ.body_id, [origin_xy[0], origin_xy[1], z], rotation_to_quat_wxyz(rot))
 
     def place_primitive_occluder(self, occ: Occluder, xy, yaw: float, half_extent: float,
                                  half_height: float) -> None:
@@ -244,6 +252,25 @@ class Scene:
             if o.kind != "ycb":
                 self.model.geom_size[o.geom_ids[0]] = self._primitive_size0[o.name]
 
+    def is_parked(self, occ: Occluder) -> bool:
+        """Whether an occluder is in its parking spot (read from the state, valid before mj_forward)."""
+        if occ.kind == "ycb":
+            x = self.data.qpos[self._free_joint_qpos(occ.body_id)]
+        else:
+            x = self.data.mocap_pos[self.model.body_mocapid[occ.body_id]][0]
+        return bool(x > PARKING_DISTANCE / 2)
+
+    def get_state(self) -> np.ndarray:
+        """The full physics state (for :meth:`set_state`), e.g. to undo a trial placement."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return state
+
+    def set_state(self, state: np.ndarray) -> None:
+        mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+
     def forward(self) -> None:
         """Recompute derived quantities (poses, camera frames) after editing state by hand."""
         mujoco.mj_forward(self.model, self.data)
@@ -254,17 +281,20 @@ class Scene:
         mujoco.mj_forward(self.model, self.data)
 
     def settle(self, max_seconds: float = 4.0, window_seconds: float = 0.1, max_shift: float = 5e-4,
-               max_turn: float = 1e-2) -> float:
-        """Step until no free body moves more than ``max_shift`` metres or turns more than
-        ``max_turn`` radians over a ``window_seconds`` window; returns the simulated time.
+               max_turn: float = 1e-2, bodies: tuple[int, ...] | None = None) -> float:
+        """Step until none of ``bodies`` (default: the target and every occluder in view) moves
+        more than ``max_shift`` metres or turns more than ``max_turn`` radians over a
+        ``window_seconds`` window; returns the simulated time.
 
         Judging rest by displacement over a window, not by instantaneous velocity, ignores the
         contact chatter of light objects. Raises :class:`SimulationError` on NaN, the target
         below the table, or no rest within ``max_seconds``.
         """
         m, d = self.model, self.data
-        free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
-        adr = np.array([m.jnt_qposadr[j] for j in free], dtype=int)
+        if bodies is None:
+            bodies = (self.target_body, *(o.body_id for o in self.occluders
+                                          if o.kind == "ycb" and not self.is_parked(o)))
+        adr = np.array([self._free_joint_qpos(b) for b in bodies], dtype=int)
         window = max(1, int(round(window_seconds / m.opt.timestep)))
         n_windows = max(1, int(np.ceil(max_seconds / (window * m.opt.timestep))))
 

@@ -142,8 +142,9 @@ def _add_occluder(scene: Scene, renderer: SceneRenderer, camera: CameraPose, dis
     occ = (ycb if use_ycb else prim)[int(rng.integers(len(ycb if use_ycb else prim)))]
     if occ.kind == "ycb" and prim and not _ycb_can_occlude(occ, line):
         occ = prim[int(rng.integers(len(prim)))]  # too short for this view: a primitive can be sized to fit
-    full = int((renderer.segmentation(occluders=False) == LABEL_TARGET).sum())
-    settle = 0.0
+    clear_state = scene.get_state()  # includes the mocap (primitive) poses
+    clear_full = int((renderer.segmentation(occluders=False) == LABEL_TARGET).sum())
+    full, settle = clear_full, 0.0
     for _ in range(dist.occluder_attempts):
         _place_occluder(scene, occ, line, rng)
         if occ.kind == "ycb":
@@ -157,8 +158,8 @@ def _add_occluder(scene: Scene, renderer: SceneRenderer, camera: CameraPose, dis
         ratio = 1.0 - seen / full if full else 1.0
         if dist.occlusion_range[0] <= ratio <= dist.occlusion_range[1]:
             return occ, settle
-        scene.park(occ)
-        scene.forward()
+        scene.set_state(clear_state)  # undo the attempt: a YCB occluder may have pushed the target
+        full = clear_full
     return None, settle
 
 
@@ -174,7 +175,10 @@ def sample_view(scene: Scene, renderer: SceneRenderer, dist: ViewDistribution, r
         rotation = Rotation.random(random_state=rng).as_matrix()
         xy = rng.uniform(-dist.target_xy, dist.target_xy, size=2)
         scene.drop_target(rotation, xy)
-        settle = scene.settle()
+        try:
+            settle = scene.settle()
+        except SimulationError:
+            continue  # did not come to rest (rare): draw a new pose
         look_at = scene.target_com() + rng.uniform(-dist.look_at_jitter, dist.look_at_jitter, size=3)
         camera = CameraPose(
             distance=_uniform(rng, dist.camera_distance),

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sim.camera import CameraPose, backproject, camera_to_world, intrinsics_from_fovy, transform_points
+from sim.camera import CameraPose, backproject, camera_to_world, intrinsics_from_fovy, object_crop, transform_points
 from sim.noise import DepthNoiseConfig, apply_depth_noise
 
 
@@ -61,3 +61,35 @@ def test_depth_noise_quantises_and_keeps_background():
     out = apply_depth_noise(depth, cfg, np.random.default_rng(0), far=5.0)
     assert np.allclose(out[1:, 1:] * 1000, np.round(out[1:, 1:] * 1000), atol=1e-3)
     assert out[0, 0] == 5.0
+
+
+def test_object_crop_centres_the_mask_and_its_intrinsics_are_exact():
+    K = intrinsics_from_fovy(45.0, 640, 480)
+    image = np.zeros((480, 640, 3), dtype=np.uint8)
+    mask = np.zeros((480, 640), dtype=bool)
+    mask[100:160, 400:440] = True  # 60 x 40 box, centre (row 130, col 420)
+    image[mask] = 255
+    crop, K_crop, box = object_crop(image, mask, K, out_size=224, margin=0.25)
+    x0, y0, side = box
+    assert side == 90 and (x0, y0) == (375, 85)
+    scale = 224 / side
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-0.2, 0.2, (50, 2)), rng.uniform(0.4, 1.0, 50)]
+    uv = pts[:, :2] / pts[:, 2:] @ np.diag([K[0, 0], K[1, 1]]) + K[:2, 2]
+    uv_crop = pts[:, :2] / pts[:, 2:] @ np.diag([K_crop[0, 0], K_crop[1, 1]]) + K_crop[:2, 2]
+    assert np.allclose(uv_crop, (uv - [x0, y0]) * scale)
+    bright = np.argwhere(crop[..., 0] > 127)
+    assert np.allclose(bright.mean(0), [111.5, 111.5], atol=1.0)  # centred
+    assert np.allclose(bright.max(0) - bright.min(0) + 1, [60 * scale, 40 * scale], atol=2)
+
+
+def test_object_crop_pads_outside_the_image_with_black_and_rejects_empty_masks():
+    K = intrinsics_from_fovy(45.0, 64, 48)
+    image = np.full((48, 64, 3), 200, dtype=np.uint8)
+    mask = np.zeros((48, 64), dtype=bool)
+    mask[0:10, 0:10] = True
+    crop, _, box = object_crop(image, mask, K, out_size=32, margin=0.5, min_side=8)
+    assert box[0] < 0 and box[1] < 0
+    assert crop[0, 0].max() == 0 and crop[-1, -1].min() == 200
+    with pytest.raises(ValueError, match="empty mask"):
+        object_crop(image, np.zeros((48, 64), dtype=bool), K)

@@ -47,7 +47,14 @@ def test_samples_have_the_documented_content(reference):
         assert np.isfinite(s["partial"]).all() and np.isfinite(s["complete"]).all()
         assert str(s["split"]) == split_of(int(s["sample_index"]))
         assert str(s["object_split"]) == "known"
-        assert 0 <= float(s["occlusion_ratio"]) <= 0.7
+        ratio = float(s["occlusion_ratio"])
+        assert (0.05 <= ratio <= 0.7) if str(s["occluder"]) else ratio == 0.0
+        # the crop intrinsics are the camera's, shifted and scaled by the crop box
+        x0, y0, side = s["crop_box"]
+        k = 224 / side
+        Kc = s["K_camera"]
+        assert np.allclose(s["K_rgb"], [[Kc[0, 0] * k, 0, (Kc[0, 2] - x0) * k], [0, Kc[1, 1] * k, (Kc[1, 2] - y0) * k],
+                                        [0, 0, 1]])
         n_unique = int(s["partial_unique"])
         assert n_unique == min(2048, int(s["n_visible_points"]))
         assert len(np.unique(s["partial"][:n_unique], axis=0)) == n_unique
@@ -80,7 +87,7 @@ def test_rerun_is_a_no_op_and_extension_keeps_old_samples(reference, tmp_path):
 
 
 def test_other_settings_are_refused(reference):
-    with pytest.raises(SystemExit, match="other settings"):
+    with pytest.raises(ValueError, match="other settings"):
         generate(config(reference, n=5, seed=1), progress=False)
 
 

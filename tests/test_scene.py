@@ -39,8 +39,10 @@ def test_model_carries_the_exact_mass_properties(ycb):
     # MuJoCo stores the COM in the body frame (= OBJ frame) and the inertia as principal moments
     assert np.allclose(m.body_ipos[b], a.com, atol=1e-9)
     assert np.allclose(np.sort(m.body_inertia[b]), np.sort(np.linalg.eigvalsh(a.inertia)), rtol=1e-6)
-    # the mug is hollow: a convex-hull fallback would put its volume near 600 cm^3
-    assert a.mass / (0.118 / 138.1e-6) == pytest.approx(138.1e-6, rel=0.02)
+    # the mug is hollow: its signed volume is ~138 cm^3; a convex-hull fallback gives ~600 cm^3
+    from sim.assets import installed_meta
+
+    assert installed_meta("025_mug")["volume_m3"] == pytest.approx(138.1e-6, rel=0.02)
 
 
 @pytest.mark.slow
@@ -126,3 +128,80 @@ def test_rgb_is_rendered_without_shadows_by_default_and_sized_as_configured(ycb)
     with SceneRenderer(scene, RenderConfig(rgb_size=(96, 128), shadows=True)) as r:
         shadowed = r.rgb()
     assert not np.array_equal(rgb, shadowed), "the shadow flag must reach the renderer"
+
+
+def test_reset_restores_occluder_sizes_camera_and_parks_everything(ycb):
+    ycb(["006_mustard_bottle", "025_mug"])
+    scene = Scene(SceneConfig("006_mustard_bottle", occluder_objects=("025_mug",)))
+    model0 = (scene.model.geom_size.copy(), scene.model.cam_pos.copy(), scene.model.cam_quat.copy())
+    qpos0 = scene.data.qpos.copy()
+    box = next(o for o in scene.occluders if o.kind == "box")
+    mug = next(o for o in scene.occluders if o.kind == "ycb")
+    scene.place_primitive_occluder(box, (0.2, 0.0), 0.1, half_extent=0.02, half_height=0.03)
+    scene.place_ycb_occluder(mug, (0.2, 0.2), 0.5)
+    look_at_target(scene)
+    assert not scene.is_parked(box) and not scene.is_parked(mug)
+    scene.reset()
+    assert np.array_equal(scene.model.geom_size, model0[0])
+    assert np.array_equal(scene.model.cam_pos, model0[1]) and np.array_equal(scene.model.cam_quat, model0[2])
+    assert np.array_equal(scene.data.qpos, qpos0)
+    assert all(scene.is_parked(o) for o in scene.occluders)
+
+
+def test_ycb_occluder_stands_between_camera_and_target_with_its_com_where_asked(ycb):
+    ycb(["061_foam_brick", "005_tomato_soup_can"])
+    scene = settled_scene("061_foam_brick", seed=0, occluder_objects=("005_tomato_soup_can",))
+    can = next(o for o in scene.occluders if o.kind == "ycb")
+    scene.place_ycb_occluder(can, (0.25, -0.1), yaw=1.0)
+    scene.forward()
+    com = scene.data.xipos[can.body_id]
+    assert np.allclose(com[:2], (0.25, -0.1), atol=1e-9), "the COM, not the OBJ origin, goes to xy"
+
+
+def test_views_with_forced_ycb_occluders_hide_the_promised_fraction(ycb):
+    from sim.views import ViewDistribution, sample_view
+
+    ycb(["003_cracker_box", "021_bleach_cleanser", "006_mustard_bottle"])
+    scene = Scene(SceneConfig("003_cracker_box", occluder_objects=("021_bleach_cleanser", "006_mustard_bottle"),
+                              primitive_occluders=False))
+    dist = ViewDistribution(occluder_probability=1.0, ycb_occluder_fraction=1.0, camera_elevation_deg=(15, 30))
+    kept = 0
+    with SceneRenderer(scene, RenderConfig(rgb_size=(240, 320))) as renderer:
+        for seed in range(6):
+            view = sample_view(scene, renderer, dist, np.random.default_rng(seed))
+            ratio = view.observation.occlusion_ratio
+            if view.occluder is None:
+                assert ratio == 0.0
+                continue
+            kept += 1
+            assert view.occluder_key in ("021_bleach_cleanser", "006_mustard_bottle")
+            assert dist.occlusion_range[0] <= ratio <= dist.occlusion_range[1]
+            occ = next(o for o in scene.occluders if o.name == view.occluder)
+            toward = view.camera.position()[:2] - scene.target_com()[:2]
+            offset = scene.data.xipos[occ.body_id][:2] - scene.target_com()[:2]
+            assert np.dot(offset, toward) > 0, "the occluder stands on the camera's side"
+            # everything came to rest: another second of physics moves nothing
+            before = scene.data.qpos.copy()
+            scene.settle(max_seconds=1.0)
+            assert np.abs(scene.data.qpos - before).max() < 2e-3
+    assert kept >= 3, f"only {kept} of 6 low views kept a YCB occluder"
+
+
+def test_noisy_observation_keeps_only_valid_target_pixels_near_the_surface(ycb):
+    from sim.noise import DepthNoiseConfig
+
+    ycb(["006_mustard_bottle"])
+    scene = settled_scene("006_mustard_bottle", seed=2, primitive_occluders=False)
+    look_at_target(scene, distance=0.6)
+    with SceneRenderer(scene, RenderConfig(rgb_size=(240, 320))) as renderer:
+        clean = observe(scene, renderer)
+        noisy = observe(scene, renderer, noise=DepthNoiseConfig(), rng=np.random.default_rng(0))
+    assert 0.5 * len(clean.partial_world) < len(noisy.partial_world) < len(clean.partial_world)
+    rows, cols = noisy.pixels.T
+    assert (noisy.depth[rows, cols] > 0).all() and noisy.target_mask[rows, cols].all()
+    a, T = scene.target_asset, scene.target_transform()
+    d = point_to_mesh_distance(noisy.partial_world, transform_points(T, a.surface_vertices), a.surface_faces)
+    sigma = DepthNoiseConfig().sigma(0.6)
+    assert 0.3 * sigma < np.median(d) < 3 * sigma
+    with pytest.raises(ValueError, match="rng"):
+        observe(scene, renderer, noise=DepthNoiseConfig())

@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise AssetError(f"--from {source}: not a folder")
         results = install_objects(entries, source, _config(args), workers=args.workers, force=args.force)
     except (AssetError, KeyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {exc.args[0] if isinstance(exc, KeyError) else exc}", file=sys.stderr)
         return 2 if isinstance(exc, DownloadError) else 1
     failed = [k for k, r in results.items() if isinstance(r, Exception)]
     for k in failed:

@@ -21,6 +21,9 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 
 def cache_root() -> Path:
     if env := os.environ.get("HGAC_CACHE_DIR"):
@@ -64,6 +67,9 @@ def atomic_path(final: Path):
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        with open(tmp_path, "rb+") as fh:
+            os.fsync(fh.fileno())  # complete on disk before it gets its final name
+        os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; caches may be shared
         os.replace(tmp_path, final)
     finally:
         if tmp_path.exists():

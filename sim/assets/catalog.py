@@ -1,7 +1,8 @@
 """The catalog of YCB-Video objects: ids, names, published masses and the paper's split.
 
-The data lives in ``assets/ycb/catalog.json`` at the top of the repository (override the path
-with ``HGAC_YCB_CATALOG``). Masses are the YCB published masses in kilograms; ``split`` is the
+The data lives in ``assets/ycb/catalog.json`` at the top of the repository; the package ships
+it as ``sim/assets/catalog.json`` (a link to that file in a checkout, a copy in a wheel).
+``HGAC_YCB_CATALOG`` overrides the path. Masses are the YCB published masses in kilograms; ``split`` is the
 HGACNet paper's YCB-Complete split: ``unknown`` objects are held out from training.
 """
 
@@ -14,8 +15,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_CATALOG_PATH = REPO_ROOT / "assets" / "ycb" / "catalog.json"
+DEFAULT_CATALOG_PATH = Path(__file__).with_name("catalog.json")
 
 SPLITS = ("known", "unknown")
 

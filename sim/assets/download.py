@@ -6,6 +6,7 @@ download fails fast and says how to import meshes from a local folder instead.
 
 from __future__ import annotations
 
+import http.client
 import shutil
 import tarfile
 import tempfile
@@ -38,7 +39,7 @@ def download_archive(key: str, dest_root: Path, base_url: str = YCB_BASE_URL, ti
             with urllib.request.urlopen(url, timeout=timeout_s) as resp, atomic_path(archive) as tmp:
                 with open(tmp, "wb") as fh:
                     shutil.copyfileobj(resp, fh)
-        except (urllib.error.URLError, TimeoutError, ConnectionError, OSError) as exc:
+        except (urllib.error.URLError, http.client.HTTPException, TimeoutError, OSError) as exc:
             raise DownloadError(f"could not download {url}: {exc}\n{OFFLINE_HINT}") from exc
     with tempfile.TemporaryDirectory(dir=dest_root) as tmpdir:
         try:

@@ -278,6 +278,7 @@ def import_object(
             "import_seconds": round(time.perf_counter() - t0, 2),
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+        os.chmod(tmp, 0o755)  # mkdtemp makes 0700
         old = None
         if final.exists():
             old = install_root / f".{entry.key}.old.{os.getpid()}"
