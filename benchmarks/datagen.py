@@ -1,6 +1,6 @@
 """Data-generation throughput against the pure render time of the same views.
 
-    python -m benchmarks.datagen [--objects KEY ...] [--samples N] [--out DIR]
+    python -m benchmarks.datagen [--objects KEY ...] [--samples N] [--json FILE]
 
 For each sample the generator's full cost (settling, occluder search, rendering, noise,
 back-projection, resampling, ground-truth sampling, compressed write) is timed, then the scene,
@@ -12,20 +12,20 @@ side. Scene compilation, paid once per object, is reported apart.
 from __future__ import annotations
 
 import argparse
+import io
 import json
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 
-def run(objects: list[str], samples: int, out: Path) -> dict:
+def run(objects: list[str], samples: int) -> dict:
     from sim.assets import load_catalog
     from sim.generate import GenerateConfig, SampleTask, SampleWriter, occluder_pool
 
     catalog = load_catalog()
-    config = GenerateConfig(out=out, objects=tuple(objects), samples_per_object=samples)
+    config = GenerateConfig(out=Path("unused"), objects=tuple(objects), samples_per_object=samples)
     writer = SampleWriter(config)
     rows = []
     for key in objects:
@@ -38,7 +38,8 @@ def run(objects: list[str], samples: int, out: Path) -> dict:
         gen, floor = [], []
         for i in range(samples):
             t0 = time.perf_counter()
-            writer.write(SampleTask(key, ci, i, pool))
+            sample = writer.make_sample(SampleTask(key, ci, i, pool))
+            np.savez_compressed(io.BytesIO(), **sample)  # the write, minus the disk
             gen.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             renderer.rgb(), renderer.depth(), renderer.segmentation()
@@ -60,11 +61,9 @@ def main(argv=None) -> int:
     p.add_argument("--objects", nargs="*", default=["003_cracker_box", "006_mustard_bottle", "025_mug",
                                                      "035_power_drill", "011_banana"])
     p.add_argument("--samples", type=int, default=10)
-    p.add_argument("--out", type=Path, default=None, help="where samples go (default: a temporary folder)")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     a = p.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
-        res = run(a.objects, a.samples, a.out or Path(tmp))
+    res = run(a.objects, a.samples)
     print(f"{'object':<24}{'compile s':>10}{'generate ms':>13}{'render ms':>11}{'ratio':>8}")
     for r in res["rows"]:
         print(f"{r['object']:<24}{r['compile_s']:>10.2f}{r['generate_s'] * 1e3:>13.1f}"

@@ -35,3 +35,17 @@ def ycb():
 def ycb_all():
     """Require all 21 objects (for module- or session-scoped fixtures)."""
     _require_ycb()
+
+
+SMALL_DATASET_OBJECTS = ("061_foam_brick", "009_gelatin_box", "004_sugar_box")
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory, ycb_all):
+    """A tiny dataset made by the project's generator: 5 samples each of two known objects and one
+    unknown object (004_sugar_box), seed 0. Shared by every test of the session; do not modify it."""
+    from sim.generate import GenerateConfig, generate
+
+    out = tmp_path_factory.mktemp("small_dataset")
+    generate(GenerateConfig(out=out, objects=SMALL_DATASET_OBJECTS, samples_per_object=5, seed=0), progress=False)
+    return out

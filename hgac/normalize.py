@@ -1,0 +1,64 @@
+"""Normalisation of clouds into the network's frame, and the reference metric convention.
+
+Two different things, kept apart on purpose:
+
+* **Network frame** (:func:`partial_frame`): at inference time there is no complete cloud, so
+  inputs are normalised by statistics of the *partial* cloud alone: centred on its centroid and
+  divided by its largest distance from that centroid. Training applies the same rule (to the
+  partial and, with the same centre and scale, to the ground truth), and a completion is mapped
+  back to metres with :meth:`Similarity.invert`. The complete object generally extends beyond the
+  unit ball in this frame (the unseen side), which the network learns.
+* **Metric frame** (:func:`reference_frame`): the reference codes (XMFNet, EGIInet) report
+  Chamfer distance and F-Score on clouds centred on the *complete* cloud's centroid and scaled
+  so that it fits the unit ball. Evaluation maps prediction and ground truth into that frame
+  before computing "CD x 10^-3" and "F-Score@0.001".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """Per-cloud translation + isotropic scale: ``normalised = (points - center) / scale``.
+
+    ``center`` is ``[B, 1, 3]`` and ``scale`` ``[B, 1, 1]``, in the units of the input (metres).
+    """
+
+    center: Tensor
+    scale: Tensor
+
+    def apply(self, points: Tensor) -> Tensor:
+        return (points - self.center) / self.scale
+
+    def invert(self, points: Tensor) -> Tensor:
+        return points * self.scale + self.center
+
+    def to(self, device: torch.device | str) -> Similarity:
+        return Similarity(self.center.to(device), self.scale.to(device))
+
+
+def _frame(points: Tensor, name: str) -> Similarity:
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape [B, N, 3], got {tuple(points.shape)}")
+    if points.shape[1] == 0:
+        raise ValueError(f"{name} is empty (N = 0)")
+    if not bool(torch.isfinite(points).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+    center = points.mean(dim=1, keepdim=True)
+    scale = (points - center).norm(dim=-1).amax(dim=1).clamp_min(1e-9)[:, None, None]
+    return Similarity(center, scale)
+
+
+def partial_frame(partial: Tensor) -> Similarity:
+    """The network frame of a batch of partial clouds ``[B, N, 3]`` (see the module docstring)."""
+    return _frame(partial, "partial")
+
+
+def reference_frame(complete: Tensor) -> Similarity:
+    """The reference codes' metric frame: the complete cloud ``[B, M, 3]`` centred and in the unit ball."""
+    return _frame(complete, "complete")
