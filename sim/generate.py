@@ -3,7 +3,7 @@
     python -m sim.generate --out DIR [--objects KEY ...] [--samples-per-object N] [--seed S] [--workers W]
 
 Each sample is one settled pose of one YCB object seen by one camera (sometimes behind an
-occluder): a 224x224 RGB image, the partial cloud back-projected from the (optionally noisy)
+occluder): a 224x224 RGB crop around the object, the partial cloud back-projected from the (optionally noisy)
 depth of the object's visible pixels, a ground-truth complete cloud sampled on the mesh at
 the same pose, and the camera and object poses. The format is specified in
 ``docs/dataset.md``.
