@@ -7,19 +7,41 @@ Contents (a ``torch.save`` dict):
     format_version   1
     model_name       named config it was built from (e.g. "hgacnet-cpu"), or None
     model_config     HGACNetConfig.to_dict()
-    model_state      state_dict()
+    model_state      state_dict(), without the frozen image encoder's tensors when image_encoder
+                     says they were left out
+    image_encoder    None (no image branch) or a dict: ``included`` (bool), ``fingerprint``
+                     (SwinImageEncoder.fingerprint() of the saved model), ``prefix`` of its state-dict
+                     keys, and when left out, ``source``: how load_model rebuilds it, either
+                     {"kind": "seed", "seed": S} (the model was built by create_model(config, seed=S))
+                     or {"kind": "file", "path": P, "sha256": H, "size": N} (config.image_weights_path)
     training         optional dict: epoch, step, optimizer/scheduler state, RNG states,
                      data fingerprint, train arguments, metrics (trainer-defined)
     hgac_version     package version that wrote it
+
+Leaving out the frozen image encoder (``save_checkpoint(..., frozen_encoder="auto")``, the default): a frozen
+Swin-T is 27.5M parameters (~110 MB) that training never changes, so when its weights can be rebuilt exactly,
+from the weights file named in the config (its sha256 is stored) or from the seed the whole model was
+initialised with (``model_seed``), only that recipe and the encoder fingerprint are stored. ``load_model``
+rebuilds the encoder and refuses (:class:`CheckpointError`) when the file is missing or differs, or when the
+rebuilt encoder's fingerprint is not the saved one. An encoder that cannot be rebuilt (random weights without a
+seed, hub weights, a trainable encoder) stays in the file. Old checkpoints without ``image_encoder`` read as
+before (everything included).
+
+RNG helpers for exact resumption: :func:`capture_rng_state` / :func:`restore_rng_state` (torch CPU, CUDA when
+initialised, numpy's global RNG, python's ``random``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+import random
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -33,17 +55,113 @@ class CheckpointError(ValueError):
     """A checkpoint is missing, corrupt, of another format, or does not match the requested model."""
 
 
+ENCODER_ATTR = "image_encoder"
+FROZEN_ENCODER_MODES = ("auto", "include", "exclude")
+_SEED_CHECKED: dict[tuple[str, int], str] = {}  # (config json, seed) -> fingerprint of the rebuilt encoder
+_FILE_HASHES: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha256
+
+
+def default_file_mode() -> int:
+    """``0o666`` minus the process umask: the mode ``open()`` would give a new file."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 of a file (cached per path, size and modification time within the process)."""
+    path = Path(path)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _FILE_HASHES:
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        _FILE_HASHES[key] = h.hexdigest()
+    return _FILE_HASHES[key]
+
+
+def _frozen_encoder(model: nn.Module) -> nn.Module | None:
+    enc = getattr(model, ENCODER_ATTR, None)
+    if enc is None or not getattr(enc, "frozen", False) or not hasattr(enc, "fingerprint"):
+        return None
+    return enc
+
+
+def _seed_rebuilds_encoder(config_dict: dict, seed: int, fingerprint: str) -> bool:
+    """Whether ``create_model(config, seed=seed)`` gives an encoder with ``fingerprint`` (checked once per process)."""
+    import json
+
+    from hgac.models import create_model
+
+    key = (json.dumps(config_dict, sort_keys=True), int(seed))
+    if key not in _SEED_CHECKED:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rebuilt = create_model(config_dict, seed=int(seed))
+        enc = _frozen_encoder(rebuilt)
+        _SEED_CHECKED[key] = enc.fingerprint() if enc is not None else ""
+    return _SEED_CHECKED[key] == fingerprint
+
+
+def _encoder_recipe(model: nn.Module, config_dict: dict, model_seed: int | None) -> tuple[dict | None, str]:
+    """(source dict or None, why not) for rebuilding the model's frozen image encoder without its weights."""
+    enc = _frozen_encoder(model)
+    if enc is None:
+        return None, "the model has no frozen image encoder"
+    source = str(getattr(enc, "weights_source", ""))
+    if source.startswith("file:"):
+        weights = config_dict.get("image_weights_path")
+        if not weights or not Path(weights).is_file():
+            return None, f"its weights file {weights!r} is not readable"
+        return {"kind": "file", "path": str(weights), "sha256": file_sha256(weights),
+                "size": Path(weights).stat().st_size}, ""
+    if source == "random":
+        if model_seed is None:
+            return None, "it has random weights and no model_seed was given"
+        if not _seed_rebuilds_encoder(config_dict, model_seed, enc.fingerprint()):
+            return None, f"create_model(config, seed={model_seed}) does not rebuild the same encoder"
+        return {"kind": "seed", "seed": int(model_seed)}, ""
+    return None, f"its weights come from {source!r}, which this machine may not reach again"
+
+
 def save_checkpoint(path: str | Path, model: nn.Module, config_dict: dict, model_name: str | None = None,
-                    training: dict | None = None) -> Path:
-    """Write a checkpoint atomically; returns its path."""
+                    training: dict | None = None, *, model_seed: int | None = None,
+                    frozen_encoder: str = "auto") -> Path:
+    """Write a checkpoint atomically; returns its path.
+
+    ``frozen_encoder``: ``"auto"`` leaves the frozen image encoder's weights out when they can be rebuilt (from
+    the config's weights file, or from ``model_seed``: the seed the model was built with,
+    ``create_model(config, seed=model_seed)``), ``"include"`` always stores them, ``"exclude"`` raises
+    :class:`CheckpointError` when they cannot be rebuilt. See the module docstring.
+    """
+    if frozen_encoder not in FROZEN_ENCODER_MODES:
+        raise ValueError(f"frozen_encoder must be one of {FROZEN_ENCODER_MODES}, got {frozen_encoder!r}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    state = model.state_dict()
+    enc = _frozen_encoder(model)
+    encoder_info = None
+    if enc is not None:
+        prefix = ENCODER_ATTR + "."
+        encoder_info = {"included": True, "fingerprint": enc.fingerprint(), "prefix": prefix}
+        if frozen_encoder != "include":
+            recipe, why = _encoder_recipe(model, config_dict, model_seed)
+            if recipe is None and frozen_encoder == "exclude":
+                raise CheckpointError(f"cannot leave the frozen image encoder out of {path}: {why}")
+            if recipe is not None:
+                state = {k: v for k, v in state.items() if not k.startswith(prefix)}
+                encoder_info.update(included=False, source=recipe)
+    elif frozen_encoder == "exclude":
+        raise CheckpointError(f"cannot leave the frozen image encoder out of {path}: the model has none")
     payload = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "model_name": model_name,
         "model_config": config_dict,
-        "model_state": model.state_dict(),
+        "model_state": state,
+        "image_encoder": encoder_info,
         "training": training,
         "hgac_version": hgac.__version__,
     }
@@ -53,6 +171,7 @@ def save_checkpoint(path: str | Path, model: nn.Module, config_dict: dict, model
             torch.save(payload, fh)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, default_file_mode())  # mkstemp creates 0600; give the file the umask's usual mode
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -77,16 +196,52 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return payload
 
 
+def _build_for_checkpoint(path: Path, payload: dict, image_weights: str | Path | None) -> nn.Module:
+    """The model a checkpoint describes, with its frozen image encoder rebuilt when the file leaves it out."""
+    from hgac.models import create_model
+
+    config = dict(payload["model_config"])
+    info = payload.get("image_encoder") or {}
+    source = info.get("source") if info and not info.get("included", True) else None
+    with warnings.catch_warnings():
+        # a checkpoint's random frozen encoder is intended; its weights come from the file or from the seed
+        warnings.filterwarnings("ignore", message="SwinImageEncoder: no image-encoder weights given")
+        if source is None:
+            if image_weights is not None and config.get("image_weights_path"):
+                config["image_weights_path"] = str(image_weights)
+            return create_model(config, seed=0)  # every tensor is then overwritten by the checkpoint's
+        if source.get("kind") == "seed":
+            return create_model(config, seed=int(source["seed"]))
+        if source.get("kind") == "file":
+            weights = Path(image_weights) if image_weights is not None else Path(source["path"])
+            hint = (f"checkpoint {path} leaves out its frozen image encoder, whose weights come from the file "
+                    f"{source['path']!r} (sha256 {source['sha256'][:16]}..., {source.get('size')} bytes)")
+            if not weights.is_file():
+                raise CheckpointError(f"{hint}; no such file at {str(weights)!r}: pass "
+                                      "load_model(..., image_weights=PATH) to that file")
+            digest = file_sha256(weights)
+            if digest != source["sha256"]:
+                raise CheckpointError(f"{hint}; {str(weights)!r} has sha256 {digest[:16]}..., another file")
+            config["image_weights_path"] = str(weights)
+            return create_model(config, seed=0)
+        raise CheckpointError(f"checkpoint {path} leaves out its frozen image encoder with an unknown recipe "
+                              f"{source!r}")
+
+
 def load_model(path: str | Path, expected: str | dict | None = None, device: str | torch.device = "cpu",
-               ) -> tuple[nn.Module, dict[str, Any]]:
+               *, image_weights: str | Path | None = None) -> tuple[nn.Module, dict[str, Any]]:
     """Build the model a checkpoint describes and load its weights.
 
     ``expected`` (a config name or dict) makes a checkpoint of another config fail with a clear
     :class:`CheckpointError` listing the differing fields, instead of a shape-mismatch traceback.
+    ``image_weights``: where the image encoder's weights file is now, when not at the path the config names.
+    A checkpoint that leaves out its frozen image encoder gets it rebuilt (module docstring); the rebuilt (or
+    loaded) encoder's fingerprint must equal the saved one, else :class:`CheckpointError`.
     Returns the model (in eval mode, on ``device``) and the checkpoint dict.
     """
-    from hgac.models import create_model, resolve_config
+    from hgac.models import resolve_config
 
+    path = Path(path)
     payload = read_checkpoint(path)
     config = payload["model_config"]
     if expected is not None:
@@ -96,9 +251,54 @@ def load_model(path: str | Path, expected: str | dict | None = None, device: str
             details = ", ".join(f"{k}: checkpoint {config.get(k)!r} vs expected {want.get(k)!r}" for k in diff[:8])
             raise CheckpointError(f"checkpoint {path} (config {payload.get('model_name')!r}) does not match "
                                   f"{expected if isinstance(expected, str) else 'the expected config'}: {details}")
-    model = create_model(config)
-    missing, unexpected = model.load_state_dict(payload["model_state"], strict=False)
+    try:
+        model = _build_for_checkpoint(path, payload, image_weights)
+    except CheckpointError:
+        raise
+    except (ValueError, RuntimeError) as exc:  # e.g. the config's image weights file is gone
+        raise CheckpointError(f"cannot rebuild the model of checkpoint {path}: {exc}") from exc
+    restore_model_state(model, payload, path)
+    return model.to(device).eval(), payload
+
+
+def restore_model_state(model: nn.Module, payload: dict[str, Any], path: str | Path = "checkpoint") -> None:
+    """Load a checkpoint dict's weights into an already built ``model`` of its config.
+
+    When the checkpoint leaves out the frozen image encoder, ``model`` must already hold the rebuilt one (e.g.
+    ``create_model(config, seed=S)``); either way the model's encoder fingerprint must equal the saved one.
+    Raises :class:`CheckpointError` on missing / unexpected keys or a fingerprint mismatch.
+    """
+    info = payload.get("image_encoder") or {}
+    left_out = info.get("prefix", ENCODER_ATTR + ".") if info and not info.get("included", True) else None
+    try:
+        missing, unexpected = model.load_state_dict(payload["model_state"], strict=False)
+    except RuntimeError as exc:  # shape mismatch
+        raise CheckpointError(f"checkpoint {path} does not fit the model: {exc}") from exc
+    if left_out is not None:
+        missing = [k for k in missing if not k.startswith(left_out)]
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {path} does not fit its own config: missing {missing[:5]}, "
                               f"unexpected {unexpected[:5]}")
-    return model.to(device).eval(), payload
+    enc = _frozen_encoder(model)
+    if info.get("fingerprint") and (enc is None or enc.fingerprint() != info["fingerprint"]):
+        got = enc.fingerprint() if enc is not None else None
+        raise CheckpointError(f"checkpoint {path}: the image encoder rebuilt here has fingerprint {got!r}, the "
+                              f"checkpoint was saved with {info['fingerprint']!r} (other weights or other model code)")
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """The global RNG states: torch CPU, CUDA (all devices, when CUDA is initialised), numpy, python ``random``."""
+    state: dict[str, Any] = {"torch": torch.random.get_rng_state(), "numpy": np.random.get_state(),  # noqa: NPY002
+                             "python": random.getstate()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state` (a CUDA state is restored only where CUDA is available)."""
+    torch.random.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])  # noqa: NPY002 - the legacy global RNG is the state to restore
+    random.setstate(state["python"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

@@ -1,0 +1,567 @@
+"""Training of HGACNet (and its ablations / baselines) on a YCB-Complete-style dataset.
+
+    python -m hgac.train --data DIR --config hgacnet-cpu [--per-object] [--epochs 20] [--out runs/x] [--resume]
+
+Everything the command does is set by :class:`TrainConfig`; the CLI is generated from its fields (one flag per
+field, ``--lr-milestones`` for ``lr_milestones`` and so on). See ``docs/training.md``.
+
+* Loss: :func:`hgac.losses.total_loss` (0.8 L_CD2 + 0.2 C-Loss), computed in the network frame:
+  :func:`hgac.normalize.partial_frame` of the partial cloud, the ground truth mapped by the same similarity.
+* Adam; lr 1e-3 by default, decayed x ``lr_gamma`` at ``lr_milestones`` (fractions of the total number of steps:
+  0.125, 0.2, 0.3, 0.5 are the paper's epochs 50, 80, 120, 200 of 400), stepped per optimizer step.
+* Batches: a permutation of the training split per epoch drawn from ``(seed, epoch)`` alone; the last partial
+  batch is kept unless it has a single sample while C-Loss is active (InfoNCE needs two).
+* Validation on the test split after every epoch: Chamfer ``L_CD2`` in the network frame (and in mm^2 after
+  mapping back to metres), in ``OUT/metrics.jsonl`` with one record per training step.
+* Checkpoints (:mod:`hgac.checkpoint`): ``OUT/last.pt`` after every epoch and every ``checkpoint_every`` steps,
+  with the optimizer, scheduler, RNG states and the position in the epoch, so ``--resume`` continues exactly;
+  ``OUT/best.pt`` (lowest validation CD, weights only). The frozen image encoder is left out of both when it can
+  be rebuilt (from the seed or the weights file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import types
+import typing
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from hgac.checkpoint import (
+    CheckpointError,
+    capture_rng_state,
+    default_file_mode,
+    read_checkpoint,
+    restore_model_state,
+    restore_rng_state,
+    save_checkpoint,
+)
+from hgac.data.ycb_complete import OBJECT_SPLITS, YCBCompleteDataset
+from hgac.features import CachedImageFeatures
+from hgac.losses import total_loss
+from hgac.models import HGACNetConfig, create_model, resample_partial, resolve_config
+from hgac.normalize import partial_frame
+from hgac.ops import chamfer_distance
+
+__all__ = [
+    "LR_SCHEDULES",
+    "PAPER_MILESTONES",
+    "TRAJECTORY_FIELDS",
+    "RunSummary",
+    "TrainConfig",
+    "build_model",
+    "build_parser",
+    "config_from_args",
+    "data_fingerprint",
+    "epoch_batches",
+    "evaluate",
+    "main",
+    "model_config_for",
+    "read_metrics",
+    "train",
+]
+
+LR_SCHEDULES = ("step", "constant")
+PAPER_MILESTONES = (0.125, 0.2, 0.3, 0.5)  # the paper's epochs 50, 80, 120, 200 of ~400
+METRICS = "metrics.jsonl"
+LAST, BEST = "last.pt", "best.pt"
+
+
+def _opt(default: Any, help: str, **argparse_kwargs: Any) -> Any:  # noqa: A002 - argparse's name
+    """A dataclass field with its CLI help (and extra argparse settings) in the metadata."""
+    meta = {"help": help, **argparse_kwargs}
+    if isinstance(default, (dict, list, tuple)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of a training run (the CLI of ``python -m hgac.train`` maps 1:1 to these fields)."""
+
+    data: Path = _opt(None, "dataset folder made by `python -m sim.generate` (holds dataset.json)", required=True)
+    config: str = _opt("hgacnet-cpu", "named model config (hgac.models.list_models())")
+    model_overrides: dict[str, Any] = _opt({}, "JSON object of HGACNetConfig fields to change, e.g. "
+                                               "'{\"decoder_branches\": 2}'")
+    objects: tuple[str, ...] = _opt((), "catalog keys to train on (none: every object of the dataset)")
+    object_split: str | None = _opt(None, "keep only the paper's 'known' or 'unknown' objects",
+                                    choices=OBJECT_SPLITS)
+    frame: str = _opt("world", "frame the clouds are given to the model in: the dataset's z-up 'world' or the "
+                                "OpenCV 'camera' frame (partial_frame removes translation and scale, not rotation)",
+                      choices=("world", "camera"))
+    per_object: bool = _opt(False, "train one model per object (class-specific, as the paper) into OUT/<key>/")
+    epochs: int = _opt(20, "epochs (the paper's YCB-Complete protocol: 20)")
+    batch_size: int = _opt(32, "batch size (paper: 32)")
+    lr: float = _opt(1e-3, "initial Adam learning rate (references: 1e-3; the paper prints 0.1)")
+    lr_schedule: str = _opt("step", "'step': x lr_gamma at each milestone; 'constant'", choices=LR_SCHEDULES)
+    lr_milestones: tuple[float, ...] = _opt(PAPER_MILESTONES, "step-decay milestones as fractions of all "
+                                                              "training steps (0.125 0.2 0.3 0.5: the paper's epochs "
+                                                              "50/80/120/200 of 400)")
+    lr_gamma: float = _opt(0.1, "step-decay factor")
+    weight_decay: float = _opt(0.0, "Adam weight decay")
+    seed: int = _opt(0, "seed of the model init (and of a random frozen image encoder), batch order, RNGs")
+    out: Path = _opt(Path("runs/train"), "output folder: last.pt, best.pt, metrics.jsonl (OUT/<key>/ per object)")
+    resume: bool = _opt(False, "continue from OUT/last.pt exactly (refused for another config / data / schedule)")
+    checkpoint_every: int = _opt(0, "also write last.pt every N optimizer steps (0: only at epoch ends)")
+    image_features: Path | None = _opt(None, "feature cache of `python -m hgac.features` (the Swin never runs)")
+    image_weights: Path | None = _opt(None, "image-encoder weights file (sets the config's image_weights_path)")
+    device: str = _opt("cpu", "torch device", choices=("cpu", "cuda"))
+    num_threads: int | None = _opt(None, "torch.set_num_threads (1 is fastest on a busy 2-core machine)")
+    num_workers: int = _opt(0, "DataLoader worker processes")
+    max_steps: int | None = _opt(None, "stop after this many optimizer steps in all (checkpoint kept; the lr "
+                                       "schedule still spans all epochs, so a resumed run continues exactly)")
+    progress: bool = _opt(True, "tqdm progress bar")
+
+    def __post_init__(self) -> None:
+        self.data = Path(self.data) if self.data is not None else None
+        self.out = Path(self.out)
+        self.image_features = Path(self.image_features) if self.image_features is not None else None
+        self.image_weights = Path(self.image_weights) if self.image_weights is not None else None
+        self.objects = tuple(self.objects)
+        self.lr_milestones = tuple(float(m) for m in self.lr_milestones)
+        self.model_overrides = dict(self.model_overrides)
+
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise ValueError(f"TrainConfig: {msg}")
+
+        need(self.data is not None, "data (the dataset folder) is required")
+        need(self.epochs >= 1, f"epochs must be >= 1, got {self.epochs}")
+        need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
+        need(self.lr > 0 and math.isfinite(self.lr), f"lr must be > 0, got {self.lr}")
+        need(self.lr_schedule in LR_SCHEDULES, f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        need(all(0 < m <= 1 for m in self.lr_milestones) and list(self.lr_milestones) == sorted(self.lr_milestones),
+             f"lr_milestones must be increasing fractions in (0, 1], got {self.lr_milestones}")
+        need(0 < self.lr_gamma <= 1, f"lr_gamma must be in (0, 1], got {self.lr_gamma}")
+        need(self.weight_decay >= 0, f"weight_decay must be >= 0, got {self.weight_decay}")
+        need(self.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
+        need(self.max_steps is None or self.max_steps >= 1, f"max_steps must be >= 1, got {self.max_steps}")
+        need(self.num_workers >= 0, f"num_workers must be >= 0, got {self.num_workers}")
+        need(self.num_threads is None or self.num_threads >= 1, f"num_threads must be >= 1, got {self.num_threads}")
+        need(self.object_split in (None, *OBJECT_SPLITS), f"object_split must be one of {OBJECT_SPLITS} or None")
+        need(self.frame in ("world", "camera"), f"frame must be 'world' or 'camera', got {self.frame!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict (paths as strings, tuples as lists)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
+        return out
+
+
+# settings that determine the optimisation trajectory: a resumed run must have the same ones
+TRAJECTORY_FIELDS = ("frame", "epochs", "batch_size", "lr", "lr_schedule", "lr_milestones", "lr_gamma", "weight_decay",
+                     "seed")
+
+
+@dataclass
+class RunSummary:
+    """What one training run (one model) ended with."""
+
+    name: str
+    out: Path
+    step: int
+    epochs_done: int
+    last_loss: float | None
+    val_cd: float | None
+    best_val_cd: float | None
+    best_epoch: int | None
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def _cli_type(hint: Any) -> tuple[Any, bool]:
+    """(base type, optional) of a field's annotation."""
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in args:
+        return next(a for a in args if a is not type(None)), True
+    return hint, False
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of :class:`TrainConfig` (one ``--flag-name`` per field)."""
+    p = argparse.ArgumentParser(prog="python -m hgac.train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        meta = dict(f.metadata)
+        flag = "--" + f.name.replace("_", "-")
+        base, _ = _cli_type(hints[f.name])
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        kw: dict[str, Any] = {"help": meta.pop("help"), **meta}
+        if base is bool:
+            kw.update(action=argparse.BooleanOptionalAction, default=default)
+        elif typing.get_origin(base) is tuple:
+            kw.update(nargs="+", type=typing.get_args(base)[0], default=default)
+        elif typing.get_origin(base) is dict or base is dict:
+            kw.update(type=json.loads, default=default, metavar="JSON")
+        else:
+            kw.update(type=base)
+            if not kw.get("required"):
+                kw["default"] = default
+        p.add_argument(flag, dest=f.name, **kw)
+    return p
+
+
+def config_from_args(argv: Sequence[str] | None = None) -> TrainConfig:
+    return TrainConfig(**vars(build_parser().parse_args(argv)))
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def model_config_for(name: str, overrides: dict[str, Any] | None = None,
+                     image_weights: str | Path | None = None) -> HGACNetConfig:
+    """The model config of a run: a named config, field overrides, and the image-encoder weights file."""
+    overrides = dict(overrides or {})
+    if image_weights is not None:
+        overrides["image_weights_path"] = str(image_weights)
+    return resolve_config(name, **overrides)
+
+
+def build_model(config: HGACNetConfig, seed: int) -> nn.Module:
+    """``create_model(config, seed=seed)``: the seed fixes every initial weight (a random frozen Swin's too)."""
+    return create_model(config, seed=seed)
+
+
+def data_fingerprint(dataset: YCBCompleteDataset) -> str:
+    """sha256 of the dataset's ``dataset.json`` and the sorted relative paths of the dataset's files."""
+    h = hashlib.sha256((dataset.root / "dataset.json").read_bytes())
+    for rel in sorted(str(f.relative_to(dataset.root).as_posix()) for f in dataset.files):
+        h.update(b"\n" + rel.encode())
+    return h.hexdigest()
+
+
+def _derive_seed(*values: int) -> int:
+    return int(np.random.SeedSequence([int(v) for v in values]).generate_state(1)[0])
+
+
+def epoch_batches(n: int, batch_size: int, seed: int, epoch: int, min_last: int = 1) -> list[list[int]]:
+    """The batches (sample indices) of one epoch: a permutation drawn from ``(seed, epoch)`` only, cut into
+    ``batch_size`` pieces; a last piece with fewer than ``min_last`` samples is dropped."""
+    g = torch.Generator().manual_seed(_derive_seed(seed, 1, epoch))
+    perm = torch.randperm(n, generator=g).tolist()
+    batches = [perm[i:i + batch_size] for i in range(0, n, batch_size)]
+    if batches and len(batches[-1]) < min_last:
+        batches.pop()
+    return batches
+
+
+def _worker_init(worker_id: int) -> None:  # DataLoader seeds torch per worker from its generator
+    s = torch.initial_seed() % 2**32
+    np.random.seed(s)  # noqa: NPY002 - the legacy global RNG is what third-party code draws from
+    random.seed(s)
+
+
+def _loader(dataset: Dataset, batches: list[list[int]], seed_tag: tuple[int, ...], num_workers: int) -> DataLoader:
+    g = torch.Generator().manual_seed(_derive_seed(*seed_tag))
+    return DataLoader(dataset, batch_sampler=batches, num_workers=num_workers, worker_init_fn=_worker_init,
+                      generator=g, persistent_workers=False)
+
+
+def _fit_points(partial: Tensor, n: int) -> Tensor:
+    """Resample each cloud to the model's ``num_points`` (FPS if more, duplicates if fewer) when it differs."""
+    if partial.shape[1] == n:
+        return partial
+    return torch.stack([resample_partial(p, n) for p in partial])
+
+
+def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool) -> tuple[dict, Tensor, Any]:
+    """Model outputs, the ground truth in the network frame, and the frame (similarity) of the batch."""
+    partial = _fit_points(batch["partial"].to(device), model.config.num_points)
+    frame = partial_frame(partial)
+    p, gt = frame.apply(partial), frame.apply(batch["complete"].to(device))
+    if model.image_encoder is None:
+        out = model(p)
+    elif cached:
+        out = model(p, image_tokens=tuple(t.to(device) for t in batch["image_tokens"]))
+    else:
+        out = model(p, rgb=batch["rgb"].to(device))
+    return out, gt, frame
+
+
+@torch.no_grad()
+def evaluate(model: nn.Module, dataset: Dataset, batch_size: int = 32, device: str | torch.device = "cpu",
+             cached: bool = False) -> dict[str, float]:
+    """Mean ``L_CD2`` over a dataset, in the network frame (``cd``) and in mm^2 after mapping back (``cd_mm2``)."""
+    device = torch.device(device)
+    was_training = model.training
+    model.eval()
+    total, total_mm2, n = 0.0, 0.0, 0
+    loader = _loader(dataset, [list(range(i, min(i + batch_size, len(dataset))))
+                               for i in range(0, len(dataset), batch_size)], (0, 2), 0)
+    for batch in loader:
+        out, gt, frame = _forward(model, batch, device, cached)
+        cd = chamfer_distance(out["completion"], gt, reduction="none")
+        total += float(cd.sum())
+        total_mm2 += float((cd * frame.scale.reshape(-1) ** 2).sum()) * 1e6
+        n += cd.shape[0]
+    model.train(was_training)
+    return {"cd": total / max(n, 1), "cd_mm2": total_mm2 / max(n, 1), "n": n}
+
+
+def read_metrics(path: str | Path) -> list[dict[str, Any]]:
+    """Records of a ``metrics.jsonl`` (an unreadable last line, from a killed run, is skipped)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
+def _write_metrics(path: Path, records: list[dict[str, Any]]) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.writelines(json.dumps(r) + "\n" for r in records)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, default_file_mode())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _diff(a: dict[str, Any], b: dict[str, Any], keys: Sequence[str] | None = None) -> list[str]:
+    keys = sorted(set(a) | set(b)) if keys is None else keys
+    return [f"{k}: checkpoint {a.get(k)!r} vs now {b.get(k)!r}" for k in keys if a.get(k) != b.get(k)]
+
+
+# ---------------------------------------------------------------------------------------------- one run
+class _Run:
+    """One model's training: state, checkpoints, metrics."""
+
+    def __init__(self, cfg: TrainConfig, objects: Sequence[str] | None, out: Path, name: str,
+                 on_checkpoint: Callable[[Path, dict[str, Any]], None] | None):
+        self.cfg, self.out, self.name, self.on_checkpoint = cfg, out, name, on_checkpoint
+        self.device = torch.device(cfg.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError("--device cuda: CUDA is not available here")
+        self.model_config = model_config_for(cfg.config, cfg.model_overrides, cfg.image_weights)
+        self.train_set = YCBCompleteDataset(cfg.data, split="train", objects=objects, object_split=cfg.object_split,
+                                            frame=cfg.frame)
+        self.val_set = YCBCompleteDataset(cfg.data, split="test", objects=objects, object_split=cfg.object_split,
+                                          frame=cfg.frame)
+        if len(self.train_set) == 0:
+            raise ValueError(f"no training samples for {name} in {cfg.data}")
+        self.data_fingerprint = data_fingerprint(self.train_set)
+        self.cached = cfg.image_features is not None
+        self.model = build_model(self.model_config, cfg.seed).to(self.device)
+        train_data: Dataset = self.train_set
+        val_data: Dataset = self.val_set
+        if self.cached:
+            enc = self.model.image_encoder
+            if enc is None:
+                raise ValueError(f"--image-features: config {cfg.config!r} has no image branch")
+            if not enc.cacheable:
+                raise ValueError("--image-features: the image encoder is trainable (image_fallback='trainable-small'), "
+                                 "its tokens cannot be cached")
+            fp = enc.fingerprint()
+            train_data = CachedImageFeatures(self.train_set, cfg.image_features, fp)
+            val_data = CachedImageFeatures(self.val_set, cfg.image_features, fp) if len(self.val_set) else self.val_set
+        self.train_data, self.val_data = train_data, val_data
+        self.min_last = 2 if self.model_config.closs_active else 1
+        if self.model_config.closs_active and min(cfg.batch_size, len(self.train_set)) < 2:
+            raise ValueError(f"C-Loss needs batches of at least 2 samples; batch_size {cfg.batch_size}, "
+                             f"{len(self.train_set)} training samples")
+        self.steps_per_epoch = len(epoch_batches(len(self.train_set), cfg.batch_size, cfg.seed, 0, self.min_last))
+        self.total_steps = self.steps_per_epoch * cfg.epochs
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        milestones = (sorted({max(1, round(m * self.total_steps)) for m in cfg.lr_milestones})
+                      if cfg.lr_schedule == "step" else [])
+        self.milestones = milestones
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, milestones=milestones,
+                                                              gamma=cfg.lr_gamma)
+        self.epoch, self.batch_in_epoch, self.step = 0, 0, 0
+        self.best_val_cd: float | None = None
+        self.best_epoch: int | None = None
+        self.val_cd: float | None = None
+        self.last_loss: float | None = None
+        self.trajectory = {k: cfg.to_dict()[k] for k in TRAJECTORY_FIELDS}
+        self.trajectory["cached_image_features"] = self.cached
+
+    # ------------------------------------------------------------------ checkpoints
+    def _training_state(self, full: bool) -> dict[str, Any]:
+        state = {"frame": self.cfg.frame, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch, "step": self.step,
+                 "steps_per_epoch": self.steps_per_epoch, "total_steps": self.total_steps,
+                 "data_fingerprint": self.data_fingerprint, "objects": list(self.train_set.objects),
+                 "train_config": self.cfg.to_dict(), "trajectory": self.trajectory, "val_cd": self.val_cd,
+                 "best_val_cd": self.best_val_cd, "best_epoch": self.best_epoch, "model_seed": self.cfg.seed}
+        if full:
+            state.update(optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
+                         rng=capture_rng_state(), last_loss=self.last_loss)
+        return state
+
+    def _save(self, name: str, full: bool = True) -> Path:
+        path = save_checkpoint(self.out / name, self.model, self.model_config.to_dict(), self.cfg.config,
+                               training=self._training_state(full), model_seed=self.cfg.seed)
+        if name == LAST and self.on_checkpoint is not None:
+            self.on_checkpoint(path, {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch})
+        return path
+
+    def resume(self) -> bool:
+        """Restore OUT/last.pt; False when there is none (the run starts from scratch)."""
+        path = self.out / LAST
+        if not path.is_file():
+            return False
+        payload = read_checkpoint(path, map_location="cpu")
+        training = payload.get("training") or {}
+        want = self.model_config.to_dict()
+        problems = []
+        if payload.get("model_name") != self.cfg.config:
+            problems.append(f"model config name: checkpoint {payload.get('model_name')!r} vs now {self.cfg.config!r}")
+        problems += _diff(payload.get("model_config") or {}, want)
+        if problems:
+            raise CheckpointError(f"--resume: {path} was trained with another model config: " + "; ".join(problems[:8]))
+        if training.get("data_fingerprint") != self.data_fingerprint:
+            raise CheckpointError(f"--resume: {path} was trained on other data (data fingerprint "
+                                  f"{str(training.get('data_fingerprint'))[:16]}... vs {self.data_fingerprint[:16]}... "
+                                  f"for {self.cfg.data}, objects {list(self.train_set.objects)}; checkpoint objects "
+                                  f"{training.get('objects')})")
+        diffs = _diff(training.get("trajectory") or {}, self.trajectory, list(self.trajectory))
+        if diffs:
+            raise CheckpointError(f"--resume: {path} was trained with other settings, so it cannot continue exactly: "
+                                  + "; ".join(diffs) + " (use another --out to start a new run)")
+        if "optimizer" not in training:
+            raise CheckpointError(f"--resume: {path} holds no optimizer state (a weights-only checkpoint)")
+        restore_model_state(self.model, payload, path)
+        self.optimizer.load_state_dict(training["optimizer"])
+        self.scheduler.load_state_dict(training["scheduler"])
+        restore_rng_state(training["rng"])
+        self.epoch, self.batch_in_epoch, self.step = training["epoch"], training["batch_in_epoch"], training["step"]
+        self.best_val_cd, self.best_epoch = training.get("best_val_cd"), training.get("best_epoch")
+        self.val_cd, self.last_loss = training.get("val_cd"), training.get("last_loss")
+        # metrics written after the checkpoint (by the run that was killed) are dropped: they will be redone
+        records = read_metrics(self.out / METRICS)
+        kept = [r for r in records if (r.get("kind") == "train" and r.get("step", 0) <= self.step)
+                or (r.get("kind") == "val" and r.get("epoch", 0) < self.epoch)]
+        _write_metrics(self.out / METRICS, kept)
+        return True
+
+    # ------------------------------------------------------------------ loop
+    def _log(self, record: dict[str, Any]) -> None:
+        with open(self.out / METRICS, "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+
+    def _validate(self) -> None:
+        if len(self.val_set) == 0:
+            self.val_cd = None
+            return
+        m = evaluate(self.model, self.val_data, self.cfg.batch_size, self.device, self.cached)
+        self.val_cd = m["cd"]
+        self._log({"kind": "val", "epoch": self.epoch, "step": self.step, **m})
+        if self.best_val_cd is None or m["cd"] < self.best_val_cd:
+            self.best_val_cd, self.best_epoch = m["cd"], self.epoch
+
+    def _end_epoch(self) -> None:
+        self._validate()
+        improved = self.best_epoch == self.epoch and self.val_cd is not None
+        self.epoch, self.batch_in_epoch = self.epoch + 1, 0
+        if improved:  # before last.pt: a run killed in between redoes this epoch and rewrites best.pt
+            self._save(BEST, full=False)
+        self._save(LAST)
+
+    def run(self) -> RunSummary:
+        cfg = self.cfg
+        self.out.mkdir(parents=True, exist_ok=True)
+        resumed = cfg.resume and self.resume()
+        if not resumed:
+            if (self.out / LAST).exists():
+                raise CheckpointError(f"{self.out} already holds a run ({LAST}): pass --resume to continue it, or "
+                                      "choose another --out")
+            random.seed(cfg.seed)
+            np.random.seed(cfg.seed % 2**32)  # noqa: NPY002 - the global RNG, saved in checkpoints
+            torch.manual_seed(cfg.seed)
+            _write_metrics(self.out / METRICS, [])
+        (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
+        self.model.train()
+        stop = cfg.max_steps is not None and self.step >= cfg.max_steps
+        while self.epoch < cfg.epochs and not stop:
+            batches = epoch_batches(len(self.train_set), cfg.batch_size, cfg.seed, self.epoch, self.min_last)
+            loader = _loader(self.train_data, batches[self.batch_in_epoch:], (cfg.seed, 3, self.epoch,
+                                                                                self.batch_in_epoch), cfg.num_workers)
+            bar = tqdm(total=len(batches), initial=self.batch_in_epoch, disable=not cfg.progress, leave=False,
+                       desc=f"{self.name} epoch {self.epoch + 1}/{cfg.epochs}", dynamic_ncols=True)
+            for batch in loader:
+                lr = self.optimizer.param_groups[0]["lr"]
+                out, gt, _ = _forward(self.model, batch, self.device, self.cached)
+                losses = total_loss(out, gt, self.model_config)
+                loss = losses["loss"]
+                if not bool(torch.isfinite(loss)):
+                    raise FloatingPointError(f"{self.name}: loss is {float(loss)} at step {self.step + 1} (lr {lr:g}): "
+                                             "training diverged; lower --lr")
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                self.scheduler.step()
+                self.step += 1
+                self.batch_in_epoch += 1
+                self.last_loss = float(loss.detach())
+                record = {"kind": "train", "epoch": self.epoch, "step": self.step, "lr": lr,
+                          **{k: float(v.detach()) for k, v in losses.items()}}
+                self._log(record)
+                bar.update(1)
+                bar.set_postfix(loss=f"{record['loss']:.4g}", cd=f"{record['cd']:.4g}")
+                stop = cfg.max_steps is not None and self.step >= cfg.max_steps
+                at_end = self.batch_in_epoch >= len(batches)
+                if not at_end and (stop or (cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0)):
+                    self._save(LAST)
+                if stop:
+                    break
+            bar.close()
+            if self.batch_in_epoch >= len(batches):
+                self._end_epoch()
+        return RunSummary(self.name, self.out, self.step, self.epoch, self.last_loss, self.val_cd, self.best_val_cd,
+                          self.best_epoch)
+
+
+def train(cfg: TrainConfig, *, on_checkpoint: Callable[[Path, dict[str, Any]], None] | None = None,
+          ) -> list[RunSummary]:
+    """Run the training ``cfg`` describes: one model on the selected objects, or one per object (``per_object``).
+
+    ``on_checkpoint(path, {"step", "epoch", "batch_in_epoch"})`` is called after every ``last.pt`` write.
+    Returns one :class:`RunSummary` per model.
+    """
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    if cfg.per_object:
+        keys = YCBCompleteDataset(cfg.data, split="all", objects=cfg.objects or None,
+                                  object_split=cfg.object_split).objects
+        return [_Run(cfg, [k], cfg.out / k, k, on_checkpoint).run() for k in keys]
+    return [_Run(cfg, list(cfg.objects) or None, cfg.out, "all", on_checkpoint).run()]
+
+
+def main(argv: Sequence[str] | None = None) -> list[RunSummary]:
+    cfg = config_from_args(argv)
+    summaries = train(cfg)
+    for s in summaries:
+        val = f"{s.val_cd:.6g}" if s.val_cd is not None else "n/a"
+        best = f"{s.best_val_cd:.6g} (epoch {s.best_epoch})" if s.best_val_cd is not None else "n/a"
+        print(f"{s.name}: {s.step} steps, {s.epochs_done} epochs, last loss {s.last_loss}, val CD {val}, "
+              f"best {best} -> {s.out}", file=sys.stderr)
+    return summaries
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,373 @@
+"""Tests of hgac.train (the trainer and its CLI) and of hgac.checkpoint's slim checkpoints, at tiny model sizes.
+
+Training runs use the session's ``small_dataset`` (3 objects x 5 samples: 12 train, 3 test) and a tiny model
+(widths of 8-16, a 16-wide one-block-per-stage Swin), ~0.1 s per step on one thread.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from hgac.checkpoint import (
+    CheckpointError,
+    capture_rng_state,
+    load_model,
+    read_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from hgac.data import YCBCompleteDataset
+from hgac.models import create_model
+from hgac.normalize import partial_frame
+from hgac.ops import chamfer_distance, farthest_point_sample, gather_points
+from hgac.train import (
+    PAPER_MILESTONES,
+    TrainConfig,
+    build_parser,
+    data_fingerprint,
+    epoch_batches,
+    evaluate,
+    main,
+    model_config_for,
+    read_metrics,
+    train,
+)
+
+pytestmark = [pytest.mark.ycb,
+              pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")]
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_SWIN = [["embed_dim", 16], ["depths", [1, 1, 1, 1]], ["num_heads", [1, 1, 2, 2]], ["mlp_ratio", 1.0]]
+TINY = dict(  # JSON-safe (also passed on the command line)
+    num_points=2048, num_fps_points=64, k=4, shared_mlp_dims=[8], gd_dims=[8, 16, 16], gad_points=[128, 32],
+    pe_frequencies=2, local_dim=16, global_dim=16, norm_groups=4, latent_dim=16, num_heads=2,
+    decoder_branches=2, decoder_points=32, decoder_mlp_dims=[16, 8], decoder_attn_dim=16, closs_dim=8,
+    image_kwargs=TINY_SWIN, image_small_kwargs=TINY_SWIN,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on a shared 2-core machine two threads are slower than one (platform notes)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def config(data, out, **kw) -> TrainConfig:
+    base = dict(data=data, out=out, model_overrides=TINY, epochs=3, batch_size=4, progress=False)
+    return TrainConfig(**{**base, **kw})
+
+
+def train_records(out: Path) -> list[dict]:
+    return [r for r in read_metrics(out / "metrics.jsonl") if r["kind"] == "train"]
+
+
+# ---------------------------------------------------------------------------------------------- config / CLI
+def test_cli_maps_one_to_one_to_train_config(tmp_path):
+    import dataclasses
+
+    parser = build_parser()
+    dests = {a.dest for a in parser._actions} - {"help"}
+    assert dests == {f.name for f in dataclasses.fields(TrainConfig)}
+    ns = parser.parse_args(["--data", str(tmp_path), "--objects", "025_mug", "011_banana", "--per-object",
+                            "--lr", "0.1", "--lr-milestones", "0.5", "0.75", "--model-overrides", '{"k": 8}',
+                            "--max-steps", "3", "--no-progress"])
+    cfg = TrainConfig(**vars(ns))
+    assert cfg.objects == ("025_mug", "011_banana") and cfg.per_object and cfg.lr == 0.1
+    assert cfg.lr_milestones == (0.5, 0.75) and cfg.model_overrides == {"k": 8} and cfg.max_steps == 3
+    assert not cfg.progress and cfg.data == tmp_path and cfg.image_features is None
+    default = TrainConfig(data=tmp_path)
+    assert (default.lr, default.lr_schedule, default.lr_milestones, default.batch_size, default.epochs) == (
+        1e-3, "step", PAPER_MILESTONES, 32, 20)
+    json.dumps(default.to_dict())
+    with pytest.raises(ValueError, match="lr_milestones"):
+        TrainConfig(data=tmp_path, lr_milestones=(0.5, 0.2))
+    with pytest.raises(ValueError, match="epochs"):
+        TrainConfig(data=tmp_path, epochs=0)
+
+
+def test_epoch_batches_depend_on_seed_and_epoch_only():
+    a = epoch_batches(13, 4, seed=0, epoch=2, min_last=2)
+    assert a == epoch_batches(13, 4, seed=0, epoch=2, min_last=2)
+    assert [len(b) for b in a] == [4, 4, 4]  # the single-sample remainder is dropped (C-Loss needs 2)
+    assert sorted(i for b in epoch_batches(13, 4, 0, 2, 1) for i in b) == list(range(13))
+    assert a != epoch_batches(13, 4, seed=0, epoch=3, min_last=2)
+    assert a != epoch_batches(13, 4, seed=1, epoch=2, min_last=2)
+
+
+def test_rng_state_round_trip():
+    import random
+
+    import numpy as np
+
+    state = capture_rng_state()
+    first = (torch.rand(3), np.random.rand(3), random.random())  # noqa: NPY002 - the global RNGs are under test
+    restore_rng_state(state)
+    again = (torch.rand(3), np.random.rand(3), random.random())  # noqa: NPY002
+    assert torch.equal(first[0], again[0]) and np.array_equal(first[1], again[1]) and first[2] == again[2]
+
+
+# ---------------------------------------------------------------------------------------------- training
+def test_training_steps_lower_the_loss_and_checkpoint_contents(small_dataset, tmp_path):
+    cfg = config(small_dataset, tmp_path / "run", lr=3e-3, lr_schedule="constant", epochs=3)
+    train_set = YCBCompleteDataset(small_dataset, "train")
+    before = evaluate(create_model(model_config_for("hgacnet-cpu", TINY), seed=cfg.seed), train_set, 12)["cd"]
+    [summary] = train(cfg)
+    assert summary.step == 9 and summary.epochs_done == 3  # 12 samples / batch 4 = 3 steps per epoch
+    model, payload = load_model(cfg.out / "last.pt")
+    after = evaluate(model, train_set, 12)["cd"]
+    assert after < 0.9 * before, (before, after)
+
+    records = read_metrics(cfg.out / "metrics.jsonl")
+    assert [r["step"] for r in records if r["kind"] == "train"] == list(range(1, 10))
+    vals = [r for r in records if r["kind"] == "val"]
+    assert [v["epoch"] for v in vals] == [0, 1, 2] and all(v["n"] == 3 and v["cd_mm2"] > 0 for v in vals)
+    assert all({"loss", "cd", "contrast", "lr"} <= set(r) for r in records if r["kind"] == "train")
+
+    t = payload["training"]
+    assert t["frame"] == "world"  # what hgac.evaluate reads to give the clouds in the training frame
+    assert payload["model_name"] == "hgacnet-cpu" and payload["model_config"] == model.config.to_dict()
+    assert t["data_fingerprint"] == data_fingerprint(train_set) and t["step"] == 9 and t["epoch"] == 3
+    assert t["batch_in_epoch"] == 0 and {"optimizer", "scheduler", "rng"} <= set(t)
+    assert {"torch", "numpy", "python"} <= set(t["rng"])
+    # the frozen random Swin is left out and rebuilt from the seed
+    assert payload["image_encoder"]["included"] is False
+    assert payload["image_encoder"]["source"] == {"kind": "seed", "seed": 0}
+    assert not any(k.startswith("image_encoder.") for k in payload["model_state"])
+    best = read_checkpoint(cfg.out / "best.pt")
+    assert best["training"]["val_cd"] == min(v["cd"] for v in vals) and "optimizer" not in best["training"]
+    assert best["training"]["epoch"] == t["best_epoch"] + 1
+
+
+def test_default_lr_schedule_decays_at_fractions_of_training(small_dataset, tmp_path):
+    # 3 steps x 8 epochs = 24 steps: milestones 0.125, 0.2, 0.3, 0.5 -> after steps 3, 5, 7, 12
+    [summary] = train(config(small_dataset, tmp_path / "run", epochs=8, max_steps=13, lr=1e-3))
+    lrs = [r["lr"] for r in train_records(tmp_path / "run")]
+    expect = [1e-3] * 3 + [1e-4] * 2 + [1e-5] * 2 + [1e-6] * 5 + [1e-7]
+    assert lrs == pytest.approx(expect, rel=1e-9)
+    assert summary.step == 13 and summary.epochs_done == 4  # stopped mid-epoch 5, checkpoint kept
+    t = read_checkpoint(tmp_path / "run" / "last.pt")["training"]
+    assert (t["epoch"], t["batch_in_epoch"], t["step"]) == (4, 1, 13)
+
+
+def test_overfit_two_samples(small_dataset, tmp_path):
+    """60 steps on 2 samples reach a Chamfer distance well below what the input alone gives.
+
+    Threshold: 0.45 x the CD of the "copy the input" completion (128 FPS points of the partial, as many points
+    as the tiny model outputs) on the same samples, in the network frame. Measured on this machine: 0.107 for
+    the copy, 0.036 after 60 steps (0.34 x); 40 steps gave 0.053 (0.5 x). A model that only reproduced the
+    visible side (or the input) could not pass, so the completion branch must have learned the unseen side;
+    the floor for 128 points (128 FPS points of the ground truth itself) is 0.007.
+    """
+    data = tmp_path / "two"
+    (data / "samples" / "009_gelatin_box").mkdir(parents=True)
+    shutil.copy(small_dataset / "dataset.json", data)
+    for i in (0, 1):  # both in the train split
+        name = f"samples/009_gelatin_box/{i:05d}.npz"
+        shutil.copy(small_dataset / name, data / name)
+    cfg = config(data, tmp_path / "run", batch_size=2, epochs=60, lr=1e-2, lr_milestones=(0.6,))
+    train(cfg)
+    ds = YCBCompleteDataset(data, "train")
+    assert len(ds) == 2
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    frame = partial_frame(batch["partial"])
+    partial, gt = frame.apply(batch["partial"]), frame.apply(batch["complete"])
+    copy_cd = float(chamfer_distance(gather_points(partial, farthest_point_sample(partial, 128)), gt))
+    model, _ = load_model(cfg.out / "last.pt")
+    cd = evaluate(model, ds, 2)["cd"]
+    assert cd < 0.45 * copy_cd, (cd, copy_cd)
+
+
+# ---------------------------------------------------------------------------------------------- exact resume
+class _Killed(Exception):
+    pass
+
+
+def _assert_same_run(a: Path, b: Path) -> None:
+    pa, pb = read_checkpoint(a / "last.pt"), read_checkpoint(b / "last.pt")
+    assert pa["model_state"].keys() == pb["model_state"].keys()
+    for k, v in pa["model_state"].items():
+        assert torch.equal(v, pb["model_state"][k]), k
+    ta, tb = pa["training"], pb["training"]
+    assert (ta["step"], ta["epoch"], ta["batch_in_epoch"]) == (tb["step"], tb["epoch"], tb["batch_in_epoch"])
+    sa, sb = ta["optimizer"]["state"], tb["optimizer"]["state"]
+    assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
+    assert read_metrics(a / "metrics.jsonl") == read_metrics(b / "metrics.jsonl")  # loss curve and validations
+
+
+def test_resume_after_a_crash_is_exact(small_dataset, tmp_path):
+    n = 8  # 3 steps per epoch: the crash at step 4 is mid-epoch 1 (batch 1), the run ends mid-epoch 2
+    straight = config(small_dataset, tmp_path / "straight", max_steps=n, checkpoint_every=2)
+    train(straight)
+
+    def crash(path, where):
+        if where["step"] == 4:
+            raise _Killed
+
+    crashed = config(small_dataset, tmp_path / "crashed", max_steps=n, checkpoint_every=2)
+    with pytest.raises(_Killed):
+        train(crashed, on_checkpoint=crash)
+    t = read_checkpoint(crashed.out / "last.pt")["training"]
+    assert (t["step"], t["epoch"], t["batch_in_epoch"]) == (4, 1, 1)
+    with open(crashed.out / "metrics.jsonl", "a") as fh:  # what a run killed later would have left behind
+        fh.write(json.dumps({"kind": "train", "epoch": 1, "step": 5, "loss": 9.0}) + "\n{\"trunc")
+    [summary] = train(config(small_dataset, tmp_path / "crashed", max_steps=n, checkpoint_every=2, resume=True))
+    assert summary.step == n
+    _assert_same_run(straight.out, crashed.out)
+    assert [r["step"] for r in train_records(crashed.out)] == list(range(1, n + 1))
+
+
+def test_resume_after_sigkill_is_exact(small_dataset, tmp_path):
+    """The trainer as a subprocess, SIGKILLed once a mid-epoch checkpoint exists, then resumed in-process."""
+    n = 9
+    args = ["--data", str(small_dataset), "--model-overrides", json.dumps(TINY), "--epochs", "3", "--batch-size", "4",
+            "--checkpoint-every", "1", "--no-progress", "--num-threads", "1"]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "hgac.train", *args, "--out", str(killed)], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (killed / "last.pt").is_file():
+                t = read_checkpoint(killed / "last.pt")["training"]
+                if t["batch_in_epoch"] > 0 and t["step"] < n - 1:
+                    break
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stderr.close()
+    t = read_checkpoint(killed / "last.pt")["training"]
+    assert t["step"] < n
+    main([*args, "--out", str(killed), "--resume"])
+    main([*args, "--out", str(tmp_path / "straight")])
+    _assert_same_run(tmp_path / "straight", killed)
+
+
+def test_resume_refuses_other_config_data_or_settings(small_dataset, tmp_path):
+    out = tmp_path / "run"
+    train(config(small_dataset, out, max_steps=2))
+    with pytest.raises(CheckpointError, match="another model config.*decoder_attn_dim"):
+        train(config(small_dataset, out, resume=True, model_overrides={**TINY, "decoder_attn_dim": 8}))
+    with pytest.raises(CheckpointError, match="model config name"):
+        train(config(small_dataset, out, resume=True, config="hgacnet-no-mscf-cpu"))
+    with pytest.raises(CheckpointError, match="other data"):
+        train(config(small_dataset, out, resume=True, objects=("061_foam_brick", "009_gelatin_box")))
+    with pytest.raises(CheckpointError, match="other settings.*lr"):
+        train(config(small_dataset, out, resume=True, lr=1e-2))
+    with pytest.raises(CheckpointError, match="other settings.*frame"):
+        train(config(small_dataset, out, resume=True, frame="camera"))
+    with pytest.raises(CheckpointError, match="already holds a run"):
+        train(config(small_dataset, out))
+    [s] = train(config(small_dataset, out, resume=True, max_steps=3))  # the matching run continues
+    assert s.step == 3
+
+
+# ---------------------------------------------------------------------------------------------- CLI end to end
+def test_cli_per_object_end_to_end(small_dataset, tmp_path, capsys):
+    out = tmp_path / "per_object"
+    summaries = main(["--data", str(small_dataset), "--model-overrides", json.dumps(TINY), "--per-object",
+                      "--objects", "061_foam_brick", "009_gelatin_box", "--epochs", "1", "--batch-size", "2",
+                      "--out", str(out), "--no-progress", "--seed", "3"])
+    assert [s.name for s in summaries] == ["061_foam_brick", "009_gelatin_box"]
+    for key in ("061_foam_brick", "009_gelatin_box"):
+        payload = read_checkpoint(out / key / "last.pt")
+        assert payload["training"]["objects"] == [key] and payload["training"]["step"] == 2  # 4 train samples
+        assert (out / key / "best.pt").is_file() and (out / key / "train_config.json").is_file()
+        vals = [r for r in read_metrics(out / key / "metrics.jsonl") if r["kind"] == "val"]
+        assert len(vals) == 1 and vals[0]["n"] == 1
+    assert "061_foam_brick: 2 steps" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------- slim checkpoints
+def _cloud(b=2, n=2048, seed=0):
+    x = torch.randn(b, n, 3, generator=torch.Generator().manual_seed(seed))
+    return x / x.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
+
+
+def _image(b=2, seed=1):
+    return torch.rand(b, 3, 224, 224, generator=torch.Generator().manual_seed(seed))
+
+
+def test_checkpoint_leaves_out_the_frozen_swin_t(tmp_path):
+    """hgacnet-cpu with its full Swin-T: the seeded random encoder is rebuilt, the file is ~11 MB, not ~120."""
+    model = create_model("hgacnet-cpu", seed=5).eval()
+    cfg = model.config.to_dict()
+    slim = save_checkpoint(tmp_path / "slim.pt", model, cfg, "hgacnet-cpu", model_seed=5)
+    assert slim.stat().st_size < 15e6
+    loaded, payload = load_model(slim, expected="hgacnet-cpu")
+    assert payload["image_encoder"]["source"] == {"kind": "seed", "seed": 5}
+    x, rgb = _cloud(1), _image(1)
+    with torch.no_grad():
+        assert torch.equal(model(x, rgb)["completion"], loaded(x, rgb)["completion"])
+    # without the seed the random encoder cannot be rebuilt: it stays in the file
+    full = save_checkpoint(tmp_path / "full.pt", model, cfg, "hgacnet-cpu")
+    assert full.stat().st_size > 100e6 and read_checkpoint(full)["image_encoder"]["included"] is True
+    with pytest.raises(CheckpointError, match="model_seed"):
+        save_checkpoint(tmp_path / "x.pt", model, cfg, frozen_encoder="exclude")
+
+
+def test_slim_checkpoint_round_trip_and_errors_tiny(tmp_path):
+    model = create_model("hgacnet-cpu", seed=1, **TINY).eval()
+    cfg = model.config.to_dict()
+    x, rgb = _cloud(), _image()
+    with torch.no_grad():
+        ref = model(x, rgb)["completion"]
+    # a wrong seed is caught when saving, not when loading
+    with pytest.raises(CheckpointError, match="does not rebuild"):
+        save_checkpoint(tmp_path / "bad.pt", model, cfg, model_seed=2, frozen_encoder="exclude")
+    auto = save_checkpoint(tmp_path / "auto.pt", model, cfg, model_seed=2)  # auto: kept in the file instead
+    assert read_checkpoint(auto)["image_encoder"]["included"] is True
+    # a tampered fingerprint (other encoder weights / model code) fails clearly
+    path = save_checkpoint(tmp_path / "slim.pt", model, cfg, model_seed=1)
+    payload = read_checkpoint(path)
+    payload["image_encoder"]["fingerprint"] = "swin|other"
+    torch.save(payload, tmp_path / "tampered.pt")
+    with pytest.raises(CheckpointError, match="fingerprint"):
+        load_model(tmp_path / "tampered.pt")
+
+    # encoder weights from a file: only its hash is stored
+    weights = tmp_path / "swin.pt"
+    torch.save(model.image_encoder.backbone.state_dict(), weights)
+    fmodel = create_model("hgacnet-cpu", seed=7, **TINY, image_weights_path=str(weights)).eval()
+    with torch.no_grad():
+        assert torch.equal(fmodel.image_encoder.encode(rgb)[1], model.image_encoder.encode(rgb)[1])
+        fref = fmodel(x, rgb)["completion"]
+    fpath = save_checkpoint(tmp_path / "file.pt", fmodel, fmodel.config.to_dict())
+    info = read_checkpoint(fpath)["image_encoder"]
+    assert info["included"] is False and info["source"]["kind"] == "file" and len(info["source"]["sha256"]) == 64
+    loaded, _ = load_model(fpath)
+    with torch.no_grad():
+        assert torch.equal(loaded(x, rgb)["completion"], fref) and not torch.equal(fref, ref)
+    moved = tmp_path / "moved.pt"
+    os.replace(weights, moved)
+    with pytest.raises(CheckpointError, match="image_weights=PATH"):
+        load_model(fpath)
+    loaded, _ = load_model(fpath, image_weights=moved)
+    with torch.no_grad():
+        assert torch.equal(loaded(x, rgb)["completion"], fref)
+    torch.save(create_model("hgacnet-cpu", seed=8, **TINY).image_encoder.backbone.state_dict(), moved)
+    with pytest.raises(CheckpointError, match="another file"):
+        load_model(fpath, image_weights=moved)
+    # a model without image branch: nothing to leave out, plain round trip
+    noimg = create_model("hgacnet-no-image-cpu", seed=0, **TINY).eval()
+    p = save_checkpoint(tmp_path / "noimg.pt", noimg, noimg.config.to_dict(), "hgacnet-no-image-cpu")
+    loaded, payload = load_model(p)
+    assert payload["image_encoder"] is None
+    with torch.no_grad():
+        assert torch.equal(loaded(x)["completion"], noimg(x)["completion"])
