@@ -1,0 +1,421 @@
+"""Evaluate a completion checkpoint (or a model-free baseline) on a generated dataset.
+
+    python -m hgac.evaluate --checkpoint RUN/best.pt --data DATA [--split test] [--objects KEY ...]
+                            [--out DIR] [--device cpu|cuda] [--batch-size 8] [--frame auto|world|camera]
+    python -m hgac.evaluate --model partial|oracle --data DATA ...
+
+Every sample of the split is completed the way :class:`hgac.completer.Completer` completes a cloud: the partial
+cloud (metres) is resampled to the model's ``num_points`` if needed, normalised to the network frame
+(:func:`hgac.normalize.partial_frame`), run through the model with its RGB crop, and the completion mapped back
+to metres with ``.invert``. :func:`hgac.metrics.completion_metrics` then scores it against the complete cloud.
+
+Baselines instead of a checkpoint (``--model``): ``partial`` (the completion IS the partial cloud: no
+completion) and ``oracle`` (the completion is the ground truth: CD 0, F-Score 1).
+
+Outputs (``--out DIR``; ``docs/evaluation.md`` has the schema): ``metrics.json`` (per-sample rows, aggregates
+per object, per known/unknown object split and overall, provenance of checkpoint and data) and ``metrics.md``
+(the table printed to stdout). Bad inputs exit with status 2 and a one-line ``error:`` message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import hgac
+from hgac.metrics import METRICS, completion_metrics, mean_metrics
+
+__all__ = ["BASELINES", "EvaluateConfig", "evaluate", "format_table", "main", "write_outputs"]
+
+BASELINES = ("partial", "oracle")
+FRAMES = ("auto", "world", "camera")
+RESULTS_FORMAT = "hgac-evaluation"
+RESULTS_VERSION = 1
+TABLE_COLUMNS = (("cd_ref_x1e3", "CD x10^-3", 3), ("fscore_ref@0.001", "F@0.001", 3), ("cd_mm2", "CD mm^2", 2),
+                 ("fscore@5mm", "F@5mm", 3))
+
+Predictor = Callable[[dict[str, Any]], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Everything one evaluation run depends on (the CLI is generated from these fields).
+
+    Exactly one of ``checkpoint`` and ``model`` (a baseline name, :data:`BASELINES`).
+    ``frame``: the frame the clouds are given to the model in; ``auto`` takes the frame recorded in the
+    checkpoint's training state (``training["frame"]`` or ``training[K]["frame"]`` for K in ``train_config``,
+    ``args``, ``train_args``, ``config``) and ``world`` when none is recorded (``hgac.train`` trains in world).
+    The metrics do not depend on it (rigid-motion invariant); the model's input does.
+    ``limit``: evaluate only the first ``limit`` samples in dataset order (quick checks).
+    ``seed``: duplicate draw when a partial cloud has fewer points than the model takes.
+    """
+
+    data: Path
+    checkpoint: Path | None = None
+    model: str | None = None
+    split: str = "test"
+    objects: tuple[str, ...] | None = None
+    out: Path | None = None
+    device: str = "cpu"
+    batch_size: int = 8
+    frame: str = "auto"
+    limit: int | None = None
+    seed: int = 0
+    num_workers: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("data", "checkpoint", "out"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Path):
+                object.__setattr__(self, name, Path(value))
+        if self.objects is not None:
+            object.__setattr__(self, "objects", tuple(self.objects))
+        if (self.checkpoint is None) == (self.model is None):
+            raise ValueError("give exactly one of checkpoint (a trained model) or model "
+                             f"(a baseline: {', '.join(BASELINES)})")
+        if self.model is not None and self.model not in BASELINES:
+            raise ValueError(f"model must be one of the baselines {BASELINES} (a trained model is given as "
+                             f"checkpoint), got {self.model!r}")
+        if self.split not in ("train", "test", "all"):
+            raise ValueError(f"split must be train, test or all, got {self.split!r}")
+        if self.frame not in FRAMES:
+            raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.limit is not None and self.limit < 1:
+            raise ValueError(f"limit must be >= 1, got {self.limit}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _jsonable(value: Any, depth: int = 0) -> Any:
+    """The JSON-safe part of ``value`` (scalars, strings, lists and dicts of them); None for the rest."""
+    if isinstance(value, (bool, int, str)) or value is None:
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (np.integer, np.floating)):
+        return _jsonable(value.item(), depth)
+    if isinstance(value, Path):
+        return str(value)
+    if depth < 4 and isinstance(value, (list, tuple)) and len(value) <= 64:
+        return [_jsonable(v, depth + 1) for v in value]
+    if depth < 4 and isinstance(value, dict):
+        out = {str(k): _jsonable(v, depth + 1) for k, v in value.items()}
+        return {k: v for k, v in out.items() if v is not None}
+    return None
+
+
+def checkpoint_frame(payload: dict[str, Any]) -> str | None:
+    """The data frame (``world`` / ``camera``) a checkpoint's training state records, or None."""
+    training = payload.get("training")
+    if not isinstance(training, dict):
+        return None
+    keys = ("train_config", "args", "train_args", "config")
+    places = [training] + [training[k] for k in keys if isinstance(training.get(k), dict)]
+    for place in places:
+        frame = place.get("frame")
+        if frame in ("world", "camera"):
+            return frame
+    return None
+
+
+def _collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {k: torch.stack([it[k] for it in items]) for k in ("partial", "complete", "rgb")}
+    for k in ("object_key", "sample_index", "occlusion_ratio", "path"):
+        out[k] = [it[k] for it in items]
+    return out
+
+
+def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], str | None]:
+    """(predict(batch) -> completion in metres [B, n, 3], provenance of the model, frame it was trained in)."""
+    if config.model == "partial":
+        return (lambda batch: batch["partial"]), {"baseline": "partial"}, None
+    if config.model == "oracle":
+        return (lambda batch: batch["complete"]), {"baseline": "oracle"}, None
+    from hgac.checkpoint import load_model
+    from hgac.completer import Completer
+
+    model, payload = load_model(config.checkpoint, device=config.device)
+    completer = Completer(model, device=config.device, seed=config.seed, batch_size=config.batch_size)
+    training = payload.get("training") if isinstance(payload.get("training"), dict) else {}
+    info = {
+        "checkpoint": str(config.checkpoint.resolve()),
+        "checkpoint_sha256": _sha256(config.checkpoint),
+        "model_name": payload.get("model_name"),
+        "model_config": _jsonable(payload.get("model_config")),
+        "hgac_version": payload.get("hgac_version"),
+        "training": {k: _jsonable(v) for k, v in training.items() if _jsonable(v) is not None},
+        "parameters": completer.model.parameter_counts() if hasattr(completer.model, "parameter_counts") else None,
+    }
+
+    def predict(batch: dict[str, Any]) -> torch.Tensor:
+        partial = batch["partial"]
+        if partial.shape[1] != completer.num_points:
+            partial = torch.stack([completer.prepare_partial(p) for p in partial])
+        return completer.predict(partial, batch["rgb"])
+
+    return predict, info, checkpoint_frame(payload)
+
+
+def _aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    def group(members: list[dict[str, Any]]) -> dict[str, Any]:
+        per_object: dict[str, list[dict[str, Any]]] = {}
+        for r in members:
+            per_object.setdefault(r["object_key"], []).append(r)
+        object_means = [mean_metrics(v) for v in per_object.values()]
+        return {"n": len(members), "n_objects": len(per_object), "mean": mean_metrics(members),
+                "object_mean": mean_metrics(object_means)}
+
+    objects: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        objects.setdefault(r["object_key"], []).append(r)
+    return {
+        "objects": [{"object": key, "object_split": members[0]["object_split"], "n": len(members),
+                     "mean": mean_metrics(members)} for key, members in objects.items()],
+        "object_splits": {s: group([r for r in rows if r["object_split"] == s])
+                          for s in ("known", "unknown") if any(r["object_split"] == s for r in rows)},
+        "overall": group(rows),
+    }
+
+
+# ---------------------------------------------------------------------------------------------- main API
+def evaluate(config: EvaluateConfig, command: str | None = None) -> dict[str, Any]:
+    """Run one evaluation; returns the ``metrics.json`` dict (and writes the files when ``config.out`` is set).
+    ``command``: the command line to record in the provenance (the CLI passes its own).
+
+    Raises:
+        hgac.checkpoint.CheckpointError: missing / unreadable / foreign checkpoint (a ``ValueError``).
+        FileNotFoundError: no dataset at ``config.data``.
+        ValueError: unknown objects, empty selection, CUDA requested but unavailable, unreadable samples.
+    """
+    from torch.utils.data import DataLoader, Subset
+
+    from hgac.data import YCBCompleteDataset
+
+    started = time.time()
+    if config.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {config.device} requested but CUDA is not available (torch {torch.__version__})")
+    if not Path(config.data).exists():
+        raise FileNotFoundError(f"dataset folder {config.data} does not exist")
+    if config.checkpoint is not None and not config.checkpoint.is_file():
+        from hgac.checkpoint import CheckpointError
+
+        raise CheckpointError(f"checkpoint not found: {config.checkpoint}")
+    predict, model_info, trained_frame = _load_predictor(config)
+    frame = config.frame if config.frame != "auto" else (trained_frame or "world")
+    dataset = YCBCompleteDataset(config.data, split=config.split, objects=config.objects, frame=frame)
+    splits = {o["key"]: o["split"] for o in dataset.info["objects"]}
+    if len(dataset) == 0:
+        raise ValueError(f"no {config.split} samples in {config.data} for objects {', '.join(dataset.objects)}")
+    source = dataset if config.limit is None else Subset(dataset, range(min(config.limit, len(dataset))))
+    loader = DataLoader(source, batch_size=config.batch_size, shuffle=False, num_workers=config.num_workers,
+                        collate_fn=_collate)
+    rows: list[dict[str, Any]] = []
+    bar = None
+    if config.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(source), desc="evaluate", unit="sample", file=sys.stderr)
+    root = Path(config.data).resolve()
+    for batch in loader:
+        completion = predict(batch)
+        metrics = completion_metrics(completion, batch["complete"])
+        for i, key in enumerate(batch["object_key"]):
+            path = Path(batch["path"][i]).resolve()
+            rows.append({
+                "index": len(rows),
+                "object_key": key,
+                "object_split": splits[key],
+                "sample_index": int(batch["sample_index"][i]),
+                "split": config.split if config.split != "all" else None,
+                "occlusion_ratio": float(batch["occlusion_ratio"][i]),
+                "path": str(path.relative_to(root)) if path.is_relative_to(root) else str(path),
+                **{k: float(metrics[k][i]) for k in METRICS},
+            })
+        if bar is not None:
+            bar.update(len(batch["object_key"]))
+    if bar is not None:
+        bar.close()
+    for r in rows:  # split of each sample under split="all" (index % test_every rule of the dataset)
+        if r["split"] is None:
+            every = int(dataset.info["test_every"])
+            r["split"] = "test" if r["sample_index"] % every == every - 1 else "train"
+    header = root / "dataset.json"
+    result = {
+        "format": RESULTS_FORMAT,
+        "format_version": RESULTS_VERSION,
+        "metrics": {k: desc for k, desc in _METRIC_DOC.items()},
+        "model": model_info,
+        "data": {
+            "root": str(root),
+            "dataset_json_sha256": _sha256(header),
+            "format": dataset.info.get("format"),
+            "schema_version": dataset.info.get("schema_version"),
+            "generator": _jsonable(dataset.info.get("generator")),
+            "created_with": _jsonable(dataset.info.get("created_with")),
+            "split": config.split,
+            "objects": list(dataset.objects),
+            "frame": frame,
+            "n_samples": len(rows),
+        },
+        "run": {
+            "config": {k: _jsonable(v) for k, v in dataclasses.asdict(config).items()},
+            "command": command,
+            "hgac_version": hgac.__version__,
+            "torch_version": torch.__version__,
+            "python": platform.python_version(),
+            "host": platform.node(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)),
+            "wall_s": round(time.time() - started, 3),
+        },
+        "aggregates": _aggregate(rows),
+        "samples": rows,
+    }
+    if config.out is not None:
+        write_outputs(result, config.out)
+    return result
+
+
+_METRIC_DOC = {
+    "cd_ref_x1e3": "L_CD2 x 1000 on clouds in the reference frame of the ground truth (unit ball)",
+    "fscore_ref@0.001": "F-Score, reference frame, squared NN distance < 0.001",
+    "cd_m2": "L_CD2 in metres^2 (clouds as given)",
+    "cd_mm2": "L_CD2 in mm^2 (cd_m2 x 1e6)",
+    "fscore@5mm": "F-Score, metres, Euclidean NN distance < 5 mm",
+}
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """The markdown table of ``metrics.md``: one row per object, then known / unknown / all (sample means)."""
+    head = "| object | split | n | " + " | ".join(label for _, label, _ in TABLE_COLUMNS) + " |"
+    lines = [head, "|" + "---|" * (3 + len(TABLE_COLUMNS))]
+
+    def row(name: str, split: str, n: int, mean: dict[str, float]) -> str:
+        cells = [f"{mean[k]:.{digits}f}" for k, _, digits in TABLE_COLUMNS]
+        return f"| {name} | {split} | {n} | " + " | ".join(cells) + " |"
+
+    agg = result["aggregates"]
+    for o in agg["objects"]:
+        lines.append(row(o["object"], o["object_split"], o["n"], o["mean"]))
+    for split, g in agg["object_splits"].items():
+        lines.append(row(f"**{split}**", split, g["n"], g["mean"]))
+    lines.append(row("**all**", "all", agg["overall"]["n"], agg["overall"]["mean"]))
+    return "\n".join(lines)
+
+
+def _describe(result: dict[str, Any]) -> str:
+    m = result["model"]
+    what = f"baseline `{m['baseline']}`" if "baseline" in m else f"checkpoint `{m['checkpoint']}` ({m['model_name']})"
+    d = result["data"]
+    return (f"Evaluation of {what} on `{d['root']}`, split `{d['split']}`, frame `{d['frame']}`, "
+            f"{d['n_samples']} samples.")
+
+
+def write_outputs(result: dict[str, Any], out: str | Path) -> tuple[Path, Path]:
+    """Write ``metrics.json`` and ``metrics.md`` into ``out`` (created); returns their paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    js, md = out / "metrics.json", out / "metrics.md"
+    js.write_text(json.dumps(result, indent=1) + "\n")
+    notes = ("CD x10^-3: L_CD2 x 1000 in the ground truth's unit-ball reference frame; F@0.001: F-Score there, "
+             "squared distance < 0.001; CD mm^2 and F@5mm (Euclidean): the clouds in metres. Group rows "
+             "(known / unknown / all) are means over samples; `metrics.json` also has the means over objects.")
+    md.write_text(f"{_describe(result)}\n\n{format_table(result)}\n\n{notes}\n")
+    return js, md
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+_HELP = {
+    "data": "dataset folder written by `python -m sim.generate`",
+    "checkpoint": "checkpoint written by hgac.checkpoint.save_checkpoint",
+    "model": f"model-free baseline instead of a checkpoint: {' | '.join(BASELINES)}",
+    "split": "train | test | all",
+    "objects": "catalog keys to evaluate (default: every object of the dataset)",
+    "out": "folder for metrics.json and metrics.md (default: print only)",
+    "device": "cpu | cuda | cuda:N",
+    "batch_size": "samples per forward pass",
+    "frame": "frame the clouds are given to the model in: auto (the checkpoint's, else world) | world | camera",
+    "limit": "evaluate only the first N samples (quick checks)",
+    "seed": "seed of the duplicate draw for partial clouds with fewer points than the model takes",
+    "num_workers": "DataLoader worker processes",
+    "progress": "progress bar on stderr",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser, one option per :class:`EvaluateConfig` field."""
+    p = argparse.ArgumentParser(prog="python -m hgac.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(EvaluateConfig):
+        flag = "--" + f.name.replace("_", "-")
+        kwargs: dict[str, Any] = {"help": _HELP[f.name], "dest": f.name}
+        if f.name == "data":
+            kwargs.update(type=Path, required=True)
+        elif f.name in ("checkpoint", "out"):
+            kwargs.update(type=Path, default=None)
+        elif f.name == "model":
+            kwargs.update(choices=BASELINES, default=None)
+        elif f.name == "objects":
+            kwargs.update(nargs="+", default=None, metavar="KEY")
+        elif f.name == "split":
+            kwargs.update(choices=("train", "test", "all"), default=f.default)
+        elif f.name == "frame":
+            kwargs.update(choices=FRAMES, default=f.default)
+        elif f.name == "progress":
+            kwargs.update(action=argparse.BooleanOptionalAction, default=f.default)
+        elif f.name in ("batch_size", "limit", "seed", "num_workers"):
+            kwargs.update(type=int, default=f.default)
+        else:
+            kwargs.update(type=str, default=f.default)
+        p.add_argument(flag, **kwargs)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(argv)
+    if (args.checkpoint is None) == (args.model is None):
+        parser.error(f"give exactly one of --checkpoint PATH or --model {{{','.join(BASELINES)}}}")
+    from hgac.checkpoint import CheckpointError
+
+    try:
+        config = EvaluateConfig(**vars(args))
+        result = evaluate(config, command=shlex.join(["python", "-m", "hgac.evaluate", *argv]))
+    except (CheckpointError, FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(_describe(result))
+    print(format_table(result))
+    if config.out is not None:
+        print(f"wrote {config.out / 'metrics.json'} and {config.out / 'metrics.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
