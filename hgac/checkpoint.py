@@ -34,9 +34,7 @@ initialised, numpy's global RNG, python's ``random``).
 from __future__ import annotations
 
 import hashlib
-import os
 import random
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -46,6 +44,7 @@ import torch
 from torch import nn
 
 import hgac
+from hgac.io import atomic_write
 
 FORMAT = "hgac-checkpoint"
 FORMAT_VERSION = 1
@@ -59,13 +58,6 @@ ENCODER_ATTR = "image_encoder"
 FROZEN_ENCODER_MODES = ("auto", "include", "exclude")
 _SEED_CHECKED: dict[tuple[str, int], str] = {}  # (config json, seed) -> fingerprint of the rebuilt encoder
 _FILE_HASHES: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha256
-
-
-def default_file_mode() -> int:
-    """``0o666`` minus the process umask: the mode ``open()`` would give a new file."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
 
 
 def file_sha256(path: str | Path) -> str:
@@ -165,17 +157,8 @@ def save_checkpoint(path: str | Path, model: nn.Module, config_dict: dict, model
         "training": training,
         "hgac_version": hgac.__version__,
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, default_file_mode())  # mkstemp creates 0600; give the file the umask's usual mode
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_write(path) as fh:
+        torch.save(payload, fh)
     return path
 
 

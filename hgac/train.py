@@ -26,10 +26,8 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import random
 import sys
-import tempfile
 import types
 import typing
 from collections.abc import Callable, Sequence
@@ -46,7 +44,6 @@ from tqdm import tqdm
 from hgac.checkpoint import (
     CheckpointError,
     capture_rng_state,
-    default_file_mode,
     read_checkpoint,
     restore_model_state,
     restore_rng_state,
@@ -54,6 +51,7 @@ from hgac.checkpoint import (
 )
 from hgac.data.ycb_complete import OBJECT_SPLITS, YCBCompleteDataset
 from hgac.features import CachedImageFeatures
+from hgac.io import atomic_write
 from hgac.losses import total_loss
 from hgac.models import HGACNetConfig, create_model, resample_partial, resolve_config
 from hgac.normalize import partial_frame
@@ -329,17 +327,8 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
 
 
 def _write_metrics(path: Path, records: list[dict[str, Any]]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.writelines(json.dumps(r) + "\n" for r in records)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, default_file_mode())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_write(path, "w") as fh:
+        fh.writelines(json.dumps(r) + "\n" for r in records)
 
 
 def _diff(a: dict[str, Any], b: dict[str, Any], keys: Sequence[str] | None = None) -> list[str]:

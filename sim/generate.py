@@ -18,9 +18,7 @@ from __future__ import annotations
 import argparse
 import fcntl
 import json
-import os
 import sys
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
@@ -28,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from hgac.data.ycb_complete import SCHEMA_VERSION
+from hgac.io import atomic_write
 from sim.noise import DepthNoiseConfig
 from sim.physics import PhysicsConfig
 from sim.views import ViewDistribution
@@ -213,23 +212,11 @@ class SampleWriter:
         if path.is_file():
             return path
         sample = self.make_sample(task)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, **sample)
-                fh.flush()
-                os.fsync(fh.fileno())  # a file under its final name is complete, even after a power cut
-            os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; datasets are shared
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_write(path) as fh:  # a file under its final name is always complete
+            np.savez_compressed(fh, **sample)
         return path
 
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
 _WORKER: SampleWriter | None = None
 
 

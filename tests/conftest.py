@@ -49,3 +49,15 @@ def small_dataset(tmp_path_factory, ycb_all):
     out = tmp_path_factory.mktemp("small_dataset")
     generate(GenerateConfig(out=out, objects=SMALL_DATASET_OBJECTS, samples_per_object=5, seed=0), progress=False)
     return out
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """One torch thread for the whole suite: on a 2-core machine shared with the renderer and other
+    jobs, two torch threads are slower than one (docs/PERFORMANCE.md, platform notes)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

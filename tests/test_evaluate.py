@@ -35,13 +35,6 @@ TINY = dict(
 SMALL_SPLITS = {"061_foam_brick": "known", "009_gelatin_box": "known", "004_sugar_box": "unknown"}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 # ---------------------------------------------------------------------------------------------- metrics
 def test_metrics_hand_computed():

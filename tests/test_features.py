@@ -34,13 +34,6 @@ TINY = dict(
 FP16 = dict(rtol=2e-3, atol=2e-3)  # float16 keeps 11 significant bits: relative error <= 4.9e-4
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 @pytest.fixture(scope="module")
 def cache(small_dataset, tmp_path_factory):

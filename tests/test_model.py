@@ -45,14 +45,6 @@ TINY = dict(
 N_OUT = 2 * 32 + 64  # decoder branches x points + FPS points
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on a shared 2-core machine two threads are slower than one (platform notes)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def tiny(name: str = "hgacnet", seed: int = 0, **overrides) -> nn.Module:
     return create_model(name, seed=seed, **{**TINY, **overrides})

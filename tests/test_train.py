@@ -56,14 +56,6 @@ TINY = dict(  # JSON-safe (also passed on the command line)
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on a shared 2-core machine two threads are slower than one (platform notes)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def config(data, out, **kw) -> TrainConfig:
     base = dict(data=data, out=out, model_overrides=TINY, epochs=3, batch_size=4, progress=False)

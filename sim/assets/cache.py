@@ -21,8 +21,7 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+from hgac.io import default_file_mode
 
 
 def cache_root() -> Path:
@@ -69,7 +68,7 @@ def atomic_path(final: Path):
         yield tmp_path
         with open(tmp_path, "rb+") as fh:
             os.fsync(fh.fileno())  # complete on disk before it gets its final name
-        os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; caches may be shared
+        os.chmod(tmp_path, default_file_mode())  # mkstemp makes 0600; caches may be shared
         os.replace(tmp_path, final)
     finally:
         if tmp_path.exists():
