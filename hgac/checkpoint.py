@@ -190,9 +190,11 @@ def _build_for_checkpoint(path: Path, payload: dict, image_weights: str | Path |
         # a checkpoint's random frozen encoder is intended; its weights come from the file or from the seed
         warnings.filterwarnings("ignore", message="SwinImageEncoder: no image-encoder weights given")
         if source is None:
-            if image_weights is not None and config.get("image_weights_path"):
-                config["image_weights_path"] = str(image_weights)
-            return create_model(config, seed=0)  # every tensor is then overwritten by the checkpoint's
+            # the encoder's weights are in the file: build the same architecture without fetching or reading
+            # any weights (a hub config must load offline), then let load_state_dict overwrite every tensor
+            if config.get("image_pretrained") or config.get("image_weights_path"):
+                config.update(image_pretrained=None, image_weights_path=None, image_fallback="frozen-random")
+            return create_model(config, seed=0)
         if source.get("kind") == "seed":
             return create_model(config, seed=int(source["seed"]))
         if source.get("kind") == "file":

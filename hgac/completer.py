@@ -174,14 +174,14 @@ class Completer:
         return torch.from_numpy(np.ascontiguousarray(arr.transpose(2, 0, 1))).float() / 255.0
 
     # ------------------------------------------------------------------ inference
-    def predict(self, partial: Tensor, rgb: Tensor | None = None) -> Tensor:
+    def predict(self, partial: Tensor, rgb: Tensor | None = None, n_valid: Tensor | None = None) -> Tensor:
         """Batched core: ``partial`` ``[B, num_points, 3]`` (any frame, metres) and ``rgb`` ``[B, 3, S, S]`` float
         in ``[0, 1]`` (ignored without image branch) -> completion ``[B, num_output_points, 3]`` float64 on the
-        CPU, in the frame of ``partial``. Normalises with :func:`~hgac.normalize.partial_frame`, runs the model,
-        maps back with ``.invert``."""
+        CPU, in the frame of ``partial``. Normalises with :func:`~hgac.normalize.partial_frame` over each cloud's
+        first ``n_valid`` (distinct) points, as training does, runs the model, maps back with ``.invert``."""
         with torch.inference_mode():
             p64 = partial.detach().to("cpu", torch.float64)
-            frame = partial_frame(p64)
+            frame = partial_frame(p64, n_valid)
             x = frame.apply(p64).to(self.device, self._dtype)
             image = None
             if self.uses_image:
@@ -210,12 +210,14 @@ class Completer:
             raise ValueError(f"got {len(partials)} clouds but {len(rgbs)} images")
         doubles = all(getattr(p, "dtype", None) in (np.float64, torch.float64) for p in partials)
         prepared = [(self.prepare_partial(p), self.prepare_rgb(r)) for p, r in zip(partials, rgbs, strict=True)]
+        # resample_partial keeps the input points first and appends duplicates: the first min(N, n) are distinct
+        n_valid = torch.tensor([min(len(p), self.num_points) for p in partials])
         outs = []
         for i in range(0, len(prepared), self.batch_size):
             chunk = prepared[i: i + self.batch_size]
             pts = torch.stack([p for p, _ in chunk])
             rgb = torch.stack([r for _, r in chunk]) if self.uses_image else None
-            outs.append(self.predict(pts, rgb))
+            outs.append(self.predict(pts, rgb, n_valid[i: i + self.batch_size]))
         return torch.cat(outs).numpy().astype(np.float64 if doubles else np.float32, copy=False)
 
     def __call__(self, partial_xyz: ArrayLike, rgb: ArrayLike | None = None) -> np.ndarray:

@@ -148,6 +148,7 @@ def _collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {k: torch.stack([it[k] for it in items]) for k in ("partial", "complete", "rgb")}
     for k in ("object_key", "sample_index", "occlusion_ratio", "path"):
         out[k] = [it[k] for it in items]
+    out["partial_unique"] = torch.tensor([it["partial_unique"] for it in items])
     return out
 
 
@@ -177,7 +178,8 @@ def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], 
         partial = batch["partial"]
         if partial.shape[1] != completer.num_points:
             partial = torch.stack([completer.prepare_partial(p) for p in partial])
-        return completer.predict(partial, batch["rgb"])
+        n_valid = torch.as_tensor(batch["partial_unique"]).clamp(max=completer.num_points)
+        return completer.predict(partial, batch["rgb"], n_valid)
 
     return predict, info, checkpoint_frame(payload)
 

@@ -42,21 +42,35 @@ class Similarity:
         return Similarity(self.center.to(device), self.scale.to(device))
 
 
-def _frame(points: Tensor, name: str) -> Similarity:
+def _frame(points: Tensor, name: str, n_valid: Tensor | None = None) -> Similarity:
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"{name} must have shape [B, N, 3], got {tuple(points.shape)}")
     if points.shape[1] == 0:
         raise ValueError(f"{name} is empty (N = 0)")
     if not bool(torch.isfinite(points).all()):
         raise ValueError(f"{name} contains NaN or inf")
-    center = points.mean(dim=1, keepdim=True)
-    scale = (points - center).norm(dim=-1).amax(dim=1).clamp_min(1e-9)[:, None, None]
-    return Similarity(center, scale)
+    if n_valid is None:
+        center = points.mean(dim=1, keepdim=True)
+        scale = (points - center).norm(dim=-1).amax(dim=1)
+    else:
+        n_valid = torch.as_tensor(n_valid, device=points.device).reshape(-1)
+        if n_valid.shape[0] != points.shape[0] or bool((n_valid < 1).any()) or bool((n_valid > points.shape[1]).any()):
+            raise ValueError(f"n_valid must hold one count in [1, {points.shape[1]}] per cloud, got {n_valid.tolist()}")
+        mask = (torch.arange(points.shape[1], device=points.device)[None, :] < n_valid[:, None]).to(points.dtype)
+        center = (points * mask[..., None]).sum(dim=1, keepdim=True) / mask.sum(dim=1)[:, None, None]
+        scale = ((points - center).norm(dim=-1) * mask).amax(dim=1)
+    return Similarity(center, scale.clamp_min(1e-9)[:, None, None])
 
 
-def partial_frame(partial: Tensor) -> Similarity:
-    """The network frame of a batch of partial clouds ``[B, N, 3]`` (see the module docstring)."""
-    return _frame(partial, "partial")
+def partial_frame(partial: Tensor, n_valid: Tensor | None = None) -> Similarity:
+    """The network frame of a batch of partial clouds ``[B, N, 3]`` (see the module docstring).
+
+    ``n_valid`` ([B] counts) restricts the statistics to each cloud's first ``n_valid`` points: a
+    cloud padded to N with duplicates (the dataset's rule, ``partial_unique``, and
+    :func:`hgac.models.resample_partial` both append them) is then normalised by its distinct
+    points only, so the padding draw does not move the frame.
+    """
+    return _frame(partial, "partial", n_valid)
 
 
 def reference_frame(complete: Tensor) -> Similarity:

@@ -281,7 +281,9 @@ def _fit_points(partial: Tensor, n: int) -> Tensor:
 def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool) -> tuple[dict, Tensor, Any]:
     """Model outputs, the ground truth in the network frame, and the frame (similarity) of the batch."""
     partial = _fit_points(batch["partial"].to(device), model.config.num_points)
-    frame = partial_frame(partial)
+    # the dataset pads sparse views with duplicates after the distinct points: keep them out of the frame
+    n_valid = batch["partial_unique"].to(device).clamp(max=partial.shape[1])
+    frame = partial_frame(partial, n_valid)
     p, gt = frame.apply(partial), frame.apply(batch["complete"].to(device))
     if model.image_encoder is None:
         out = model(p)

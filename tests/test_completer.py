@@ -58,7 +58,7 @@ def test_output_shape_dtype_and_frame(completer):
     # the last num_fps_points rows are points of the input (FPS skip of the decoder), back in metres
     assert nearest(out[-64:], x).max() < 1e-6
     # the completion lies around the input object, not around the origin of the network frame
-    assert np.linalg.norm(out.mean(0) - x.mean(0)) < 0.5
+    assert np.linalg.norm(out.mean(0) - x.mean(0)) < 0.15  # dropping the centre in invert() would give 0.36
 
 
 @pytest.mark.parametrize("n", [300, 200, 256])  # FPS down, duplicates up, unchanged
@@ -202,3 +202,15 @@ def test_on_a_dataset_sample(small_dataset, completer):
     out = completer(s["partial"], s["rgb"])
     assert out.shape == (N_OUT, 3)
     assert nearest(out[-64:], s["partial"]).max() < 1e-6  # world frame, metres
+
+
+def test_checkpoint_of_a_hub_pretrained_config_loads_offline(tmp_path, model):
+    """Weights stored in the file: loading must not try to fetch the hub weights the config names."""
+    from hgac.checkpoint import load_model
+
+    config = dict(model.config.to_dict(), image_pretrained="hub")
+    path = save_checkpoint(tmp_path / "hub.pt", model, config, model_name="tiny-hub", frozen_encoder="include")
+    loaded, payload = load_model(path)
+    assert payload["model_config"]["image_pretrained"] == "hub"
+    x, rgb = object_cloud(), crop()
+    np.testing.assert_array_equal(Completer(loaded)(x, rgb), Completer(model)(x, rgb))

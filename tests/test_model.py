@@ -214,7 +214,8 @@ def test_decoder_appends_fps_of_input_exactly():
 
 def test_decoder_attention_maps_sum_to_one_over_tokens():
     dec = AttentionDecoder(16, branches=1, points_per_branch=5, mlp_dims=(8,), attn_dim=8, n_fps=4)
-    a = dec.branches[0].attention_maps(torch.randn(2, 30, 16))
+    branch = dec.branches[0]
+    a = branch.attention_maps(branch.mlp(torch.randn(2, 30, 16)))  # maps are computed from the mapped tokens
     assert a.shape == (2, 30, 5)
     torch.testing.assert_close(a.sum(dim=1), torch.ones(2, 5))
 

@@ -113,25 +113,25 @@ def test_rng_state_round_trip():
 
 # ---------------------------------------------------------------------------------------------- training
 def test_training_steps_lower_the_loss_and_checkpoint_contents(small_dataset, tmp_path):
-    cfg = config(small_dataset, tmp_path / "run", lr=3e-3, lr_schedule="constant", epochs=3)
+    cfg = config(small_dataset, tmp_path / "run", lr=3e-3, lr_schedule="constant", epochs=5)
     train_set = YCBCompleteDataset(small_dataset, "train")
     before = evaluate(create_model(model_config_for("hgacnet-cpu", TINY), seed=cfg.seed), train_set, 12)["cd"]
     [summary] = train(cfg)
-    assert summary.step == 9 and summary.epochs_done == 3  # 12 samples / batch 4 = 3 steps per epoch
+    assert summary.step == 15 and summary.epochs_done == 5  # 12 samples / batch 4 = 3 steps per epoch
     model, payload = load_model(cfg.out / "last.pt")
     after = evaluate(model, train_set, 12)["cd"]
     assert after < 0.9 * before, (before, after)
 
     records = read_metrics(cfg.out / "metrics.jsonl")
-    assert [r["step"] for r in records if r["kind"] == "train"] == list(range(1, 10))
+    assert [r["step"] for r in records if r["kind"] == "train"] == list(range(1, 16))
     vals = [r for r in records if r["kind"] == "val"]
-    assert [v["epoch"] for v in vals] == [0, 1, 2] and all(v["n"] == 3 and v["cd_mm2"] > 0 for v in vals)
+    assert [v["epoch"] for v in vals] == [0, 1, 2, 3, 4] and all(v["n"] == 3 and v["cd_mm2"] > 0 for v in vals)
     assert all({"loss", "cd", "contrast", "lr"} <= set(r) for r in records if r["kind"] == "train")
 
     t = payload["training"]
     assert t["frame"] == "world"  # what hgac.evaluate reads to give the clouds in the training frame
     assert payload["model_name"] == "hgacnet-cpu" and payload["model_config"] == model.config.to_dict()
-    assert t["data_fingerprint"] == data_fingerprint(train_set) and t["step"] == 9 and t["epoch"] == 3
+    assert t["data_fingerprint"] == data_fingerprint(train_set) and t["step"] == 15 and t["epoch"] == 5
     assert t["batch_in_epoch"] == 0 and {"optimizer", "scheduler", "rng"} <= set(t)
     assert {"torch", "numpy", "python"} <= set(t["rng"])
     # the frozen random Swin is left out and rebuilt from the seed

@@ -4,8 +4,9 @@ Each of the ``branches`` branches reads all tokens ``[B, T, C]``:
 
 * a per-token MLP ``C -> 512 -> 512 -> 512 -> 64`` (paper scale; LayerNorm + ReLU after each hidden layer,
   the last layer linear) gives token features ``H`` ``[B, T, 64]``;
-* a stack of 1x1 1-D convolutions over the tokens (written as per-token ``Linear`` layers, which is the same
-  operation) gives ``P`` attention logits per token, softmax over the TOKEN axis -> ``A`` ``[B, T, P]``;
+* a stack of 1x1 1-D convolutions on ``H`` (written as per-token ``Linear`` layers, which is the same
+  operation) gives ``P`` attention logits per token, softmax over the TOKEN axis -> ``A`` ``[B, T, P]``
+  (computed from the mapped features, as XMFNet's AXform does);
 * each map's weighted sum of token features ``A^T H`` ``[B, P, 64]`` is mapped linearly to xyz ``[B, P, 3]``.
 
 The branches' points are concatenated (``branches * P`` predicted points, 1024 at paper scale) and the FPS
@@ -53,17 +54,17 @@ class DecoderBranch(nn.Module):
     def __init__(self, in_dim: int, mlp_dims: tuple[int, ...], attn_dim: int, n_points: int) -> None:
         super().__init__()
         self.mlp = TokenMLP(in_dim, mlp_dims)
-        self.attention = nn.Sequential(nn.Linear(in_dim, attn_dim), nn.LayerNorm(attn_dim), nn.ReLU(),
+        self.attention = nn.Sequential(nn.Linear(mlp_dims[-1], attn_dim), nn.LayerNorm(attn_dim), nn.ReLU(),
                                        nn.Linear(attn_dim, n_points))
         self.to_xyz = nn.Linear(mlp_dims[-1], 3)
 
-    def attention_maps(self, tokens: Tensor) -> Tensor:
-        """``[B, T, C] -> [B, T, P]``, each map (column) sums to 1 over the tokens."""
-        return self.attention(tokens).softmax(dim=1)
+    def attention_maps(self, h: Tensor) -> Tensor:
+        """Mapped token features ``[B, T, F] -> [B, T, P]``, each map (column) sums to 1 over the tokens."""
+        return self.attention(h).softmax(dim=1)
 
     def forward(self, tokens: Tensor) -> Tensor:
         h = self.mlp(tokens)  # [B, T, F]
-        a = self.attention_maps(tokens)  # [B, T, P]
+        a = self.attention_maps(h)  # [B, T, P]
         return self.to_xyz(a.transpose(1, 2) @ h)  # [B, P, 3]
 
 
