@@ -17,10 +17,12 @@ or other stages give another folder, so a cache can never serve stale tokens. :c
 refuses (:class:`FeatureCacheError`) a cache of another encoder, of another dataset (dataset.json differs), a
 missing sample, and a sample whose image hash differs from the dataset item's.
 
-Tokens are stored as float16 (half the disk; relative error <= 2^-11 ~ 4.9e-4, the tokens are LayerNorm outputs
-of order 1) and served as float32. Per sample: (196 x 384 + 49 x 768) x 2 bytes = 226 KB for Swin-T stages 2
-and 3. Each file is written to a temporary name and renamed: a file under its final name is complete, and a
-killed run resumes where it stopped (existing files are skipped).
+Tokens are stored as float16 (half the disk; relative error <= 2^-11 ~ 4.9e-4; the tokens are of order 1: stage 3
+passes through the final LayerNorm, stage 2 is a raw stage output) and served as float32. Training on cached tokens
+and evaluating with the live float32 Swin is therefore a small (fp16-rounding) input shift. Per sample:
+(196 x 384 + 49 x 768) x 2 bytes = 226 KB for Swin-T stages 2 and 3. Each file is written to a temporary name
+and renamed: a file under its final name is complete, and a killed run resumes where it stopped (existing files
+are skipped).
 """
 
 from __future__ import annotations
