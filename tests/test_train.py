@@ -159,7 +159,7 @@ def test_overfit_two_samples(small_dataset, tmp_path):
 
     Threshold: 0.45 x the CD of the "copy the input" completion (128 FPS points of the partial, as many points
     as the tiny model outputs) on the same samples, in the network frame. Measured on this machine: 0.107 for
-    the copy, 0.036 after 60 steps (0.34 x); 40 steps gave 0.053 (0.5 x). A model that only reproduced the
+    the copy, 0.038 after 80 steps (0.36 x); 60 steps gave 0.043 (0.41 x). A model that only reproduced the
     visible side (or the input) could not pass, so the completion branch must have learned the unseen side;
     the floor for 128 points (128 FPS points of the ground truth itself) is 0.007.
     """
@@ -169,7 +169,10 @@ def test_overfit_two_samples(small_dataset, tmp_path):
     for i in (0, 1):  # both in the train split
         name = f"samples/009_gelatin_box/{i:05d}.npz"
         shutil.copy(small_dataset / name, data / name)
-    cfg = config(data, tmp_path / "run", batch_size=2, epochs=60, lr=1e-2, lr_milestones=(0.6,))
+    # the decoder's attention maps read the mapped tokens (decoder_mlp_dims[-1] wide): 8 is too narrow to overfit
+    overrides = dict(TINY, decoder_mlp_dims=[16, 16])
+    cfg = config(data, tmp_path / "run", batch_size=2, epochs=80, lr=1e-2, lr_milestones=(0.6,),
+                 model_overrides=overrides)
     train(cfg)
     ds = YCBCompleteDataset(data, "train")
     assert len(ds) == 2
