@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_config import TINY
 
 from hgac.checkpoint import save_checkpoint
 from hgac.completer import Completer
@@ -25,13 +26,7 @@ from hgac.ops import chamfer_distance, f_score
 
 pytestmark = pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
 
-TINY_SWIN = (("embed_dim", 16), ("depths", (1, 1, 1, 1)), ("num_heads", (1, 1, 2, 2)), ("mlp_ratio", 1.0))
-TINY = dict(
-    num_points=256, num_fps_points=64, k=4, shared_mlp_dims=(8,), gd_dims=(8, 16, 16), gad_points=(64, 16),
-    pe_frequencies=2, local_dim=16, global_dim=16, norm_groups=4, latent_dim=16, num_heads=2,
-    decoder_branches=2, decoder_points=32, decoder_mlp_dims=(16, 8), decoder_attn_dim=16, closs_dim=8,
-    image_kwargs=TINY_SWIN, image_small_kwargs=TINY_SWIN, xmf_points=16,
-)
+
 SMALL_SPLITS = {"061_foam_brick": "known", "009_gelatin_box": "known", "004_sugar_box": "unknown"}
 
 

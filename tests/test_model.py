@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from tiny_config import N_OUT, TINY, TINY_SWIN
 from torch import nn
 
 from hgac.losses import completion_loss, contrastive_loss, total_loss
@@ -34,15 +35,6 @@ from hgac.models.mscf import AttentionLayer
 from hgac.ops import chamfer_distance, farthest_point_sample
 
 pytestmark = pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
-
-TINY_SWIN = (("embed_dim", 16), ("depths", (1, 1, 1, 1)), ("num_heads", (1, 1, 2, 2)), ("mlp_ratio", 1.0))
-TINY = dict(
-    num_points=256, num_fps_points=64, k=4, shared_mlp_dims=(8,), gd_dims=(8, 16, 16), gad_points=(64, 16),
-    pe_frequencies=2, local_dim=16, global_dim=16, norm_groups=4, latent_dim=16, num_heads=2,
-    decoder_branches=2, decoder_points=32, decoder_mlp_dims=(16, 8), decoder_attn_dim=16, closs_dim=8,
-    image_kwargs=TINY_SWIN, image_small_kwargs=TINY_SWIN, xmf_points=16,
-)
-N_OUT = 2 * 32 + 64  # decoder branches x points + FPS points
 
 
 
