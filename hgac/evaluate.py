@@ -152,6 +152,15 @@ def _collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _model_label(name: str | None, training: dict[str, Any]) -> str | None:
+    """The named config, plus the field overrides the run applied to it: an ablation made with
+    ``--model-overrides`` must not be reported under its base config's name."""
+    overrides = (training.get("train_config") or {}).get("model_overrides") or {}
+    if not overrides:
+        return name
+    return f"{name} + " + ", ".join(f"{k}={v}" for k, v in sorted(overrides.items()))
+
+
 def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], str | None]:
     """(predict(batch) -> completion in metres [B, n, 3], provenance of the model, frame it was trained in)."""
     if config.model == "partial":
@@ -168,6 +177,7 @@ def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], 
         "checkpoint": str(config.checkpoint.resolve()),
         "checkpoint_sha256": _sha256(config.checkpoint),
         "model_name": payload.get("model_name"),
+        "model_label": _model_label(payload.get("model_name"), training),
         "model_config": _jsonable(payload.get("model_config")),
         "hgac_version": payload.get("hgac_version"),
         "training": {k: _jsonable(v) for k, v in training.items() if _jsonable(v) is not None},
@@ -332,7 +342,7 @@ def format_table(result: dict[str, Any]) -> str:
 
 def _describe(result: dict[str, Any]) -> str:
     m = result["model"]
-    what = f"baseline `{m['baseline']}`" if "baseline" in m else f"checkpoint `{m['checkpoint']}` ({m['model_name']})"
+    what = f"baseline `{m['baseline']}`" if "baseline" in m else f"checkpoint `{m['checkpoint']}` ({m['model_label']})"
     d = result["data"]
     return (f"Evaluation of {what} on `{d['root']}`, split `{d['split']}`, frame `{d['frame']}`, "
             f"{d['n_samples']} samples.")

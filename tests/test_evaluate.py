@@ -265,3 +265,12 @@ def test_cli_subprocess_exit_code(small_dataset, tmp_path):
                            "--data", str(small_dataset)], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 2 and "error: checkpoint not found" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_model_label_names_the_overrides_of_a_run():
+    from hgac.evaluate import _model_label
+
+    assert _model_label("hgacnet-cpu", {}) == "hgacnet-cpu"
+    assert _model_label("hgacnet-cpu", {"train_config": {"model_overrides": {}}}) == "hgacnet-cpu"
+    label = _model_label("hgacnet-cpu", {"train_config": {"model_overrides": {"use_local": False, "k": 8}}})
+    assert label == "hgacnet-cpu + k=8, use_local=False"
