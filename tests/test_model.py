@@ -300,7 +300,11 @@ def test_xmfnet_baseline():
     assert isinstance(m, XMFNet)
     out = m(cloud(), image())
     assert out["completion"].shape == (2, N_OUT, 3) and "point_embedding" not in out
-    assert not any(isinstance(x, GraphAttentionDownsampling) for x in m.modules())
+    # XMFNet's edge-pooling encoder (two downsamplings), no positional encoding, no local set, a skip attention
+    assert sum(isinstance(x, GraphAttentionDownsampling) for x in m.modules()) == 2
+    assert not any(isinstance(x, PositionalEncoding) for x in m.modules())
+    assert out["global_xyz"].shape == (2, TINY["gad_points"][1], 3)
+    assert m.fusion.skip_attn is not None
     assert m.parameter_counts()["trainable"] > 0
     with pytest.raises(ValueError, match="arch='xmfnet'"):
         XMFNet(HGACNetConfig(**TINY))

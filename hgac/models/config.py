@@ -15,8 +15,10 @@ Named configs (:func:`list_configs`):
 * ablations ``hgacnet-no-local``, ``hgacnet-no-mscf``, ``hgacnet-no-closs``, ``hgacnet-no-image`` and their
   ``-cpu`` variants: the same model with one switch off (``no-image`` turns the C-Loss off too, it needs the
   image).
-* ``xmfnet`` / ``xmfnet-cpu``: XMFNet-style baseline (``arch="xmfnet"``): plain point encoder without the GAD
-  hierarchy, XMFNet's stacked cross-/self-attention fusion, the same decoder and image encoder, no C-Loss.
+* ``xmfnet`` / ``xmfnet-cpu``: XMFNet-style baseline (``arch="xmfnet"``): XMFNet's DGCNN encoder with edge
+  pooling 2048 -> 512 -> 128 (the same GraphDescriptor / GraphAttentionDownsampling blocks, without HGACNet's
+  positional encoding and local set), XMFNet's stacked cross-/self-attention fusion with a final skip
+  cross-attention, the same decoder and image encoder, no C-Loss.
 """
 
 from __future__ import annotations
@@ -122,9 +124,9 @@ class HGACNetConfig:
     use_closs: bool = True
     use_image: bool = True
 
-    # --- XMFNet-style baseline only (arch="xmfnet" ignores gd_dims[2], gad_points, fusion, use_mscf, use_local)
+    # --- XMFNet-style baseline only (arch="xmfnet" ignores fusion, use_mscf, use_local, pe_frequencies, xmf_points)
     xmf_layers: int = 2  # stacked (cross-attention to image, self-attention) blocks
-    xmf_points: int = 128  # FPS centroids of the plain point encoder
+    xmf_points: int = 128  # unused since the baseline pools by edge scores (gad_points); kept for old checkpoints
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):  # JSON lists / dicts -> tuples

@@ -1,16 +1,21 @@
 """XMFNet-style baseline (Aiello et al., NeurIPS 2022), built from HGACNet's blocks where the two share them.
 
-Differences from HGACNet, which are what the baseline is for:
+What XMFNet has and the baseline keeps:
 
-* point encoder :class:`PlainPointEncoder`: the same SharedMLP and two GraphDescriptors, but at the full
-  resolution and without the GAD hierarchy; the ``xmf_points`` (128) tokens sit at FPS centroids and take the
-  max of the features of their ``k`` nearest input points (no learned point selection, no local/global sets);
-* fusion :class:`XMFFusion`: XMFNet's stacked blocks of (cross-attention point -> image, self-attention over
-  points), ``xmf_layers`` of them, instead of MSCF; no C-Loss.
+* point encoder :class:`EdgePoolingEncoder`: XMFNet's DGCNN with edge pooling, i.e. graph descriptors
+  (EdgeConv) with learned edge-score downsampling 2048 -> 512 -> 128 and tanh gating (the mechanism HGACNet's
+  GAD builds on), here the very same :class:`~hgac.models.hga_encoder.GraphDescriptor` and
+  :class:`~hgac.models.hga_encoder.GraphAttentionDownsampling` blocks; what it lacks against HGACNet's HGA
+  encoder is the positional encoding after each downsampling and the separate local (512-point) set;
+* fusion :class:`XMFFusion`: ``xmf_layers`` blocks of (cross-attention points -> image, self-attention over
+  points), then XMFNet's last cross-attention from the fused points back to the encoder's point features
+  (skip); no multi-scale set, no C-Loss.
 
-Shared: :class:`~hgac.models.image_encoder.SwinImageEncoder` (XMFNet itself uses a ResNet-18; the same frozen
-Swin keeps the comparison about the point branch and the fusion), the attention layers of MSCF and the
-:class:`~hgac.models.decoder.AttentionDecoder`, and the input rules of :class:`~hgac.models.hgacnet.CompletionModel`.
+Shared with HGACNet on purpose: :class:`~hgac.models.image_encoder.SwinImageEncoder` (XMFNet itself uses a
+ResNet-18; the same frozen Swin keeps the comparison about the point branch and the fusion), the attention
+layer (pre-norm with FFN, where XMFNet is post-norm without FFN), the
+:class:`~hgac.models.decoder.AttentionDecoder` and the input rules of
+:class:`~hgac.models.hgacnet.CompletionModel`.
 """
 
 from __future__ import annotations
@@ -20,51 +25,53 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from hgac.ops import farthest_point_sample, gather_points, knn
-
 from .config import HGACNetConfig
 from .decoder import AttentionDecoder
-from .hga_encoder import FeatureProjection, GraphDescriptor, SharedMLP
+from .hga_encoder import FeatureProjection, GraphAttentionDownsampling, GraphDescriptor, SharedMLP
 from .hgacnet import CompletionModel, ImageTokens
 from .image_encoder import SwinImageEncoder
 from .mscf import CrossAttention, LatentProjection, SelfAttention
 
-__all__ = ["PlainPointEncoder", "XMFFusion", "XMFNet"]
+__all__ = ["EdgePoolingEncoder", "XMFFusion", "XMFNet"]
 
 
-class PlainPointEncoder(nn.Module):
-    """``xyz [B, N, 3]`` -> ``(features [B, M, global_dim], centres [B, M, 3])``, ``M = config.xmf_points``.
+class EdgePoolingEncoder(nn.Module):
+    """``xyz [B, N, 3]`` -> ``(features [B, M, global_dim], centres [B, M, 3])``, ``M = gad_points[1]`` (128).
 
-    SharedMLP -> GraphDescriptor -> GraphDescriptor on one static xyz kNN graph at all ``N`` points; then FPS
-    centroids, each taking the channel-wise max over its ``k`` nearest input points; then a projection.
+    SharedMLP -> GraphDescriptor -> edge pooling to ``gad_points[0]`` -> GraphDescriptor -> edge pooling to
+    ``gad_points[1]`` -> GraphDescriptor -> projection (XMFNet's DGCNN encoder with EdgePooling).
     """
 
     def __init__(self, config: HGACNetConfig) -> None:
         super().__init__()
         c = config
         g, s = c.norm_groups, c.leaky_slope
-        d0, (d1, d2, _) = c.shared_mlp_dims[-1], c.gd_dims
-        self.k, self.n_tokens = c.k, c.xmf_points
+        d0, (d1, d2, d3) = c.shared_mlp_dims[-1], c.gd_dims
+        n_first, n_second = c.gad_points
         self.shared_mlp = SharedMLP(3, c.shared_mlp_dims, g, s)
         self.gd1 = GraphDescriptor(d0, d1, c.k, g, s)
+        self.pool1 = GraphAttentionDownsampling(d1, n_first)
         self.gd2 = GraphDescriptor(d1, d2, c.k, g, s)
-        self.proj = FeatureProjection(d2, c.global_dim, g, s)
+        self.pool2 = GraphAttentionDownsampling(d2, n_second)
+        self.gd3 = GraphDescriptor(d2, d3, c.k, g, s)
+        self.proj = FeatureProjection(d3, c.global_dim, g, s)
         self.out_dim = c.global_dim
 
     def forward(self, xyz: Tensor) -> tuple[Tensor, Tensor]:
-        h, idx = self.gd1(xyz, self.shared_mlp(xyz))
-        h, _ = self.gd2(xyz, h, idx)
-        centres = gather_points(xyz, farthest_point_sample(xyz, self.n_tokens))
-        with torch.no_grad():
-            _, group = knn(centres.detach(), xyz.detach(), self.k)  # [B, M, k]
-        return self.proj(gather_points(h, group).amax(dim=2)), centres
+        h1, idx1 = self.gd1(xyz, self.shared_mlp(xyz))
+        p1 = self.pool1(xyz, h1, idx1)
+        h2, idx2 = self.gd2(p1.xyz, p1.features)
+        p2 = self.pool2(p1.xyz, h2, idx2)
+        h3, _ = self.gd3(p2.xyz, p2.features)
+        return self.proj(h3), p2.xyz
 
 
 class XMFFusion(nn.Module):
-    """XMFNet-style fusion: project, then ``layers`` x (CrossAttention points -> image, SelfAttention points).
+    """XMFNet-style fusion: project, ``layers`` x (CrossAttention points -> image, SelfAttention points), then a
+    CrossAttention from the fused points to the projected encoder features (XMFNet's skip attention).
 
     ``[B, M, point_dim]`` point tokens and per-stage image tokens -> ``[B, M, latent_dim]``. Without image
-    (``image_dims=None``) only the self-attention layers remain.
+    (``image_dims=None``) the image cross-attention layers are absent.
     """
 
     def __init__(self, config: HGACNetConfig, point_dim: int, image_dims: Sequence[int] | None) -> None:
@@ -75,10 +82,12 @@ class XMFFusion(nn.Module):
         self.cross = nn.ModuleList(CrossAttention(d, h, r, p) for _ in range(config.xmf_layers)) \
             if image_dims else None
         self.self_attn = nn.ModuleList(SelfAttention(d, h, r, p) for _ in range(config.xmf_layers))
+        self.skip_attn = CrossAttention(d, h, r, p)
         self.out_dim = d
 
     def forward(self, points: Tensor, image_tokens: Sequence[Tensor] | None) -> Tensor:
-        x = self.psi_points(points)
+        skip = self.psi_points(points)
+        x = skip
         img = None
         if self.psi_image is not None:
             img = torch.cat([psi(t) for psi, t in zip(self.psi_image, image_tokens, strict=True)], dim=1)
@@ -86,7 +95,7 @@ class XMFFusion(nn.Module):
             if self.cross is not None:
                 x = self.cross[i](x, img)
             x = sa(x)
-        return x
+        return self.skip_attn(x, skip)
 
 
 class XMFNet(CompletionModel):
@@ -98,7 +107,7 @@ class XMFNet(CompletionModel):
         if config.arch != "xmfnet":
             raise ValueError(f"XMFNet needs a config with arch='xmfnet', got {config.arch!r}")
         self.config = config
-        self.point_encoder = PlainPointEncoder(config)
+        self.point_encoder = EdgePoolingEncoder(config)
         self.image_encoder = SwinImageEncoder.from_config(config) if config.use_image else None
         image_dims = self.image_encoder.token_dims if self.image_encoder is not None else None
         self.fusion = XMFFusion(config, self.point_encoder.out_dim, image_dims)
