@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from tiny_config import TINY_TRAIN as TINY
 
 from hgac.data import YCBCompleteDataset
 from hgac.features import (
@@ -24,13 +25,6 @@ from hgac.train import TrainConfig, read_metrics, train
 pytestmark = [pytest.mark.ycb,
               pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")]
 
-TINY_SWIN = [["embed_dim", 16], ["depths", [1, 1, 1, 1]], ["num_heads", [1, 1, 2, 2]], ["mlp_ratio", 1.0]]
-TINY = dict(
-    num_points=2048, num_fps_points=64, k=4, shared_mlp_dims=[8], gd_dims=[8, 16, 16], gad_points=[128, 32],
-    pe_frequencies=2, local_dim=16, global_dim=16, norm_groups=4, latent_dim=16, num_heads=2,
-    decoder_branches=2, decoder_points=32, decoder_mlp_dims=[16, 8], decoder_attn_dim=16, closs_dim=8,
-    image_kwargs=TINY_SWIN, image_small_kwargs=TINY_SWIN,
-)
 FP16 = dict(rtol=2e-3, atol=2e-3)  # float16 keeps 11 significant bits: relative error <= 4.9e-4
 
 

@@ -8,3 +8,12 @@ TINY = dict(
     image_kwargs=TINY_SWIN, image_small_kwargs=TINY_SWIN, xmf_points=16,
 )
 N_OUT = 2 * 32 + 64  # decoder branches x points + FPS points
+
+# JSON-safe (lists, as on the command line) tiny sizes at the dataset's 2048 points, for trainer and cache tests
+TINY_SWIN_JSON = [["embed_dim", 16], ["depths", [1, 1, 1, 1]], ["num_heads", [1, 1, 2, 2]], ["mlp_ratio", 1.0]]
+TINY_TRAIN = dict(
+    num_points=2048, num_fps_points=64, k=4, shared_mlp_dims=[8], gd_dims=[8, 16, 16], gad_points=[128, 32],
+    pe_frequencies=2, local_dim=16, global_dim=16, norm_groups=4, latent_dim=16, num_heads=2,
+    decoder_branches=2, decoder_points=32, decoder_mlp_dims=[16, 8], decoder_attn_dim=16, closs_dim=8,
+    image_kwargs=TINY_SWIN_JSON, image_small_kwargs=TINY_SWIN_JSON,
+)
