@@ -60,12 +60,22 @@ def resample_partial(points: Tensor | np.ndarray, n: int = 2048, generator: torc
 class CompletionModel(nn.Module):
     """Base of the project's cross-modal completion models: input checks and the image branch.
 
-    Subclasses set ``self.image_encoder`` (a :class:`SwinImageEncoder`, or None when ``use_image=False``) and
-    implement ``forward(partial, rgb=None, image_tokens=None) -> dict``.
+    Subclasses call :meth:`_set_config` first and :meth:`_build_image_encoder` after their point encoder (the
+    order fixes which weights a seed gives), and implement ``forward(partial, rgb=None, image_tokens=None) -> dict``.
     """
 
     config: HGACNetConfig
     image_encoder: SwinImageEncoder | None
+
+    def _set_config(self, config: HGACNetConfig, arch: str) -> None:
+        if config.arch != arch:
+            raise ValueError(f"{type(self).__name__} needs a config with arch={arch!r}, got {config.arch!r}")
+        self.config = config
+
+    def _build_image_encoder(self) -> tuple[int, ...] | None:
+        """``self.image_encoder`` (None when ``use_image=False``); returns its token widths (or None)."""
+        self.image_encoder = SwinImageEncoder.from_config(self.config) if self.config.use_image else None
+        return self.image_encoder.token_dims if self.image_encoder is not None else None
 
     # ------------------------------------------------------------------ input checks
     def check_partial(self, partial: object) -> Tensor:
@@ -181,12 +191,9 @@ class HGACNet(CompletionModel):
 
     def __init__(self, config: HGACNetConfig) -> None:
         super().__init__()
-        if config.arch != "hgacnet":
-            raise ValueError(f"HGACNet needs a config with arch='hgacnet', got {config.arch!r}")
-        self.config = config
+        self._set_config(config, "hgacnet")
         self.point_encoder = HGAEncoder(config)
-        self.image_encoder = SwinImageEncoder.from_config(config) if config.use_image else None
-        image_dims = self.image_encoder.token_dims if self.image_encoder is not None else None
+        image_dims = self._build_image_encoder()
         self.fusion = MSCF(config, self.point_encoder.global_dim, self.point_encoder.local_dim, image_dims)
         if config.closs_active:
             self.closs_point_head = ContrastiveHead(config.latent_dim, config.closs_dim)

@@ -29,7 +29,6 @@ from .config import HGACNetConfig
 from .decoder import AttentionDecoder
 from .hga_encoder import FeatureProjection, GraphAttentionDownsampling, GraphDescriptor, SharedMLP
 from .hgacnet import CompletionModel, ImageTokens
-from .image_encoder import SwinImageEncoder
 from .mscf import CrossAttention, LatentProjection, SelfAttention
 
 __all__ = ["EdgePoolingEncoder", "XMFFusion", "XMFNet"]
@@ -104,12 +103,9 @@ class XMFNet(CompletionModel):
 
     def __init__(self, config: HGACNetConfig) -> None:
         super().__init__()
-        if config.arch != "xmfnet":
-            raise ValueError(f"XMFNet needs a config with arch='xmfnet', got {config.arch!r}")
-        self.config = config
+        self._set_config(config, "xmfnet")
         self.point_encoder = EdgePoolingEncoder(config)
-        self.image_encoder = SwinImageEncoder.from_config(config) if config.use_image else None
-        image_dims = self.image_encoder.token_dims if self.image_encoder is not None else None
+        image_dims = self._build_image_encoder()
         self.fusion = XMFFusion(config, self.point_encoder.out_dim, image_dims)
         self.decoder = AttentionDecoder(self.fusion.out_dim, config.decoder_branches, config.decoder_points,
                                         config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points)
