@@ -7,6 +7,7 @@ cost ~90% of an RGB frame on a CPU renderer and carry no information the network
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import mujoco
@@ -15,7 +16,7 @@ import numpy as np
 from sim.scene import CAMERA_NAME, COLLISION_GROUP, OCCLUDER_GROUP, Scene
 
 # body-level labels of the segmentation images
-LABEL_BACKGROUND, LABEL_TABLE, LABEL_TARGET, LABEL_OCCLUDER = 0, 1, 2, 3
+LABEL_BACKGROUND, LABEL_TABLE, LABEL_TARGET, LABEL_OCCLUDER, LABEL_GRIPPER = 0, 1, 2, 3, 4
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,10 @@ class SceneRenderer:
         self._geom_label[list(scene.target_geoms)] = LABEL_TARGET
         for occ in scene.occluders:
             self._geom_label[list(occ.geom_ids)] = LABEL_OCCLUDER
+        if scene.gripper is not None:
+            self._geom_label[list(scene.gripper.geoms)] = LABEL_GRIPPER
+        self.seconds = 0.0
+        """Wall time spent rendering so far (for timing breakdowns; reset it freely)."""
 
     def close(self) -> None:
         self._rgb.close()
@@ -76,28 +81,35 @@ class SceneRenderer:
 
     def rgb(self, occluders: bool = True) -> np.ndarray:
         """(H, W, 3) uint8."""
+        t0 = time.perf_counter()
         self._update(self._rgb, occluders)
-        return self._rgb.render().copy()
+        out = self._rgb.render().copy()
+        self.seconds += time.perf_counter() - t0
+        return out
 
     def depth(self, occluders: bool = True) -> np.ndarray:
         """(H, W) float32 distance along the optical axis, metres; background at the far plane."""
         r = self._depth
+        t0 = time.perf_counter()
         r.enable_depth_rendering()
         try:
             self._update(r, occluders)
             return r.render().astype(np.float32)
         finally:
             r.disable_depth_rendering()
+            self.seconds += time.perf_counter() - t0
 
     def segmentation(self, occluders: bool = True) -> np.ndarray:
-        """(H, W) int32 body-level labels: 0 background, 1 table, 2 target, 3 occluder."""
+        """(H, W) int32 body-level labels: 0 background, 1 table, 2 target, 3 occluder, 4 gripper."""
         r = self._depth
+        t0 = time.perf_counter()
         r.enable_segmentation_rendering()
         try:
             self._update(r, occluders)
             seg = r.render()
         finally:
             r.disable_segmentation_rendering()
+            self.seconds += time.perf_counter() - t0
         ids, types = seg[..., 0], seg[..., 1]
         is_geom = (types == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
         labels = np.full(ids.shape, LABEL_BACKGROUND, dtype=np.int32)

@@ -25,6 +25,7 @@ import numpy as np
 
 from sim.assets import ObjectAsset, load_object
 from sim.camera import CameraPose, rotation_to_quat_wxyz
+from sim.gripper import Gripper, GripperConfig, add_gripper
 from sim.physics import PhysicsConfig
 
 TABLE_GROUP, TARGET_GROUP, COLLISION_GROUP, OCCLUDER_GROUP = 0, 2, 3, 4
@@ -50,6 +51,8 @@ class SceneConfig:
     camera_fovy_deg: float = 45.0
     max_image_size: int = 1024
     """Offscreen framebuffer size; rendered images must not exceed it."""
+    gripper: GripperConfig | None = None
+    """Add the floating parallel-jaw gripper (see :mod:`sim.gripper`); parked out of view until used."""
 
 
 def _add_object(spec: mujoco.MjSpec, asset: ObjectAsset, name: str, visual_group: int, physics: PhysicsConfig,
@@ -121,6 +124,8 @@ def build_spec(config: SceneConfig, assets: dict[str, ObjectAsset] | None = None
             # compiled at the largest size: shrinking at run time keeps the collision bounds conservative
             b.add_geom(name=f"occluder_{kind}", type=gtype, size=size, group=OCCLUDER_GROUP,
                        rgba=[0.2, 0.4, 0.8, 1], **config.physics.contact_kwargs())
+    if config.gripper is not None:
+        add_gripper(spec, config.gripper, config.physics)
     return spec
 
 
@@ -167,6 +172,7 @@ class Scene:
         self._primitive_size0 = {o.name: m.geom_size[o.geom_ids[0]].copy() for o in self.occluders
                                  if o.kind != "ycb"}
         self._camera0 = (m.cam_pos[self.camera_id].copy(), m.cam_quat[self.camera_id].copy())
+        self.gripper = Gripper(m, self.data, config.gripper) if config.gripper is not None else None
         self.reset()
 
     def _body_geoms(self, body_id: int) -> tuple[int, ...]:
@@ -187,8 +193,11 @@ class Scene:
         mujoco.mj_forward(self.model, self.data)
 
     def park_all(self) -> None:
+        """Park every occluder and the gripper."""
         for occ in self.occluders:
             self.park(occ)
+        if self.gripper is not None:
+            self.gripper.park()
 
     def park(self, occ: Occluder) -> None:
         """Move an occluder to its own parking spot, out of the camera's range."""

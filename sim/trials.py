@@ -1,0 +1,174 @@
+"""Seeded grasp trials: one settled pose of one object, one observation, then grasps planned on
+several clouds of it (partial, completed, ground truth) executed from the *same* physics state.
+
+A trial is addressed by (object, trial index) and drawn from its own seed
+``(config.seed, class index, trial index)``, so trials can be split over workers, resumed and
+replayed one by one with the same outcome bit for bit (on one machine and MuJoCo build).
+
+Occluders only hide the object from the camera: they are parked before the gripper moves, so a
+failure is always about the grasp and never about an obstacle the planner was not shown.
+"""
+
+from __future__ import annotations
+
+import time
+import zlib
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from sim.grasp_task import ExecutionConfig, FailureMode, GraspOutcome, StepCallback, execute_grasp
+from sim.gripper import GripperConfig
+from sim.noise import DepthNoiseConfig
+from sim.physics import PhysicsConfig
+from sim.planning.grasp import Grasp
+from sim.views import View, ViewDistribution
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """How trials are drawn and run. Metres, degrees, seconds."""
+
+    seed: int = 0
+    camera_height: int = 480
+    camera_width: int = 640
+    camera_fovy_deg: float = 45.0
+    rgb_size: int = 224
+    """Side of the object-centred RGB crop a completion model sees (as in the dataset)."""
+    n_points: int = 2048
+    """Points of the partial cloud (resampled as in the dataset) and of the ground-truth cloud."""
+    depth_noise: str = "none"
+    """``none`` or ``realsense`` (see :mod:`sim.noise`)."""
+    view: ViewDistribution = field(default_factory=lambda: ViewDistribution(occluder_probability=0.0))
+    noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
+
+    def __post_init__(self) -> None:
+        if self.depth_noise not in ("none", "realsense"):
+            raise ValueError(f"depth_noise must be none or realsense, got {self.depth_noise!r}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+
+
+@dataclass
+class TrialSetup:
+    """Everything a condition of one trial starts from."""
+
+    key: str
+    class_index: int
+    index: int
+    view: View
+    partial: np.ndarray
+    """(n_points, 3) float32 partial cloud, world frame (resampled: duplicates when fewer were seen)."""
+    partial_unique: int
+    """How many leading points of ``partial`` are distinct observations."""
+    complete: np.ndarray
+    """(n_points, 3) float32 ground-truth surface cloud at the settled pose, world frame."""
+    rgb_crop: np.ndarray
+    """(rgb_size, rgb_size, 3) uint8 object-centred crop of the RGB image."""
+    K_crop: np.ndarray
+    """(3, 3) intrinsics of the crop."""
+    state: np.ndarray
+    """MuJoCo state (``Scene.get_state``) after settling, occluders parked: every condition starts here."""
+    setup_seconds: float
+    render_seconds: float
+
+    @property
+    def camera_position(self) -> np.ndarray:
+        return self.view.observation.T_world_camera[:3, 3].copy()
+
+
+@dataclass
+class ConditionResult:
+    condition: str
+    planner: str
+    n_grasps: int
+    grasp: Grasp | None
+    outcome: GraspOutcome
+    plan_seconds: float
+
+    def to_dict(self) -> dict:
+        return {"condition": self.condition, "planner": self.planner, "n_grasps": self.n_grasps,
+                "grasp": None if self.grasp is None else self.grasp.to_dict(), "outcome": self.outcome.to_dict(),
+                "plan_seconds": self.plan_seconds}
+
+
+def condition_rng(config: TrialConfig, class_index: int, index: int, condition: str) -> np.random.Generator:
+    """The planner's generator for one condition of one trial (stable across runs and processes)."""
+    return np.random.default_rng([config.seed, class_index, index, zlib.crc32(condition.encode())])
+
+
+class TrialWorld:
+    """One object's scene (with the gripper) and renderer, reused for all of its trials."""
+
+    def __init__(self, key: str, config: TrialConfig = TrialConfig()):
+        from sim.assets import load_catalog
+        from sim.render import RenderConfig, SceneRenderer
+        from sim.scene import Scene, SceneConfig
+
+        self.key, self.config = key, config
+        self.class_index = load_catalog().index(key)
+        self.scene = Scene(SceneConfig(key, physics=config.physics, gripper=config.gripper,
+                                       camera_fovy_deg=config.camera_fovy_deg,
+                                       max_image_size=max(config.camera_height, config.camera_width)))
+        size = (config.camera_height, config.camera_width)
+        self.renderer = SceneRenderer(self.scene, RenderConfig(rgb_size=size, depth_size=size))
+
+    def close(self) -> None:
+        self.renderer.close()
+
+    def __enter__(self) -> TrialWorld:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def setup(self, index: int) -> TrialSetup:
+        """Draw trial ``index``: drop and settle the object, place the camera (and maybe an occluder), observe.
+
+        Raises :class:`sim.scene.SimulationError` when no acceptable view is found.
+        """
+        from sim.camera import object_crop
+        from sim.observe import complete_cloud, resample_to
+        from sim.views import sample_view
+
+        c = self.config
+        rng = np.random.default_rng([c.seed, self.class_index, index])
+        t0 = time.perf_counter()
+        r0 = self.renderer.seconds
+        view = sample_view(self.scene, self.renderer, c.view, rng,
+                           noise=c.noise if c.depth_noise == "realsense" else None)
+        obs = view.observation
+        partial = resample_to(obs.partial_world, c.n_points, rng).astype(np.float32)
+        complete = complete_cloud(self.scene, c.n_points, rng)
+        rgb_crop, K_crop, _ = object_crop(obs.rgb, obs.target_mask, obs.K_rgb, out_size=c.rgb_size)
+        self.scene.park_all()
+        self.scene.forward()
+        return TrialSetup(self.key, self.class_index, index, view, partial, min(len(obs.partial_world), c.n_points),
+                          complete, rgb_crop, K_crop, self.scene.get_state(), time.perf_counter() - t0,
+                          self.renderer.seconds - r0)
+
+    def attempt(self, setup: TrialSetup, condition: str, cloud: np.ndarray, planner,
+                callback: StepCallback | None = None, viewpoint: np.ndarray | None = None) -> ConditionResult:
+        """Plan on ``cloud`` (world frame) with ``planner`` and execute its best grasp from the trial's state.
+
+        ``viewpoint`` (the camera position) orients normals of a single-view cloud; leave it None
+        for a complete (ground-truth or completed) cloud.
+        """
+        rng = condition_rng(self.config, self.class_index, setup.index, condition)
+        t0 = time.perf_counter()
+        grasps = planner.plan(np.asarray(cloud, dtype=np.float64), rng, viewpoint=viewpoint, table_height=0.0)
+        plan_seconds = time.perf_counter() - t0
+        self.scene.set_state(setup.state)
+        if not grasps:
+            outcome = GraspOutcome(success=False, failure_mode=FailureMode.NO_GRASP, detail="the planner found none")
+            return ConditionResult(condition, planner.name, 0, None, outcome, plan_seconds)
+        outcome = execute_grasp(self.scene, grasps[0], self.config.execution, callback)
+        return ConditionResult(condition, planner.name, len(grasps), grasps[0], outcome, plan_seconds)
+
+
+def with_occluders(config: TrialConfig, probability: float) -> TrialConfig:
+    """``config`` with occluders placed in front of the object with ``probability``."""
+    return replace(config, view=replace(config.view, occluder_probability=probability))

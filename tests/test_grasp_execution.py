@@ -1,0 +1,190 @@
+"""The gripper model and the grasp protocol: geometry, grip force, outcomes, physics settings."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from sim.grasp_task import ExecutionConfig, FailureMode, execute_grasp
+from sim.gripper import GripperConfig
+from sim.physics import PhysicsConfig
+from sim.planning.grasp import Grasp
+
+pytestmark = pytest.mark.ycb
+
+TOP_DOWN = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # closing along world x, approach straight down
+
+
+def _scene(key: str, physics: PhysicsConfig | None = None, gripper: GripperConfig | None = None):
+    from sim.scene import Scene, SceneConfig
+
+    scene = Scene(SceneConfig(target=key, primitive_occluders=False, gripper=gripper or GripperConfig(),
+                              physics=physics or PhysicsConfig()))
+    scene.reset()
+    scene.drop_target(np.eye(3))
+    scene.settle()
+    return scene
+
+
+def _top(scene) -> float:
+    T = scene.target_transform()
+    verts = np.concatenate([v for v, _ in scene.target_asset.hulls]) @ T[:3, :3].T + T[:3, 3]
+    return float(verts[:, 2].max())
+
+
+def _top_down(scene, depth: float, rotation=TOP_DOWN, width: float = 0.08) -> Grasp:
+    com = scene.target_com()
+    return Grasp(np.array([com[0], com[1], _top(scene) - depth]), rotation, width)
+
+
+@pytest.fixture(scope="module")
+def can(ycb_all):
+    return _scene("005_tomato_soup_can")
+
+
+def test_pads_sit_where_the_geometry_says(can):
+    g = can.gripper
+    cfg = g.config
+    m, d = can.model, can.data
+    state = can.get_state()
+    R = TOP_DOWN
+    origin = np.array([0.3, 0.2, 0.4])
+    for opening in (0.0, 0.03, 0.08):
+        g.teleport(origin, R, opening)
+        mujoco.mj_forward(m, d)
+        assert g.opening() == pytest.approx(opening)
+        boxes = cfg.collision_boxes(opening)
+        for side, box in (("left", boxes[1]), ("right", boxes[2])):
+            pad = m.geom(f"{side}_pad").id
+            centre_hand = (d.geom_xpos[pad] - origin) @ R
+            inner_face = centre_hand[0] - np.sign(centre_hand[0]) * cfg.pad_thickness / 2
+            assert abs(inner_face) == pytest.approx(opening / 2, abs=1e-9)
+            assert centre_hand[2] == pytest.approx(cfg.tcp_offset)
+            link = m.geom(f"{side}_link").id
+            corners = [(d.geom_xpos[gid] - origin) @ R for gid in (pad, link)]
+            for c in corners:  # geom centres lie inside the planner's finger box
+                assert np.all(c >= box[0] - 1e-9) and np.all(c <= box[1] + 1e-9)
+        tcp = d.site_xpos[m.site("tcp").id]
+        np.testing.assert_allclose((tcp - origin) @ R, [0, 0, cfg.tcp_offset], atol=1e-12)
+    can.set_state(state)
+
+
+def test_top_down_grasp_lifts_the_can_and_is_reproducible(can):
+    state = can.get_state()
+    grasp = _top_down(can, 0.03)
+    trace_a, trace_b = [], []
+    a = execute_grasp(can, grasp, callback=lambda t, phase: trace_a.append(can.data.qpos.copy()))
+    can.set_state(state)
+    b = execute_grasp(can, grasp, callback=lambda t, phase: trace_b.append(can.data.qpos.copy()))
+    can.set_state(state)
+    assert a.success and a.failure_mode is FailureMode.SUCCESS
+    assert a.lift >= 0.12 and min(a.finger_contacts) > 0
+    assert a.closed_opening == pytest.approx(0.067, abs=0.004)  # the can's diameter
+    assert a.to_dict() | {"wall_time": 0} == b.to_dict() | {"wall_time": 0}
+    assert len(trace_a) == len(trace_b) and all(np.array_equal(x, y) for x, y in zip(trace_a, trace_b, strict=True))
+
+
+def test_grip_force_is_bounded_and_shared_by_the_fingers(can):
+    """Squeezing a held can: each finger presses with about grip_force newtons, not more."""
+    state = can.get_state()
+    m, d = can.model, can.data
+    grasp = _top_down(can, 0.03)
+    execute_grasp(can, grasp, ExecutionConfig(shake=False))
+    force = np.zeros(6)
+    per_finger = []
+    for finger in can.gripper.finger_bodies:
+        total = 0.0
+        for i in range(d.ncon):
+            b = m.geom_bodyid[d.contact.geom[i]]
+            if finger in b and can.target_body in b:
+                mujoco.mj_contactForce(m, d, i, force)
+                total += force[0]  # normal component, contact frame
+        per_finger.append(total)
+    can.set_state(state)
+    cfg = can.gripper.config
+    assert abs(d.actuator_force[can.gripper.actuator]) <= 2 * cfg.grip_force + 1e-6
+    for f in per_finger:
+        assert f == pytest.approx(cfg.grip_force, rel=0.25)
+
+
+def test_failure_modes(can):
+    state = can.get_state()
+    com = can.target_com()
+    cases = {
+        # closes on air 15 cm to the side of the can
+        FailureMode.EMPTY_CLOSE: Grasp(com + [0.15, 0, 0], TOP_DOWN, 0.08),
+        # starts with the palm inside the can
+        FailureMode.COLLISION_ON_APPROACH: Grasp(np.array([com[0], com[1], 0.02]), TOP_DOWN, 0.08),
+    }
+    for mode, grasp in cases.items():
+        out = execute_grasp(can, grasp)
+        can.set_state(state)
+        assert out.failure_mode is mode and not out.success, (mode, out.detail)
+    # an approach that drives the fingertips into the table: stopped there
+    low = execute_grasp(can, Grasp(com + [0.15, 0, -com[2] - 0.01], TOP_DOWN, 0.08))
+    can.set_state(state)
+    assert low.failure_mode is FailureMode.COLLISION_ON_APPROACH
+    # fingers opened narrower than the can: they land on its lid and push it
+    narrow = execute_grasp(can, _top_down(can, 0.03, width=0.04))
+    can.set_state(state)
+    assert narrow.failure_mode is FailureMode.COLLISION_ON_APPROACH
+
+
+def test_instability_is_reported_never_a_success(can):
+    state = can.get_state()
+    grasp = _top_down(can, 0.03)
+
+    def blow_up(t, phase):
+        if phase == "lift":
+            can.data.qvel[can.target_dof] = np.nan
+
+    out = execute_grasp(can, grasp, callback=blow_up)
+    can.set_state(state)
+    assert out.failure_mode is FailureMode.PHYSICS_UNSTABLE and not out.success
+    assert "non-finite" in out.detail
+    fast = execute_grasp(can, grasp, ExecutionConfig(max_speed=0.05))  # any honest motion is "too fast"
+    can.set_state(state)
+    assert fast.failure_mode is FailureMode.PHYSICS_UNSTABLE and "m/s" in fast.detail
+
+
+def test_no_gripper_is_a_clear_error(ycb):
+    ycb(["061_foam_brick"])
+    from sim.scene import Scene, SceneConfig
+
+    scene = Scene(SceneConfig(target="061_foam_brick", primitive_occluders=False))
+    with pytest.raises(ValueError, match="no gripper"):
+        execute_grasp(scene, Grasp(np.zeros(3), TOP_DOWN, 0.05))
+
+
+def test_execution_config_is_checked():
+    with pytest.raises(ValueError, match="success_height"):
+        ExecutionConfig(success_height=0.2, lift_height=0.15)
+    with pytest.raises(ValueError, match="grip_force"):
+        GripperConfig(grip_force=0.0)
+
+
+HEAVY = ("006_mustard_bottle", "035_power_drill", "003_cracker_box")
+
+
+def _successes(physics: PhysicsConfig, gripper: GripperConfig | None = None) -> int:
+    wins = 0
+    for key in HEAVY:
+        scene = _scene(key, physics, gripper)
+        state = scene.get_state()
+        for depth in (0.02, 0.04):
+            wins += execute_grasp(scene, _top_down(scene, depth)).success
+            scene.set_state(state)
+    return wins
+
+
+def test_physics_settings_are_what_makes_grasps_hold(ycb):
+    """The project's contact settings hold grasps that MuJoCo's defaults drop (platform notes: the elliptic
+    cone with impratio 10 and grippy pads are what works), and a weak grip fails where 30 N holds."""
+    ycb(list(HEAVY))
+    ours = _successes(PhysicsConfig())
+    defaults = _successes(PhysicsConfig.mujoco_defaults())
+    weak = _successes(PhysicsConfig(), GripperConfig(grip_force=3.0))
+    assert ours >= 5, ours
+    assert defaults <= 2, defaults
+    assert weak <= 1, weak
