@@ -101,10 +101,17 @@ class GraspOutcome:
     phase_times: dict[str, float] = field(default_factory=dict)
     """Simulated time at the end of each phase (seconds)."""
 
-    def to_dict(self) -> dict:
+    def to_dict(self, wall_time: bool = True) -> dict:
+        """JSON-ready (strict JSON: an unmeasured value, NaN here, is None there). ``wall_time=False`` leaves out
+        the one field that differs between identical runs."""
         d = asdict(self)
         d["failure_mode"] = self.failure_mode.value
         d["finger_contacts"] = list(self.finger_contacts)
+        for k, v in d.items():
+            if isinstance(v, float) and not np.isfinite(v):
+                d[k] = None
+        if not wall_time:
+            d.pop("wall_time")
         return d
 
 

@@ -172,3 +172,27 @@ class TrialWorld:
 def with_occluders(config: TrialConfig, probability: float) -> TrialConfig:
     """``config`` with occluders placed in front of the object with ``probability``."""
     return replace(config, view=replace(config.view, occluder_probability=probability))
+
+
+def _from_dict(cls, data: dict):
+    """Rebuild a (nested, frozen) config dataclass from its ``asdict`` JSON form (lists back to tuples)."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        v, hint = data[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            v = _from_dict(hint, v)
+        elif isinstance(v, list):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        kwargs[f.name] = v
+    return cls(**kwargs)
+
+
+def trial_config_from_dict(data: dict) -> TrialConfig:
+    """The :class:`TrialConfig` whose ``dataclasses.asdict`` (through JSON) is ``data``."""
+    return _from_dict(TrialConfig, data)

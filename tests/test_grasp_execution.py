@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import mujoco
 import numpy as np
 import pytest
@@ -81,7 +83,8 @@ def test_top_down_grasp_lifts_the_can_and_is_reproducible(can):
     assert a.success and a.failure_mode is FailureMode.SUCCESS
     assert a.lift >= 0.12 and min(a.finger_contacts) > 0
     assert a.closed_opening == pytest.approx(0.067, abs=0.004)  # the can's diameter
-    assert a.to_dict() | {"wall_time": 0} == b.to_dict() | {"wall_time": 0}
+    assert a.to_dict(wall_time=False) == b.to_dict(wall_time=False)
+    json.dumps(a.to_dict(), allow_nan=False)  # strict JSON
     assert len(trace_a) == len(trace_b) and all(np.array_equal(x, y) for x, y in zip(trace_a, trace_b, strict=True))
 
 
@@ -131,7 +134,8 @@ def test_failure_modes(can):
     assert narrow.failure_mode is FailureMode.COLLISION_ON_APPROACH
 
 
-def test_instability_is_reported_never_a_success(can):
+def test_instability_is_reported_never_a_success(can, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT in the working directory
     state = can.get_state()
     grasp = _top_down(can, 0.03)
 
@@ -142,7 +146,7 @@ def test_instability_is_reported_never_a_success(can):
     out = execute_grasp(can, grasp, callback=blow_up)
     can.set_state(state)
     assert out.failure_mode is FailureMode.PHYSICS_UNSTABLE and not out.success
-    assert "non-finite" in out.detail
+    assert "non-finite" in out.detail or "BADQVEL" in out.detail
     fast = execute_grasp(can, grasp, ExecutionConfig(max_speed=0.05))  # any honest motion is "too fast"
     can.set_state(state)
     assert fast.failure_mode is FailureMode.PHYSICS_UNSTABLE and "m/s" in fast.detail

@@ -62,11 +62,14 @@ class Grasp:
     def to_dict(self) -> dict:
         return {
             "position": self.position.tolist(), "rotation": self.rotation.tolist(), "width": float(self.width),
-            "score": float(self.score), "contact_width": float(self.contact_width), "planner": self.planner,
+            "score": float(self.score),
+            "contact_width": float(self.contact_width) if np.isfinite(self.contact_width) else None,
+            "planner": self.planner,
             "details": dict(self.details),
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> Grasp:
         return cls(np.array(d["position"]), np.array(d["rotation"]), float(d["width"]), float(d["score"]),
-                   float(d.get("contact_width", float("nan"))), d.get("planner", ""), dict(d.get("details", {})))
+                   float(d.get("contact_width") if d.get("contact_width") is not None else float("nan")),
+                   d.get("planner", ""), dict(d.get("details", {})))
