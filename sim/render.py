@@ -15,6 +15,31 @@ import numpy as np
 
 from sim.scene import CAMERA_NAME, COLLISION_GROUP, OCCLUDER_GROUP, Scene
 
+_TRITON_CHECKED = False
+
+
+def load_triton_before_gl() -> None:
+    """Import triton's native library, when it is installed, before the first GL context exists.
+
+    Mesa's CPU renderer (llvmpipe, what ``MUJOCO_GL=egl`` uses without a GPU) and triton (installed
+    with torch's CUDA wheels, imported by ``torch._dynamo``, e.g. through timm/torchvision) each
+    carry their own LLVM. Importing triton *after* Mesa has loaded crashes the process with a
+    segmentation fault; importing it first works. Costs ~0.4 s once per process, only when triton
+    is installed.
+    """
+    global _TRITON_CHECKED
+    if _TRITON_CHECKED:
+        return
+    _TRITON_CHECKED = True
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        try:
+            import triton._C.libtriton  # noqa: F401
+        except Exception:  # a broken triton is torch's problem, not the renderer's
+            pass
+
+
 # body-level labels of the segmentation images
 LABEL_BACKGROUND, LABEL_TABLE, LABEL_TARGET, LABEL_OCCLUDER, LABEL_GRIPPER = 0, 1, 2, 3, 4
 
@@ -42,6 +67,7 @@ class SceneRenderer:
             if max(h, w) > limit:
                 raise ValueError(f"image size {(h, w)} exceeds the scene's framebuffer {limit}; "
                                  "raise SceneConfig.max_image_size")
+        load_triton_before_gl()
         self._rgb = mujoco.Renderer(scene.model, *config.rgb_size)
         self._depth = (self._rgb if config.depth_hw == config.rgb_size
                        else mujoco.Renderer(scene.model, *config.depth_hw))

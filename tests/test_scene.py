@@ -205,3 +205,19 @@ def test_noisy_observation_keeps_only_valid_target_pixels_near_the_surface(ycb):
     assert 0.3 * sigma < np.median(d) < 3 * sigma
     with pytest.raises(ValueError, match="rng"):
         observe(scene, renderer, noise=DepthNoiseConfig())
+
+
+def test_rendering_then_importing_timm_does_not_crash(ycb):
+    """Mesa's llvmpipe and triton (torch's CUDA wheels) each carry an LLVM: triton loaded after Mesa
+    segfaulted the process. A fresh interpreter renders a scene, then imports timm (-> torch._dynamo -> triton)."""
+    import subprocess
+    import sys
+
+    ycb(["061_foam_brick"])
+    code = ("import os; os.environ.setdefault('MUJOCO_GL', 'egl')\n"
+            "from sim.scene import Scene, SceneConfig\nfrom sim.render import SceneRenderer, RenderConfig\n"
+            "s = Scene(SceneConfig('061_foam_brick', primitive_occluders=False))\n"
+            "r = SceneRenderer(s, RenderConfig(rgb_size=(32, 32))); r.rgb()\n"
+            "import timm, torchvision.ops  # noqa\nprint('imported')\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "imported" in res.stdout, (res.returncode, res.stderr[-2000:])
