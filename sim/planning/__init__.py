@@ -1,0 +1,21 @@
+"""Grasp planners on point clouds (world frame, metres) for the simulated parallel-jaw gripper.
+
+* :class:`AntipodalPlanner` needs both sides of the object (a complete or completed cloud);
+* :class:`OneSidedPlanner` (GPD-style) works from the seen side alone (a single-view cloud).
+
+Both return :class:`Grasp` lists ranked best first (``[]``: no grasp found) and share the hand's
+collision model (:mod:`sim.planning.collision`, built from :meth:`GripperConfig.collision_boxes`).
+See ``docs/planning.md``.
+"""
+
+from sim.planning.antipodal import AntipodalConfig, AntipodalPlanner
+from sim.planning.base import GraspPlanner, PlannerConfig
+from sim.planning.grasp import Grasp
+from sim.planning.normals import estimate_normals
+from sim.planning.one_sided import OneSidedConfig, OneSidedPlanner
+from sim.planning.registry import PLANNERS, make_planner
+
+__all__ = [
+    "PLANNERS", "AntipodalConfig", "AntipodalPlanner", "Grasp", "GraspPlanner", "OneSidedConfig", "OneSidedPlanner",
+    "PlannerConfig", "estimate_normals", "make_planner",
+]

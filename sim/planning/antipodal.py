@@ -1,0 +1,182 @@
+"""Antipodal grasp planner: two observed, opposing contacts inside a friction cone.
+
+It needs both sides of the object in the cloud, so on a single-view (partial) cloud it mostly
+finds nothing, and on a completed cloud it shows what the completion is worth. World frame,
+metres; hand frame as in :mod:`sim.gripper`.
+
+Method (one call of :meth:`AntipodalPlanner.plan`):
+
+1. reduce the cloud to ``voxel_size`` voxels, estimate outward normals unless given
+   (:mod:`sim.planning.normals`);
+2. draw ``n_seeds`` seed points p1 (normal n1) with the caller's generator; for each, look up
+   partners p2 closer than ``max_opening - 2 * min_clearance`` and at least
+   ``min_contact_width`` away, and keep those with the contact line ``u = (p2 - p1) / |p2 - p1|``
+   inside both friction cones: ``angle(u, -n1) <= cone`` and ``angle(u, n2) <= cone`` (n2 outward,
+   so it points along u on the far side). The best partner (antipodality below) stays; a pair found
+   from both ends is kept once;
+3. grasp centre ``(p1 + p2) / 2``, closing axis u, opening ``min(|p2 - p1| + 2 * clearance,
+   max_opening)``; ``n_approaches`` approaches about u x ``depths`` (see :mod:`sim.planning.base`);
+4. check (table, swept-hand collision, pad support) and rank by
+
+   ``score = w_antipodality * antipodality + w_centering * centering + w_support * support
+   + w_top_down * top_down``
+
+   with ``antipodality = 1 - (angle(u, -n1) + angle(u, n2)) / (2 * cone)`` (1: both normals on
+   the contact line, 0: both at the cone's edge) and the shared terms of
+   :class:`sim.planning.base.PlannerConfig`.
+
+Friction: a contact force inside the cone of half-angle ``atan(mu)`` around the surface normal
+does not slip, so a grasp whose contact line lies within ``cone`` of both normals can be held by
+squeezing alone when ``mu >= tan(cone)``. The default 15 degrees needs ``mu >= 0.27``; the
+simulated pads and objects have mu >= 1 (``atan`` = 45 degrees): the margin absorbs errors of the
+estimated normals and of a completed cloud's surface.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.gripper import GripperConfig
+from sim.planning.base import (
+    ApproachFrames,
+    Candidates,
+    PlannerConfig,
+    PreparedCloud,
+    prepare_cloud,
+    rank_candidates,
+    seed_offsets,
+)
+from sim.planning.grasp import Grasp
+
+
+@dataclass(frozen=True)
+class AntipodalConfig(PlannerConfig):
+    """Antipodal planner settings (plus the shared :class:`PlannerConfig` ones). Metres, degrees."""
+
+    friction_cone_deg: float = 15.0
+    """Half-angle of the friction cone both contact normals must hold the contact line in;
+    a grasp in it holds for a friction coefficient >= tan(cone)."""
+    min_contact_width: float = 0.005
+    """Nearest partner considered: closer points lie on the seed's own surface."""
+    w_antipodality: float = 1.0
+    """Score weight of the antipodality term."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 < self.friction_cone_deg < 90.0:
+            raise ValueError(f"friction_cone_deg must be in (0, 90), got {self.friction_cone_deg}")
+        if not self.min_contact_width >= 0:
+            raise ValueError(f"min_contact_width must be >= 0 m, got {self.min_contact_width}")
+        if not self.w_antipodality >= 0:
+            raise ValueError(f"w_antipodality must be >= 0, got {self.w_antipodality}")
+
+
+class AntipodalPlanner:
+    """Antipodal grasps on a cloud that shows the object's opposite sides (complete or completed)."""
+
+    name = "antipodal"
+
+    def __init__(self, config: AntipodalConfig = AntipodalConfig(), gripper: GripperConfig = GripperConfig()):  # noqa: B008
+        self.config = config
+        self.gripper = gripper
+        self.hand = config.hand_model(gripper)
+        if gripper.max_opening - 2 * config.min_clearance <= config.min_contact_width:
+            raise ValueError("max_opening - 2 * min_clearance leaves no graspable width")
+
+    def plan(self, cloud: np.ndarray, rng: np.random.Generator, *, normals: np.ndarray | None = None,
+             viewpoint: np.ndarray | None = None, table_height: float = 0.0) -> list[Grasp]:
+        """Grasps for ``cloud`` (N, 3), world frame, metres, ranked best first.
+
+        Args:
+            cloud: the object's points (no table points).
+            rng: draws the seed points; the same cloud and generator state give the same grasps.
+            normals: (N, 3) outward normals of ``cloud``; estimated when None.
+            viewpoint: camera position (3,), world; orients estimated normals towards it (partial
+                cloud). Without it they are oriented outward by propagation (full cloud).
+            table_height: world z of the table plane, metres.
+
+        Returns:
+            Up to ``max_grasps`` grasps (``planner="antipodal"``, ``details`` = score terms); ``[]``
+            when none is found, including for a cloud of fewer than ``min_points`` distinct points.
+
+        Raises:
+            ValueError: empty, non-finite or non-(N, 3) cloud; normals of another shape; bad viewpoint.
+        """
+        cfg = self.config
+        prepared = prepare_cloud(cloud, normals, viewpoint, table_height, cfg)
+        if prepared is None:
+            return []
+        cands = self._candidates(prepared, rng)
+        weights = {"antipodality": cfg.w_antipodality, "centering": cfg.w_centering, "top_down": cfg.w_top_down}
+        return rank_candidates(cands, prepared, self.hand, weights, cfg.w_support, table_height, cfg, self.name)
+
+    def contact_pairs(self, prepared: PreparedCloud, rng: np.random.Generator
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Antipodal contact pairs: indices i (P,), j (P,) into the prepared cloud and their antipodality.
+
+        Seeds against all points (:func:`sim.planning.base.seed_offsets`), the seed's friction cone
+        tested first (``-(p2 - p1) . n1 >= cos(cone) |p2 - p1|``, no square root): it keeps ~1 % of
+        the pairs, so the rest of the work is small.
+        """
+        cfg = self.config
+        pts, nrm = prepared.points, prepared.normals
+        n = len(pts)
+        seeds = rng.choice(n, size=min(cfg.n_seeds, n), replace=False)
+        reach2 = (self.gripper.max_opening - 2 * cfg.min_clearance) ** 2
+        min2 = max(cfg.min_contact_width, 1e-9) ** 2
+        cos_cone = math.cos(math.radians(cfg.friction_cone_deg))
+        rows, cols = [], []
+        for b, length2, (along,) in seed_offsets(pts, pts[seeds], nrm[seeds]):
+            inward = -along  # (p2 - p1) . (-n1)
+            ok = (inward > 0) & (inward * inward >= cos_cone * cos_cone * length2)
+            ok &= (length2 <= reach2) & (length2 >= min2)
+            r, c = np.nonzero(ok)
+            rows.append(seeds[b + r])
+            cols.append(c)
+        i, j = np.concatenate(rows), np.concatenate(cols)
+        d = pts[j] - pts[i]
+        u = d / np.linalg.norm(d, axis=1)[:, None]
+        cos1 = -np.einsum("ij,ij->i", u, nrm[i])
+        cos2 = np.einsum("ij,ij->i", u, nrm[j])
+        keep = (cos1 >= cos_cone) & (cos2 >= cos_cone)
+        i, j = i[keep], j[keep]
+        ang = np.arccos(np.clip(cos1[keep], -1, 1)) + np.arccos(np.clip(cos2[keep], -1, 1))
+        antipodality = 1.0 - ang / (2 * math.radians(cfg.friction_cone_deg))
+        if len(i) == 0:
+            return i, j, antipodality
+        # best partner per seed (ties: the lower index), then one copy of each unordered pair
+        order = np.lexsort((j, -antipodality, i))
+        first = np.r_[True, i[order][1:] != i[order][:-1]]
+        sel = order[first]
+        i, j, antipodality = i[sel], j[sel], antipodality[sel]
+        lo, hi = np.minimum(i, j), np.maximum(i, j)
+        _, once = np.unique(lo * n + hi, return_index=True)
+        once = np.sort(once)
+        return i[once], j[once], antipodality[once]
+
+    def _candidates(self, prepared: PreparedCloud, rng: np.random.Generator) -> Candidates:
+        cfg = self.config
+        i, j, antipodality = self.contact_pairs(prepared, rng)
+        if len(i) == 0:
+            return Candidates.empty()
+        p1, p2 = prepared.points[i], prepared.points[j]
+        width = np.linalg.norm(p2 - p1, axis=1)
+        centre = 0.5 * (p1 + p2)
+        frames = ApproachFrames.about((p2 - p1) / width[:, None], cfg.n_approaches)
+        s_idx, k_idx = np.nonzero(frames.approach_z() <= cfg.max_approach_z)
+        depths = np.asarray(cfg.depths)
+        s_idx = np.repeat(s_idx, len(depths))
+        k_idx = np.repeat(k_idx, len(depths))
+        depth = np.tile(depths, len(s_idx) // len(depths))
+        rot = frames.rotations(s_idx, k_idx)
+        tcp = centre[s_idx] + depth[:, None] * rot[:, :, 2]
+        opening = np.minimum(width[s_idx] + 2 * cfg.clearance, self.gripper.max_opening)
+        terms = {
+            "antipodality": antipodality[s_idx],
+            "centering": prepared.centering(centre)[s_idx],
+            "top_down": np.maximum(0.0, -rot[:, 2, 2]),
+        }
+        return Candidates(rot, tcp, opening, width[s_idx], depth, terms)

@@ -1,0 +1,336 @@
+"""What the grasp planners share: configuration, cloud preparation, approach sampling, ranking.
+
+World frame (z up, the table plane at ``z = table_height``), metres. Hand frame and TCP as in
+:mod:`sim.gripper` and :class:`sim.planning.grasp.Grasp`.
+
+A planner proposes *candidates*: a closing axis and a grasp centre on the object, turned into
+hand poses by sampling ``n_approaches`` approach directions about the closing axis and ``depths``
+of the TCP along the approach. :func:`rank_candidates` then checks and ranks them:
+
+1. drop approaches from below (approach z-component > ``max_approach_z``) and poses whose swept
+   hand goes below the table (:meth:`HandModel.table_clear`);
+2. each candidate's score is ``sum_t w_t * term_t`` over terms in [0, 1]; all but the support term
+   are known before the collision check, so candidates are checked in chunks in descending order of
+   their score's upper bound (support = 1), and checking stops as soon as no unchecked candidate
+   can enter the best ``max_grasps``: the result is the same as checking them all;
+3. a candidate survives if its swept hand holds no cloud point and at least ``min_support`` points
+   lie between the pads (:meth:`HandModel.check_cloud`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from sim.gripper import GripperConfig
+from sim.planning.cloud import as_cloud, as_normals, as_point3, voxel_downsample
+from sim.planning.collision import HandModel
+from sim.planning.grasp import Grasp
+from sim.planning.normals import orient_outward, orient_towards, pca_normals
+
+
+class GraspPlanner(Protocol):
+    """What every planner offers (see :class:`sim.planning.AntipodalPlanner` for the contract)."""
+
+    name: str
+    config: PlannerConfig
+    gripper: GripperConfig
+
+    def plan(self, cloud: np.ndarray, rng: np.random.Generator, *, normals: np.ndarray | None = None,
+             viewpoint: np.ndarray | None = None, table_height: float = 0.0) -> list[Grasp]: ...
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Settings both planners share. Lengths in metres, angles in degrees."""
+
+    voxel_size: float = 0.003
+    """Side of the cubes the cloud is reduced to one point per for sampling seeds, normals and
+    widths (duplicates and padding go away, density becomes even); the collision check uses every
+    distinct input point."""
+    min_points: int = 10
+    """Fewer distinct points than this (after the voxel reduction): no grasp, ``[]``."""
+    normal_k: int = 16
+    """Neighbours of the PCA normal fit when the caller passes no normals."""
+    n_seeds: int = 200
+    """Seed points drawn (without replacement) from the reduced cloud per call."""
+    n_approaches: int = 12
+    """Approach directions sampled evenly about each closing axis (angle 0: the most downward)."""
+    max_approach_z: float = 0.1
+    """Largest world-z component of the approach direction (unit vector): 0 is horizontal, -1
+    straight down; 0.1 allows at most ~5.7 degrees upwards, never from below the table."""
+    depths: tuple[float, ...] = (0.0, 0.005, 0.01)
+    """Offsets of the TCP past the grasp centre along the approach, metres (positive: deeper; up
+    to ``pad_size / 2`` keeps the centre under the pads)."""
+    clearance: float = 0.01
+    """Per side: the pre-grasp opening is ``contact_width + 2 * clearance`` (capped at the
+    gripper's ``max_opening``)."""
+    min_clearance: float = 0.005
+    """Per side, at the full opening: objects wider than ``max_opening - 2 * min_clearance`` are
+    not attempted."""
+    pregrasp_distance: float = 0.10
+    """The approach starts this far behind the grasp (along -approach); the hand's boxes are swept
+    over it. The executor must use the same value."""
+    collision_margin: float = 0.003
+    """No cloud point may lie within this distance of the swept hand boxes."""
+    table_margin: float = 0.005
+    """Every swept hand box corner stays at least this high above the table."""
+    min_support: int = 5
+    """Fewest distinct cloud points between the pads (inside the pad square, between the pad faces)."""
+    support_grid: int = 4
+    """Support term: the fraction of the ``support_grid`` x ``support_grid`` cells of the pad square
+    that hold a point between the pads (independent of the cloud's density once it is dense)."""
+    max_grasps: int = 20
+    """Most grasps returned."""
+    max_candidates: int = 4000
+    """Most candidates collision-checked per call (those with the highest score bound)."""
+    chunk_size: int = 256
+    """Candidates per batch of the collision check, and between two early-stop tests (the cloud goes
+    through a batch in blocks of points, so memory stays below ~1 MB)."""
+    vertical_weight: float = 0.5
+    """Centering: weight of the vertical offset from the centroid against the horizontal ones
+    (a horizontal offset makes gravity twist the object in the grip; a vertical one does not)."""
+    w_centering: float = 0.5
+    """Score weight of the centering term ``1 - d / d_max`` (d: weighted distance of the grasp centre
+    from the cloud centroid, d_max: the same for the farthest cloud point)."""
+    w_support: float = 0.3
+    """Score weight of the pad-coverage term."""
+    w_top_down: float = 0.5
+    """Score weight of ``max(0, -approach_z)``: 1 straight down, 0 horizontal."""
+
+    def __post_init__(self) -> None:
+        positive = ("voxel_size", "n_seeds", "n_approaches", "pregrasp_distance", "max_grasps", "max_candidates",
+                    "chunk_size", "normal_k", "support_grid")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        non_negative = ("clearance", "min_clearance", "collision_margin", "table_margin", "min_support",
+                        "vertical_weight", "w_centering", "w_support", "w_top_down")
+        for name in non_negative:
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.normal_k < 3:
+            raise ValueError(f"normal_k must be >= 3, got {self.normal_k}")
+        if self.min_points < 3:
+            raise ValueError(f"min_points must be >= 3, got {self.min_points}")
+        if not -1.0 <= self.max_approach_z <= 1.0:
+            raise ValueError(f"max_approach_z is a unit vector's component, in [-1, 1]; got {self.max_approach_z}")
+        if len(self.depths) == 0 or not all(math.isfinite(d) for d in self.depths):
+            raise ValueError(f"depths must be a non-empty tuple of finite offsets (m), got {self.depths}")
+        object.__setattr__(self, "depths", tuple(float(d) for d in self.depths))
+
+    def hand_model(self, gripper: GripperConfig) -> HandModel:
+        return HandModel(gripper, self.pregrasp_distance, self.collision_margin, self.table_margin, self.support_grid)
+
+
+@dataclass
+class PreparedCloud:
+    """A planner's view of its input: the reduced cloud and its unit outward normals (world, m)."""
+
+    points: np.ndarray
+    """(N, 3) one point per occupied voxel: seeds, contacts, normals and widths come from these."""
+    obstacles: np.ndarray
+    """(M, 3) every distinct input point: the collision check and the pad support use all of them,
+    so no input point can end up inside the hand."""
+    normals: np.ndarray
+    """(N, 3) unit, outward (towards the viewpoint for a partial cloud)."""
+    centroid: np.ndarray
+    """(3,) mean of ``points``."""
+    radius: float
+    """Centering-weighted distance of the farthest point from the centroid (> 0)."""
+    vertical_weight: float
+
+    def centering(self, centre: np.ndarray) -> np.ndarray:
+        """Term in [0, 1] for grasp centres (M, 3): 1 at the centroid, 0 as far out as the farthest point."""
+        return np.clip(1.0 - weighted_distance(centre - self.centroid, self.vertical_weight) / self.radius, 0.0, 1.0)
+
+
+def weighted_distance(offset: np.ndarray, vertical_weight: float) -> np.ndarray:
+    return np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2 + (vertical_weight * offset[..., 2]) ** 2)
+
+
+def prepare_cloud(cloud: np.ndarray, normals: np.ndarray | None, viewpoint: np.ndarray | None,
+                  table_height: float, config: PlannerConfig) -> PreparedCloud | None:
+    """Validate the inputs, reduce the cloud to voxels and get its normals; None if too few points.
+
+    Raises ``ValueError`` for an empty, non-finite or non-(N, 3) cloud, normals of another shape,
+    a malformed viewpoint or a non-finite table height.
+    """
+    points = as_cloud(cloud)
+    given = None if normals is None else as_normals(normals, len(points))
+    view = None if viewpoint is None else as_point3(viewpoint, "viewpoint")
+    if not math.isfinite(table_height):
+        raise ValueError(f"table_height must be finite, got {table_height}")
+    obstacles = points[voxel_downsample(points, 0.0)]
+    keep = voxel_downsample(points, config.voxel_size)
+    points = points[keep]
+    if len(points) < config.min_points:
+        return None
+    if given is not None:
+        nrm = given[keep]
+    else:
+        nrm, _, nn = pca_normals(points, config.normal_k)
+        nrm = orient_towards(points, nrm, view) if view is not None else orient_outward(points, nrm, nn)
+    centroid = points.mean(axis=0)
+    radius = float(weighted_distance(points - centroid, config.vertical_weight).max())
+    return PreparedCloud(points, obstacles, nrm, centroid, max(radius, 1e-6), config.vertical_weight)
+
+
+_BLOCK_ELEMENTS = 1 << 15
+"""Seeds x points per block of :func:`seed_offsets` (small products stay single-threaded in BLAS)."""
+
+
+def seed_offsets(points: np.ndarray, seed_points: np.ndarray, *directions: np.ndarray
+                 ) -> Iterator[tuple[int, np.ndarray, list[np.ndarray]]]:
+    """Per block of seeds: ``(start, length2, along)`` for seeds ``start:start + B``.
+
+    ``length2[s, j] = |p_j - q_s|^2`` (B, N) and, for each direction set d (S, 3) given,
+    ``along[s, j] = (p_j - q_s) . d_s`` (B, N), for points p (N, 3) and seed points q (S, 3), from
+    (B, 3) x (3, N) products: the brute-force (seeds x points) geometry both planners prune their
+    neighbourhoods with. On one object's cloud a KD-tree ball query is slower (its ball, of radius
+    ~ max_opening, holds most points anyway).
+    """
+    pt = np.ascontiguousarray(points.T)
+    sq = np.einsum("ij,ij->i", points, points)
+    block = max(1, _BLOCK_ELEMENTS // max(len(points), 1))
+    for b in range(0, len(seed_points), block):
+        q = seed_points[b:b + block]
+        length2 = sq[None, :] + np.einsum("ij,ij->i", q, q)[:, None] - 2.0 * (q @ pt)
+        along = []
+        for d in directions:
+            d = d[b:b + block]
+            along.append(d @ pt - np.einsum("ij,ij->i", q, d)[:, None])
+        yield b, np.maximum(length2, 0.0), along
+
+
+@dataclass
+class ApproachFrames:
+    """Hand rotations for S closing axes and K approaches about each (world frame).
+
+    Approach k is ``a = cos(phi_k) u + sin(phi_k) v`` with ``phi_k = 2 pi k / K``, where u is the
+    direction perpendicular to the closing axis x that points most downwards (world -z; world +x
+    projected if the axis is vertical) and ``v = x cross u``: approach 0 is the most top-down one.
+    The hand's y axis is ``a cross x = sin(phi) u - cos(phi) v``.
+    """
+
+    x: np.ndarray
+    """(S, 3) unit closing axes."""
+    u: np.ndarray
+    """(S, 3)."""
+    v: np.ndarray
+    """(S, 3)."""
+    cos: np.ndarray
+    """(K,) cos(phi_k)."""
+    sin: np.ndarray
+    """(K,) sin(phi_k)."""
+
+    @staticmethod
+    def about(closing: np.ndarray, n_approaches: int) -> ApproachFrames:
+        x = closing / np.linalg.norm(closing, axis=1, keepdims=True)
+        down = np.array([0.0, 0.0, -1.0])
+        u = down[None] - (x @ down)[:, None] * x
+        vertical = np.linalg.norm(u, axis=1) < 1e-3
+        if vertical.any():
+            ex = np.array([1.0, 0.0, 0.0])
+            u[vertical] = ex[None] - (x[vertical] @ ex)[:, None] * x[vertical]
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        phi = 2 * np.pi * np.arange(n_approaches) / n_approaches
+        return ApproachFrames(x, u, np.cross(x, u), np.cos(phi), np.sin(phi))
+
+    def approach_z(self) -> np.ndarray:
+        """(S, K) world-z component of each approach direction."""
+        return self.cos[None] * self.u[:, None, 2] + self.sin[None] * self.v[:, None, 2]
+
+    def rotations(self, s: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """Rotations (M, 3, 3) (columns: x, y, approach) of the (seed ``s``, approach ``k``) pairs."""
+        c, sn = self.cos[k][:, None], self.sin[k][:, None]
+        u, v = self.u[s], self.v[s]
+        a = c * u + sn * v
+        y = sn * u - c * v
+        return np.stack([self.x[s], y, a], axis=-1)
+
+
+@dataclass
+class Candidates:
+    """Flat arrays of M candidate grasps (world frame, metres) and their pre-check score terms."""
+
+    rotation: np.ndarray
+    """(M, 3, 3)."""
+    tcp: np.ndarray
+    """(M, 3)."""
+    opening: np.ndarray
+    """(M,) pre-grasp pad distance."""
+    contact_width: np.ndarray
+    """(M,) the object's estimated width between the pads."""
+    depth: np.ndarray
+    """(M,) TCP offset past the grasp centre."""
+    terms: dict[str, np.ndarray]
+    """Score terms in [0, 1] known before the collision check, each (M,)."""
+
+    @staticmethod
+    def empty() -> Candidates:
+        z = np.zeros(0)
+        return Candidates(np.zeros((0, 3, 3)), np.zeros((0, 3)), z, z, z, {})
+
+    def __len__(self) -> int:
+        return len(self.tcp)
+
+
+def rank_candidates(cands: Candidates, prepared: PreparedCloud, hand: HandModel, weights: dict[str, float],
+                    w_support: float, table_height: float, config: PlannerConfig, planner: str) -> list[Grasp]:
+    """Check and rank candidates (see the module docstring); best first, at most ``max_grasps``."""
+    if len(cands) == 0:
+        return []
+    ok = cands.rotation[:, 2, 2] <= config.max_approach_z + 1e-12
+    ok &= hand.table_clear(cands.rotation, cands.tcp, cands.opening, table_height)
+    idx = np.nonzero(ok)[0]
+    if len(idx) == 0:
+        return []
+    pre = np.zeros(len(idx))
+    for name, w in weights.items():
+        pre += w * cands.terms[name][idx]
+    bound = pre + w_support
+    order = np.argsort(-bound, kind="stable")[: config.max_candidates]
+    kept_pos: list[np.ndarray] = []
+    kept_score: list[np.ndarray] = []
+    kept_support: list[np.ndarray] = []
+    kept_cover: list[np.ndarray] = []
+    best: np.ndarray = np.zeros(0)
+    k = config.max_grasps
+    for s in range(0, len(order), config.chunk_size):
+        if len(best) >= k and best[k - 1] >= bound[order[s]]:
+            break  # no unchecked candidate can enter the best k
+        pos = order[s:s + config.chunk_size]
+        c = idx[pos]
+        free, support, cover = hand.check_cloud(prepared.obstacles, cands.rotation[c], cands.tcp[c],
+                                                cands.opening[c],
+                                                chunk=config.chunk_size)
+        good = free & (support >= config.min_support)
+        if not good.any():
+            continue
+        score = pre[pos[good]] + w_support * cover[good]
+        kept_pos.append(pos[good])
+        kept_score.append(score)
+        kept_support.append(support[good])
+        kept_cover.append(cover[good])
+        best = np.sort(np.concatenate([best, score]))[::-1][:k]
+    if not kept_pos:
+        return []
+    pos = np.concatenate(kept_pos)
+    score = np.concatenate(kept_score)
+    support = np.concatenate(kept_support)
+    cover = np.concatenate(kept_cover)
+    rank = np.lexsort((pos, -score))[:k]  # score descending, ties in checking order
+    grasps = []
+    for r in rank:
+        c = idx[pos[r]]
+        details = {name: float(cands.terms[name][c]) for name in weights}
+        details.update(support=float(cover[r]), support_points=float(support[r]), depth=float(cands.depth[c]),
+                       opening=float(cands.opening[c]))
+        grasps.append(Grasp(cands.tcp[c], cands.rotation[c], float(cands.opening[c]), float(score[r]),
+                            float(cands.contact_width[c]), planner, details))
+    return grasps

@@ -1,0 +1,208 @@
+"""One-sided (GPD-style) grasp planner: the strongest fair baseline on a partial cloud alone.
+
+It needs only the seen side of the object: the closing axis is the inward normal at a seed point
+and the width is whatever the cloud shows between the pads; what the camera did not see is not
+checked (it cannot be). World frame, metres; hand frame as in :mod:`sim.gripper`.
+
+Method (one call of :meth:`OneSidedPlanner.plan`):
+
+1. reduce the cloud to ``voxel_size`` voxels, estimate normals unless given (towards ``viewpoint``
+   when one is passed: a partial cloud's normals face its camera);
+2. draw ``n_seeds`` seeds p (outward normal n); closing axis ``x = -n``; gather the points near the
+   axis (within ``max_opening`` along it and the pad square's reach of it);
+3. for each approach about x (see :mod:`sim.planning.base`) and each depth, the *pad slab* is the
+   set of those points with ``|y| < pad_size / 2``, ``|z - depth| < pad_size / 2`` and
+   ``|x| <= max_opening`` (hand axes through p): what would lie between the pads. Its extent
+   ``[x0, x1]`` along x is the observed width; the grasp is centred on it (centre
+   ``p + (x0 + x1) / 2 * x``). Kept if the slab holds ``min_support`` points and
+   ``min_extent <= x1 - x0 <= max_opening - 2 * min_clearance``;
+4. the hand opens fully (``open_fully``, default) or to ``width + 2 * clearance``. Fully, because
+   in a partial cloud the observed extent is only a lower bound of the object's (its far side is
+   usually unseen): centred on the observed extent, the open fingers leave
+   ``(max_opening - width) / 2`` of room for unseen depth on each side, and a parallel gripper
+   closes to contact anyway. The collision check still rejects open fingers that would hit seen
+   points;
+5. check (table, swept-hand collision, pad support) and rank by
+
+   ``score = w_alignment * alignment + w_centering * centering + w_support * support
+   + w_top_down * top_down``
+
+   with ``alignment = (max(0, -n(x0) . x) + max(0, n(x1) . x)) / 2``: how well the outward normals
+   of the slab's two extreme points face the pads (1: both surfaces square to the closing axis;
+   with the far side unseen, the far extreme point lies on a side face and the term is about 1/2),
+   and the shared terms of
+   :class:`sim.planning.base.PlannerConfig`.
+
+``min_extent`` rejects slabs that hold only the seed's own surface (a face seen head-on): the
+object's depth along the closing axis is then unknown, and centring on that surface would put the
+far finger inside the object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.gripper import GripperConfig
+from sim.planning.base import (
+    ApproachFrames,
+    Candidates,
+    PlannerConfig,
+    PreparedCloud,
+    prepare_cloud,
+    rank_candidates,
+    seed_offsets,
+)
+from sim.planning.grasp import Grasp
+
+
+@dataclass(frozen=True)
+class OneSidedConfig(PlannerConfig):
+    """One-sided planner settings (plus the shared :class:`PlannerConfig` ones). Metres."""
+
+    min_extent: float = 0.005
+    """Smallest observed width of the pad slab along the closing axis (see the module docstring)."""
+    open_fully: bool = True
+    """Pre-grasp opening = ``max_opening`` (True) or ``min(width + 2 * clearance, max_opening)``."""
+    w_alignment: float = 1.0
+    """Score weight of the alignment term."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.min_extent >= 0:
+            raise ValueError(f"min_extent must be >= 0 m, got {self.min_extent}")
+        if not self.w_alignment >= 0:
+            raise ValueError(f"w_alignment must be >= 0, got {self.w_alignment}")
+
+
+class OneSidedPlanner:
+    """GPD-style grasps from the seen side of an object (works on a single-view cloud)."""
+
+    name = "one-sided"
+
+    def __init__(self, config: OneSidedConfig = OneSidedConfig(), gripper: GripperConfig = GripperConfig()):  # noqa: B008
+        self.config = config
+        self.gripper = gripper
+        self.hand = config.hand_model(gripper)
+        if gripper.max_opening - 2 * config.min_clearance <= config.min_extent:
+            raise ValueError("max_opening - 2 * min_clearance leaves no graspable width")
+
+    def plan(self, cloud: np.ndarray, rng: np.random.Generator, *, normals: np.ndarray | None = None,
+             viewpoint: np.ndarray | None = None, table_height: float = 0.0) -> list[Grasp]:
+        """Grasps for ``cloud`` (N, 3), world frame, metres, ranked best first.
+
+        Args:
+            cloud: the object's points (no table points); a single view is enough.
+            rng: draws the seed points; the same cloud and generator state give the same grasps.
+            normals: (N, 3) outward normals of ``cloud``; estimated when None.
+            viewpoint: camera position (3,), world; orients estimated normals towards it (partial
+                cloud). Without it they are oriented outward by propagation (full cloud).
+            table_height: world z of the table plane, metres.
+
+        Returns:
+            Up to ``max_grasps`` grasps (``planner="one-sided"``, ``details`` = score terms); ``[]``
+            when none is found, including for a cloud of fewer than ``min_points`` distinct points.
+
+        Raises:
+            ValueError: empty, non-finite or non-(N, 3) cloud; normals of another shape; bad viewpoint.
+        """
+        cfg = self.config
+        prepared = prepare_cloud(cloud, normals, viewpoint, table_height, cfg)
+        if prepared is None:
+            return []
+        cands = self._candidates(prepared, rng)
+        weights = {"alignment": cfg.w_alignment, "centering": cfg.w_centering, "top_down": cfg.w_top_down}
+        return rank_candidates(cands, prepared, self.hand, weights, cfg.w_support, table_height, cfg, self.name)
+
+    def _axis_neighbourhoods(self, prepared: PreparedCloud, seeds: np.ndarray, frames: ApproachFrames
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per seed, the points that can fall in one of its pad slabs, padded to (S, L).
+
+        Those within ``max_opening`` of the seed along the closing axis and within the slab's reach
+        of the axis (the pad square's corner at the deepest depth), by
+        :func:`sim.planning.base.seed_offsets`. Returns point indices, a validity mask and the
+        points' float32 coordinates x, u, v in the seed's (x, u, v) basis (origin at the seed).
+        """
+        pts = prepared.points
+        half_pad = self.gripper.pad_size / 2
+        reach = float(np.hypot(half_pad, half_pad + max(abs(d) for d in self.config.depths)))
+        rows, cols, coords = [], [], []
+        for b, length2, (qx, qu, qv) in seed_offsets(pts, pts[seeds], frames.x, frames.u, frames.v):
+            r, c = np.nonzero((np.abs(qx) <= self.gripper.max_opening) & (length2 - qx ** 2 <= reach ** 2))
+            rows.append(b + r)
+            cols.append(c)
+            coords.append([qx[r, c], qu[r, c], qv[r, c]])
+        row, col = np.concatenate(rows), np.concatenate(cols)
+        qx, qu, qv = (np.concatenate([c[a] for c in coords]) for a in range(3))
+        counts = np.bincount(row, minlength=len(seeds))
+        slot = np.arange(len(row)) - np.r_[0, np.cumsum(counts)[:-1]][row]
+        shape = (len(seeds), max(int(counts.max()), 1))
+        index = np.zeros(shape, dtype=np.int64)
+        mask = np.zeros(shape, dtype=bool)
+        index[row, slot] = col
+        mask[row, slot] = True
+        out = []
+        for values in (qx, qu, qv):
+            a = np.zeros(shape, dtype=np.float32)
+            a[row, slot] = values
+            out.append(a)
+        return index, mask, out[0], out[1], out[2]
+
+    def _candidates(self, prepared: PreparedCloud, rng: np.random.Generator) -> Candidates:
+        cfg, grip = self.config, self.gripper
+        pts, nrm = prepared.points, prepared.normals
+        n = len(pts)
+        seeds = rng.choice(n, size=min(cfg.n_seeds, n), replace=False)
+        frames = ApproachFrames.about(-nrm[seeds], cfg.n_approaches)
+        s_idx, k_idx = np.nonzero(frames.approach_z() <= cfg.max_approach_z)  # F (seed, approach) pairs
+        if len(s_idx) == 0:
+            return Candidates.empty()
+        index, mask, qx, qu, qv = self._axis_neighbourhoods(prepared, seeds, frames)
+        # sort each seed's neighbours along x, so that a slab's extreme points are its first and
+        # last members (boolean argmax instead of masked float reductions per depth)
+        order = np.argsort(np.where(mask, qx, np.inf), axis=1, kind="stable")
+        index, mask, qx, qu, qv = (np.take_along_axis(a, order, axis=1) for a in (index, mask, qx, qu, qv))
+        # hand y and z of every neighbour for every (seed, approach) pair, (F, L)
+        c = frames.cos[k_idx].astype(np.float32)[:, None]
+        sn = frames.sin[k_idx].astype(np.float32)[:, None]
+        qu_f, qv_f = qu[s_idx], qv[s_idx]
+        half_pad = np.float32(grip.pad_size / 2)
+        strip = mask[s_idx] & (np.abs(sn * qu_f - c * qv_f) < half_pad)
+        hz = c * qu_f + sn * qv_f
+        last = index.shape[1] - 1
+        rows = np.arange(len(s_idx))
+        parts: list[tuple[np.ndarray, ...]] = []
+        for depth in cfg.depths:
+            slab = strip & (np.abs(hz - np.float32(depth)) < half_pad)
+            count = slab.sum(axis=1)
+            near = slab.argmax(axis=1)  # first member
+            far = last - slab[:, ::-1].argmax(axis=1)  # last member
+            x0 = qx[s_idx, near].astype(np.float64)
+            x1 = qx[s_idx, far].astype(np.float64)
+            extent = x1 - x0
+            ok = (count >= max(cfg.min_support, 1)) & (extent >= cfg.min_extent)
+            ok &= extent <= grip.max_opening - 2 * cfg.min_clearance
+            f = rows[ok]
+            if len(f) == 0:
+                continue
+            near, far, x0, x1, extent = near[f], far[f], x0[f], x1[f], extent[f]
+            x_axis = frames.x[s_idx[f]]
+            n_near = nrm[index[s_idx[f], near]]
+            n_far = nrm[index[s_idx[f], far]]
+            alignment = 0.5 * (np.maximum(0.0, -np.einsum("ij,ij->i", n_near, x_axis))
+                               + np.maximum(0.0, np.einsum("ij,ij->i", n_far, x_axis)))
+            centre = pts[seeds[s_idx[f]]] + (0.5 * (x0 + x1))[:, None] * x_axis
+            parts.append((f, np.full(len(f), depth), extent, alignment, centre))
+        if not parts:
+            return Candidates.empty()
+        f, depth, extent, alignment, centre = (np.concatenate(col) for col in zip(*parts, strict=True))
+        rot = frames.rotations(s_idx[f], k_idx[f])
+        tcp = centre + depth[:, None] * rot[:, :, 2]
+        if cfg.open_fully:
+            opening = np.full(len(f), grip.max_opening)
+        else:
+            opening = np.minimum(extent + 2 * cfg.clearance, grip.max_opening)
+        terms = {"alignment": alignment, "centering": prepared.centering(centre),
+                 "top_down": np.maximum(0.0, -rot[:, 2, 2])}
+        return Candidates(rot, tcp, opening, extent, depth, terms)
