@@ -1,0 +1,192 @@
+"""``python -m benchmarks.grasp``: does completing the partial cloud make grasps succeed more often?
+
+    python -m benchmarks.grasp --model hgacnet [--protocol default|full] [--objects KEY ...] [--trials N]
+        [--seed S] [--planner antipodal|one-sided] [--checkpoint PATH] [--out DIR] [--workers W]
+        [--device cpu|cuda] [--rerun PATH | --no-rerun]
+    python -m benchmarks.grasp replay OUT --trial OBJECT:INDEX [--rrd PATH | --spawn]
+
+Each trial settles one YCB object in a seeded random pose, observes it once with the simulated
+RGB-D camera and plans a grasp three ways on that *same* observation: on the partial cloud, on
+the ``--model`` completion of it, and on the ground-truth complete cloud (the oracle). Each grasp
+is executed in MuJoCo from the same physics state (approach, close, lift 15 cm, hold, shake;
+``sim.grasp_task``). ``--model`` is a shipped completer (hgacnet, hgacnet-no-image, xmfnet), any
+model config name with ``--checkpoint``, or ``partial`` / ``oracle`` alone.
+
+Outputs in ``--out``: ``summary.md`` (the table printed at the end), ``summary.json``,
+``trials.json`` / ``trials.csv`` (every trial), ``timings.csv``, ``success_per_object.png``,
+``completion_vs_success.png`` and ``recording.rrd`` (open with ``rerun OUT/recording*.rrd``).
+An interrupted run resumes in the same ``--out``; the same seed gives the same ``trials.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from benchmarks.grasp.config import PROTOCOLS, BenchmarkConfig, Condition, protocol_settings
+
+
+def conditions_for(model: str, planner: str) -> tuple[Condition, ...]:
+    sources = dict.fromkeys(["partial", model, "oracle"])
+    return tuple(Condition(s, planner) for s in sources)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.grasp", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default="hgacnet", help="completion model (default: the shipped hgacnet)")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="default",
+                   help="default: 6 objects x 4 trials, clean views (minutes); full: 21 objects x 20 trials with "
+                        "occluders and depth noise")
+    p.add_argument("--objects", nargs="*", default=None, help="catalog keys (default: the protocol's)")
+    p.add_argument("--trials", type=int, default=None, help="trials per object (default: the protocol's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--planner", choices=("antipodal", "one-sided"), default="antipodal")
+    p.add_argument("--checkpoint", default=None, help="checkpoint of --model (default: the shipped one)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: runs/grasp/MODEL-PROTOCOL)")
+    p.add_argument("--workers", type=int, default=1, help="processes (one core each)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the completion model runs")
+    p.add_argument("--rerun", type=Path, default=None, help="recording path (default: OUT/recording.rrd)")
+    p.add_argument("--no-rerun", action="store_true", help="do not record")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def config_from_args(a: argparse.Namespace) -> BenchmarkConfig:
+    from sim.assets import load_catalog
+
+    proto = protocol_settings(a.protocol)
+    objects = tuple(e.key for e in load_catalog().resolve(a.objects)) if a.objects else tuple(proto["objects"])
+    trial = replace(proto["trial"], seed=a.seed)
+    out = a.out or Path("runs/grasp") / f"{a.model}-{a.protocol}"
+    return BenchmarkConfig(conditions=conditions_for(a.model, a.planner), objects=objects,
+                           trials_per_object=a.trials or proto["trials_per_object"], trial=trial,
+                           checkpoint=a.checkpoint, out=out, workers=max(1, a.workers), device=a.device,
+                           rerun=None if a.no_rerun else (a.rerun or out / "recording.rrd"),
+                           progress=not a.no_progress)
+
+
+def run(config: BenchmarkConfig) -> dict:
+    """Run (or resume) a benchmark and write its outputs; returns the summary."""
+    from benchmarks.grasp.report import write_outputs
+    from benchmarks.grasp.runner import run_trials
+    from benchmarks.grasp.sources import resolve_checkpoint
+    from sim.assets import require_installed
+
+    require_installed(config.objects)
+    if config.model is not None:
+        resolve_checkpoint(config.model, config.checkpoint)  # fail before any trial runs
+    recorder = None
+    if config.rerun is not None:
+        from benchmarks.grasp.recording import TrialRecorder
+
+        recorder = TrialRecorder(config.rerun, config.identity(), config.trial.gripper)
+    order = {(k, i): n for n, (k, i) in enumerate((k, i) for k in config.objects
+                                                   for i in range(config.trials_per_object))}
+
+    def on_trial(record, trace):
+        if recorder is not None:
+            recorder.log_trial(record, trace, order[(record["object"], record["trial"])])
+
+    try:
+        records = run_trials(config, on_trial=on_trial, record_motion=recorder is not None)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    return write_outputs(config, records)
+
+
+def load_run_config(out: Path) -> BenchmarkConfig:
+    """The configuration a results folder was written with (from its ``run.json``)."""
+    from sim.trials import trial_config_from_dict
+
+    path = Path(out) / "run.json"
+    if not path.is_file():
+        raise ValueError(f"{out} is not a grasp benchmark output folder (no run.json)")
+    ident = json.loads(path.read_text())
+    return BenchmarkConfig(conditions=tuple(Condition.parse(c) for c in ident["conditions"]), objects=(),
+                           trials_per_object=1, trial=trial_config_from_dict(ident["trial"]),
+                           checkpoint=ident.get("checkpoint"), out=Path(out), rerun=None, progress=False)
+
+
+def replay(out: Path, trial_id: str, rrd: Path | None = None, spawn: bool = False) -> tuple[dict, dict]:
+    """Re-simulate one trial of a results folder from its seed; returns (replayed, recorded) records.
+
+    ``trial_id`` is ``OBJECT:INDEX`` (e.g. ``025_mug:3``). The replay is logged to ``rrd`` or a
+    spawned viewer when asked.
+    """
+    from benchmarks.grasp.runner import Journal, TrialRunner
+
+    key, sep, index = trial_id.rpartition(":")
+    if not sep or not index.isdigit():
+        raise ValueError(f"--trial is OBJECT:INDEX, e.g. 025_mug:3; got {trial_id!r}")
+    config = load_run_config(out)
+    recorded = Journal(Path(out) / "trials.jsonl").load().get((key, int(index)))
+    if recorded is None:
+        raise ValueError(f"{out} has no finished trial {key}:{index}")
+    runner = TrialRunner(config)
+    try:
+        record, trace = runner.run(key, int(index), record_motion=rrd is not None or spawn)
+    finally:
+        runner.close()
+    if rrd is not None or spawn:
+        from benchmarks.grasp.recording import TrialRecorder
+
+        recorder = TrialRecorder(rrd, config.identity(), config.trial.gripper, spawn=spawn)
+        recorder.log_trial(record, trace, 0)
+        recorder.close()
+    return record, recorded
+
+
+def outcomes(record: dict) -> dict[str, tuple]:
+    """The parts of a record a replay must reproduce exactly: per condition, success, mode, grasp and lift."""
+    out = {}
+    for label, c in record.get("conditions", {}).items():
+        o = c.get("outcome", {})
+        out[label] = (c.get("success"), c.get("failure_mode"), json.dumps(c.get("grasp"), sort_keys=True),
+                      o.get("lift"), o.get("steps"))
+    return out
+
+
+def main(argv=None) -> int:
+    from sim.assets import AssetError
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "replay":
+        p = argparse.ArgumentParser(prog="python -m benchmarks.grasp replay",
+                                    description="Re-simulate one trial of a results folder and check its outcome.")
+        p.add_argument("out", type=Path, help="results folder of a benchmark run")
+        p.add_argument("--trial", required=True, help="OBJECT:INDEX, e.g. 025_mug:3")
+        p.add_argument("--rrd", type=Path, default=None, help="write the replay's recording here")
+        p.add_argument("--spawn", action="store_true", help="log to a live Rerun viewer")
+        a = p.parse_args(argv[1:])
+        try:
+            new, old = replay(a.out, a.trial, a.rrd, a.spawn)
+        except (AssetError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        same = outcomes(new) == outcomes(old)
+        for label, c in new["conditions"].items():
+            print(f"{label}: {c['failure_mode']} (recorded: {old['conditions'][label]['failure_mode']})")
+        print("replay matches the recorded outcome" if same else "REPLAY DIFFERS from the recorded outcome")
+        return 0 if same else 3
+    p = build_parser()
+    a = p.parse_args(argv)
+    try:
+        config = config_from_args(a)
+        summary = run(config)
+    except (AssetError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    from benchmarks.grasp.report import markdown
+
+    print(markdown(summary))
+    print(f"outputs in {config.out}" + (f"; recording {config.rerun}" if config.rerun else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""Typed configuration of a grasp benchmark run, and the named protocols."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+
+from sim.trials import TrialConfig
+from sim.views import ViewDistribution
+
+PROTOCOLS = ("default", "full")
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One way of grasping a trial: a cloud source and a planner."""
+
+    source: str
+    """``partial``, ``oracle`` or a completion model name."""
+    planner: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.source}/{self.planner}"
+
+    @classmethod
+    def parse(cls, text: str) -> Condition:
+        source, sep, planner = text.partition("/")
+        if not sep or not source or not planner:
+            raise ValueError(f"a condition is SOURCE/PLANNER, e.g. oracle/antipodal; got {text!r}")
+        return cls(source, planner)
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    """A benchmark run. Fields in ``RUN_FIELDS`` do not change results; every other field does, and
+    resuming into an output folder written with other values is refused."""
+
+    conditions: tuple[Condition, ...]
+    objects: tuple[str, ...]
+    trials_per_object: int
+    trial: TrialConfig = field(default_factory=TrialConfig)
+    checkpoint: str | None = None
+    """Checkpoint of the completion model (None: the shipped one of its name)."""
+    out: Path = Path("runs/grasp")
+    workers: int = 1
+    device: str = "cpu"
+    rerun: Path | None = None
+    """Where to write the Rerun recording of every trial (None: no recording)."""
+    progress: bool = True
+
+    RUN_FIELDS = ("out", "workers", "device", "rerun", "progress", "objects", "trials_per_object")
+
+    def __post_init__(self) -> None:
+        if self.trials_per_object < 1:
+            raise ValueError(f"trials per object must be >= 1, got {self.trials_per_object}")
+        if not self.conditions:
+            raise ValueError("no conditions to run")
+        labels = [c.label for c in self.conditions]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"conditions repeat: {labels}")
+        models = {c.source for c in self.conditions} - {"partial", "oracle"}
+        if len(models) > 1:
+            raise ValueError(f"one completion model per run, got {sorted(models)}")
+
+    @property
+    def model(self) -> str | None:
+        models = [c.source for c in self.conditions if c.source not in ("partial", "oracle")]
+        return models[0] if models else None
+
+    def identity(self) -> dict:
+        """What determines the results (JSON-ready): the resume check compares it."""
+        out = {}
+        for f in fields(self):
+            if f.name in self.RUN_FIELDS:
+                continue
+            v = getattr(self, f.name)
+            if f.name == "conditions":
+                v = [c.label for c in v]
+            elif is_dataclass(v):
+                v = json.loads(json.dumps(asdict(v)))
+            out[f.name] = v
+        return out
+
+
+def protocol_settings(name: str) -> dict:
+    """Objects, trials and trial settings of a named protocol.
+
+    * ``default``: 6 objects (5 known shapes, boxes, cans, a bottle, a mug, and the unknown sugar
+      box), 4 trials each, no occluders, noise-free depth: a few minutes on 2 CPU cores.
+    * ``full``: all 21 objects (18 known, 3 unknown), 20 trials each, an occluder in front of the
+      object half of the time and RealSense-like depth noise, as in the training data.
+    """
+    if name == "default":
+        return {"objects": ("003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle",
+                            "025_mug", "061_foam_brick"),
+                "trials_per_object": 4, "trial": TrialConfig()}
+    if name == "full":
+        from sim.assets import load_catalog
+
+        view = replace(ViewDistribution(), occluder_probability=0.5)
+        return {"objects": load_catalog().keys, "trials_per_object": 20,
+                "trial": TrialConfig(depth_noise="realsense", view=view)}
+    raise ValueError(f"unknown protocol {name!r}; choose from {', '.join(PROTOCOLS)}")

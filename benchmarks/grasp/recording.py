@@ -1,0 +1,212 @@
+"""A Rerun recording of grasp trials, replayable in the viewer (``rerun OUT/recording.rrd``).
+
+Layout (entity paths are reused by every trial, so the viewer's entity count stays flat however
+many trials a run has):
+
+* ``world``: z-up world frame, metres. ``world/camera`` (pose + pinhole, MuJoCo's RUB camera
+  axes) with ``rgb``, ``depth`` and ``segmentation`` images at half the camera's resolution;
+  ``world/clouds/<source>`` the partial, completed and ground-truth clouds; ``world/object``
+  the object's pose over time with its (decimated) mesh; ``world/gripper`` the hand's pose, its
+  palm and fingers; ``world/grasps/<source>_<planner>`` each condition's planned grasp.
+* ``trial/info``: a text log line per condition with the object, trial, outcome and failure mode.
+* ``plots/lift``, ``plots/opening``: object height above its start and finger opening (metres).
+
+Timelines: ``trial`` (sequence: the trial's position in the run) selects a trial;
+``replay_time`` (seconds) plays every condition of every trial back to back, each in its own
+slot of ``SLOT_SECONDS``; ``sim_time`` is the simulated time inside the condition.
+One recording id per run (from its configuration), so the files of a resumed run
+(``recording.rrd``, ``recording.1.rrd``, ...) open together as one recording.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.grasp.runner import TrialTrace
+
+SLOT_SECONDS = 8.0
+"""Replay-timeline seconds per condition (a trial's physics lasts ~5.5 s of simulated time)."""
+APP_ID = "hgac-grasp-benchmark"
+
+
+def recording_id(identity: dict) -> str:
+    return "hgac-grasp-" + hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def next_free_path(path: Path) -> Path:
+    """``path`` if free, else ``stem.1.rrd``, ``stem.2.rrd``, ... (a resumed run adds a file, never overwrites)."""
+    if not path.exists():
+        return path
+    i = 1
+    while (p := path.with_name(f"{path.stem}.{i}{path.suffix}")).exists():
+        i += 1
+    return p
+
+
+def blueprint():
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="world", name="scene", contents=["+ world/**"]),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin="world/camera", name="camera", contents=["+ world/camera/**"]),
+                rrb.TimeSeriesView(origin="plots", name="lift and opening (m)"),
+                rrb.TextLogView(origin="trial", name="outcomes"),
+                row_shares=[3, 2, 2],
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(state="expanded"),
+        collapse_panels=False,
+    )
+
+
+_COLORS = {"partial": [255, 140, 0], "oracle": [0, 160, 255]}
+_MODEL_COLOR = [60, 200, 90]
+
+
+class TrialRecorder:
+    """Logs trials to an ``.rrd`` file (or a live viewer) through its own recording stream."""
+
+    def __init__(self, path: Path | None, identity: dict, gripper_config, spawn: bool = False):
+        import rerun as rr
+
+        self.rr = rr
+        self.stream = rr.RecordingStream(APP_ID, recording_id=recording_id(identity))
+        self.path = None
+        if spawn:
+            self.stream.spawn()
+        if path is not None:
+            self.path = next_free_path(Path(path))
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.stream.save(str(self.path), default_blueprint=blueprint())
+        elif spawn:
+            self.stream.send_blueprint(blueprint())
+        self.gripper = gripper_config
+        self.slot = 0
+        self._object = None
+        self._meshes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._log_gripper_geometry()
+
+    def close(self) -> None:
+        self.stream.flush()
+        if self.path is not None:
+            self.stream.disconnect()
+
+    # --------------------------------------------------------------------------------------- static parts
+    def _log_gripper_geometry(self) -> None:
+        rr, g = self.rr, self.gripper
+        boxes = g.collision_boxes(g.max_opening)
+        palm = boxes[0]
+        self.stream.log("world/gripper/palm", rr.Boxes3D(centers=[(palm[0] + palm[1]) / 2],
+                                                         half_sizes=[(palm[1] - palm[0]) / 2],
+                                                         colors=[[200, 200, 215]], fill_mode="solid"), static=True)
+        t = g.finger_thickness + g.pad_thickness
+        for side, sign in (("left", 1.0), ("right", -1.0)):
+            # finger geometry in the finger's own frame: pad face at x = 0, pointing at the other finger
+            self.stream.log(f"world/gripper/{side}/finger", rr.Boxes3D(
+                centers=[[sign * t / 2, 0, g.finger_length / 2]],
+                half_sizes=[[t / 2, g.finger_width / 2, g.finger_length / 2]],
+                colors=[[90, 90, 100]], fill_mode="solid"), static=True)
+
+    def _object_mesh(self, key: str):
+        if key not in self._meshes:
+            from sim.assets import load_object
+
+            a = load_object(key)
+            verts, faces = a.surface_vertices, a.surface_faces
+            try:
+                import trimesh
+
+                m = trimesh.Trimesh(verts, faces, process=False).simplify_quadric_decimation(face_count=2000)
+                verts, faces = np.asarray(m.vertices), np.asarray(m.faces)
+            except Exception:  # decimation is cosmetic: keep the full mesh if it is unavailable
+                pass
+            self._meshes[key] = (verts.astype(np.float32), faces.astype(np.uint32))
+        return self._meshes[key]
+
+    # --------------------------------------------------------------------------------------- per trial
+    def log_trial(self, record: dict, trace: TrialTrace | None, trial_number: int) -> None:
+        rr, s = self.rr, self.stream
+        s.set_time("trial", sequence=trial_number)
+        s.set_time("replay_time", duration=self.slot * SLOT_SECONDS)
+        s.set_time("sim_time", duration=0.0)
+        header = f"{record['object']} trial {record['trial']} (seed {record['seed']})"
+        if record["status"] != "ok" or trace is None:
+            s.log("trial/info", rr.TextLog(f"{header}: {record.get('error', 'no trace')}", level="ERROR"))
+            self.slot += 1
+            return
+        self._log_observation(trace)
+        if self._object != record["object"]:
+            v, f = self._object_mesh(record["object"])
+            s.log("world/object/mesh", rr.Mesh3D(vertex_positions=v, triangle_indices=f,
+                                                 albedo_factor=[200, 200, 200, 140]))
+            self._object = record["object"]
+        for source, cloud in trace.clouds.items():
+            s.log(f"world/clouds/{source}", rr.Points3D(cloud, colors=_COLORS.get(source, _MODEL_COLOR),
+                                                        radii=0.0012))
+        for label, result in record["conditions"].items():
+            self._log_condition(header, label, result, trace)
+
+    def _log_observation(self, trace: TrialTrace) -> None:
+        rr, s = self.rr, self.stream
+        step = 2  # half resolution keeps the file small; the clouds carry the full detail
+        h, w = trace.depth.shape
+        K = trace.K.copy()
+        K[:2] /= step
+        T = trace.T_world_camera
+        # the recorded images are those of the OpenCV camera frame: RDF axes
+        s.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        s.log("world/camera", rr.Pinhole(image_from_camera=K, resolution=[w // step, h // step],
+                                          camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
+        s.log("world/camera/rgb", rr.Image(np.ascontiguousarray(trace.rgb[::step, ::step])).compress(jpeg_quality=85))
+        depth_mm = np.clip(np.round(trace.depth[::step, ::step] * 1000), 0, 65535).astype(np.uint16)
+        depth_mm[depth_mm > 3000] = 0  # background beyond the table: no reading
+        s.log("world/camera/depth", rr.DepthImage(depth_mm, meter=1000.0))
+        s.log("world/camera/segmentation", rr.SegmentationImage(trace.segmentation[::step, ::step].astype(np.uint8)))
+
+    def _log_condition(self, header: str, label: str, result: dict, trace: TrialTrace) -> None:
+        rr, s = self.rr, self.stream
+        s.set_time("replay_time", duration=self.slot * SLOT_SECONDS)
+        s.set_time("sim_time", duration=0.0)
+        entity = "world/grasps/" + label.replace("/", "_")
+        outcome = result["failure_mode"]
+        level = "INFO" if result.get("success") else "WARN"
+        s.log("trial/info", rr.TextLog(f"{header} | {label}: {outcome} "
+                                       f"{result.get('outcome', {}).get('detail', result.get('error', ''))}",
+                                       level=level))
+        grasp = result.get("grasp")
+        if grasp is not None:
+            s.log(entity, rr.Transform3D(translation=grasp["position"], mat3x3=np.array(grasp["rotation"])))
+            s.log(f"{entity}/axes", rr.TransformAxes3D(0.04))
+        else:
+            s.log(entity, rr.Clear(recursive=True))
+        motion = trace.motion.get(label)
+        if motion is None or len(motion["t"]) == 0:
+            self.slot += 1
+            return
+        start = self.slot * SLOT_SECONDS
+        z0 = float(motion["object_pos"][0, 2])
+        t0 = float(motion["t"][0])
+        for k in range(len(motion["t"])):
+            t = float(motion["t"][k]) - t0
+            s.set_time("replay_time", duration=start + t)
+            s.set_time("sim_time", duration=t)
+            hq = motion["hand_quat_wxyz"][k]
+            oq = motion["object_quat_wxyz"][k]
+            s.log("world/gripper", rr.Transform3D(translation=motion["hand_pos"][k],
+                                                  quaternion=rr.Quaternion(xyzw=[hq[1], hq[2], hq[3], hq[0]])))
+            half = float(motion["opening"][k]) / 2
+            s.log("world/gripper/left", rr.Transform3D(translation=[half, 0, 0]))
+            s.log("world/gripper/right", rr.Transform3D(translation=[-half, 0, 0]))
+            s.log("world/object", rr.Transform3D(translation=motion["object_pos"][k],
+                                                 quaternion=rr.Quaternion(xyzw=[oq[1], oq[2], oq[3], oq[0]])))
+            s.log("plots/lift", rr.Scalars(float(motion["object_pos"][k, 2]) - z0))
+            s.log("plots/opening", rr.Scalars(2 * half))
+        self.slot += 1

@@ -1,0 +1,255 @@
+"""Summaries of grasp trials: success rates with confidence intervals, failure modes, gap closed,
+timings; written as JSON, CSV, a markdown table and plots."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.grasp.config import BenchmarkConfig
+
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% by default); (nan, nan) for n = 0."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _rate(rows: list[dict]) -> dict:
+    n = len(rows)
+    k = sum(bool(r["success"]) for r in rows)
+    lo, hi = wilson_interval(k, n)
+    return {"n": n, "successes": k, "rate": k / n if n else float("nan"), "ci95": [lo, hi],
+            "failure_modes": dict(sorted(Counter(r["failure_mode"] for r in rows).items()))}
+
+
+def condition_rows(records: list[dict], label: str) -> list[dict]:
+    """Every trial's result under one condition (a trial that crashed in setup counts as crashed)."""
+    out = []
+    for r in records:
+        c = r["conditions"].get(label) if r["status"] == "ok" else None
+        out.append(c if c is not None else {"success": False, "failure_mode": "crashed"})
+    return out
+
+
+def gap_closed(model: float, partial: float, oracle: float) -> float:
+    """(model - partial) / (oracle - partial): 0 = no better than the partial cloud, 1 = as good as the truth."""
+    if not all(np.isfinite([model, partial, oracle])) or oracle == partial:
+        return float("nan")
+    return (model - partial) / (oracle - partial)
+
+
+def summarize(config: BenchmarkConfig, records: list[dict]) -> dict:
+    labels = [c.label for c in config.conditions]
+    by_object: dict[str, dict] = {}
+    for key in config.objects:
+        rows = [r for r in records if r["object"] == key]
+        by_object[key] = {"split": rows[0]["split"] if rows else "", "conditions": {
+            lab: _rate(condition_rows(rows, lab)) for lab in labels}}
+        model = config.model
+        if model is not None:
+            ms = [r["conditions"][c.label]["cloud_metrics"] for r in rows if r["status"] == "ok"
+                  for c in config.conditions if c.source == model and r["conditions"].get(c.label, {}).get(
+                      "cloud_metrics")]
+            by_object[key]["completion"] = _mean_metrics(ms)
+    groups = {"all": records}
+    for split in ("known", "unknown"):
+        sel = [r for r in records if r["split"] == split]
+        if sel:
+            groups[split] = sel
+    overall = {g: {lab: _rate(condition_rows(rows, lab)) for lab in labels} for g, rows in groups.items()}
+    gaps = {}
+    if config.model is not None:
+        for planner in dict.fromkeys(c.planner for c in config.conditions):
+            trio = [f"{s}/{planner}" for s in ("partial", config.model, "oracle")]
+            if all(t in labels for t in trio):
+                gaps[planner] = {g: gap_closed(*(overall[g][t]["rate"] for t in (trio[1], trio[0], trio[2])))
+                                 for g in overall}
+    return {"conditions": labels, "model": config.model, "checkpoint": config.checkpoint,
+            "objects": by_object, "overall": overall, "gap_closed": gaps, "timings": timing_summary(records, labels),
+            "n_trials": len(records), "crashed_setups": sum(r["status"] != "ok" for r in records)}
+
+
+def _mean_metrics(rows: list[dict]) -> dict:
+    if not rows:
+        return {}
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def trial_timing(record: dict, labels: list[str]) -> dict[str, float]:
+    """Wall seconds of one trial split into rendering, physics (settling + grasp execution), planning, completion."""
+    t = record.get("timings", {})
+    render = t.get("render_s", 0.0)
+    physics = t.get("setup_s", 0.0) - render
+    plan = completion = 0.0
+    for lab in labels:
+        c = t.get(lab, {})
+        physics += c.get("execute_s", 0.0)
+        plan += c.get("plan_s", 0.0)
+        completion += c.get("cloud_s", 0.0)
+    return {"render_s": render, "physics_s": physics, "plan_s": plan, "completion_s": completion,
+            "total_s": render + physics + plan + completion}
+
+
+def timing_summary(records: list[dict], labels: list[str]) -> dict:
+    rows = [trial_timing(r, labels) for r in records if r["status"] == "ok" and r.get("timings")]
+    if not rows:
+        return {}
+    med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    per_plan = [r["timings"][lab]["plan_s"] for r in records if r["status"] == "ok" for lab in labels
+                if "plan_s" in r.get("timings", {}).get(lab, {})]
+    med["plan_per_call_s"] = float(np.median(per_plan)) if per_plan else float("nan")
+    med["n"] = len(rows)
+    return {"median": med}
+
+
+# ---------------------------------------------------------------------------------------------- writers
+def _pct(rate: dict) -> str:
+    if not rate["n"]:
+        return "-"
+    lo, hi = rate["ci95"]
+    return f"{100 * rate['rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def markdown(summary: dict) -> str:
+    labels = summary["conditions"]
+    lines = ["| object | split | " + " | ".join(f"`{lab}`" for lab in labels) + " |",
+             "|---|---|" + "---|" * len(labels)]
+    for key, o in summary["objects"].items():
+        lines.append(f"| {key} | {o['split']} | " + " | ".join(_pct(o["conditions"][lab]) for lab in labels) + " |")
+    for g, rates in summary["overall"].items():
+        lines.append(f"| **{g}** | | " + " | ".join(f"**{_pct(rates[lab])}**" for lab in labels) + " |")
+    lines += ["", "Success rate with its 95% Wilson interval, over "
+              f"{summary['n_trials']} trials (each trial: one seeded pose and view, every condition on it).", ""]
+    modes = sorted({m for rates in summary["overall"]["all"].values() for m in rates["failure_modes"]})
+    lines += ["| condition | " + " | ".join(modes) + " |", "|---|" + "---|" * len(modes)]
+    for lab in labels:
+        fm = summary["overall"]["all"][lab]["failure_modes"]
+        lines.append(f"| `{lab}` | " + " | ".join(str(fm.get(m, 0)) for m in modes) + " |")
+    if summary["gap_closed"]:
+        lines += ["", "Gap closed by the completion, (model - partial) / (oracle - partial):", ""]
+        for planner, g in summary["gap_closed"].items():
+            lines.append(f"* {planner}: " + ", ".join(f"{k} {v:.2f}" for k, v in g.items()))
+    t = summary["timings"].get("median")
+    if t:
+        lines += ["", f"Median wall time per trial ({t['n']} trials, all conditions): {t['total_s']:.2f} s = "
+                  f"rendering {t['render_s']:.3f} + physics {t['physics_s']:.3f} + planning {t['plan_s']:.3f} + "
+                  f"completion {t['completion_s']:.3f} s; one planner call {1000 * t['plan_per_call_s']:.0f} ms."]
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
+    """Write trials.json (sorted, no timings), trials.csv, timings.csv, summary.json/md, plots; return the summary."""
+    from hgac.io import atomic_write
+
+    out = config.out
+    labels = [c.label for c in config.conditions]
+    results = [{k: v for k, v in r.items() if k != "timings"} for r in records]
+    with atomic_write(out / "trials.json", "w") as fh:
+        json.dump({"config": config.identity(), "trials": results}, fh, indent=1, sort_keys=True)
+    with atomic_write(out / "trials.csv", "w") as fh:
+        w = csv.writer(fh)
+        w.writerow(["object", "split", "trial", "seed", "occlusion_ratio", "partial_points", "condition", "success",
+                    "failure_mode", "n_grasps", "cd_mm2", "fscore@5mm", "detail"])
+        for r in records:
+            for lab in labels:
+                c = condition_rows([r], lab)[0]
+                m = c.get("cloud_metrics", {})
+                w.writerow([r["object"], r["split"], r["trial"], r["seed"], r.get("occlusion_ratio", ""),
+                            r.get("partial_points", ""), lab, int(bool(c["success"])), c["failure_mode"],
+                            c.get("n_grasps", ""), m.get("cd_mm2", ""), m.get("fscore@5mm", ""),
+                            c.get("outcome", {}).get("detail", c.get("error", ""))])
+    with atomic_write(out / "timings.csv", "w") as fh:
+        w = csv.writer(fh)
+        w.writerow(["object", "trial", "render_s", "physics_s", "plan_s", "completion_s", "total_s"])
+        for r in records:
+            if r["status"] == "ok":
+                t = trial_timing(r, labels)
+                w.writerow([r["object"], r["trial"], *(f"{t[k]:.5f}" for k in
+                                                       ("render_s", "physics_s", "plan_s", "completion_s", "total_s"))])
+    summary = summarize(config, records)
+    with atomic_write(out / "summary.json", "w") as fh:
+        json.dump(summary, fh, indent=1)
+    with atomic_write(out / "summary.md", "w") as fh:
+        fh.write(markdown(summary))
+    plot_success(summary, out / "success_per_object.png")
+    if config.model is not None:
+        plot_completion_vs_success(config, records, out / "completion_vs_success.png")
+    return summary
+
+
+def plot_success(summary: dict, path: Path) -> None:
+    """Grouped bars: success rate per object per condition, with 95% intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = summary["conditions"]
+    objects = list(summary["objects"]) + [g for g in summary["overall"]]
+    fig, ax = plt.subplots(figsize=(max(8, 0.55 * len(objects) * max(1, len(labels)) / 2), 4.5))
+    width = 0.8 / len(labels)
+    x = np.arange(len(objects))
+    for j, lab in enumerate(labels):
+        rates = [summary["objects"][o]["conditions"][lab] if o in summary["objects"] else summary["overall"][o][lab]
+                 for o in objects]
+        r = np.array([q["rate"] for q in rates])
+        lo = np.array([q["ci95"][0] for q in rates])
+        hi = np.array([q["ci95"][1] for q in rates])
+        ax.bar(x + (j - (len(labels) - 1) / 2) * width, r, width, label=lab,
+               yerr=np.clip(np.stack([r - lo, hi - r]), 0, None), capsize=2, error_kw={"lw": 0.7})
+    ax.set_xticks(x, [o.split("_", 1)[-1] if o in summary["objects"] else o.upper() for o in objects],
+                  rotation=60, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("grasp success (95% CI)")
+    ax.legend(fontsize=8, ncol=min(4, len(labels)), loc="upper center", bbox_to_anchor=(0.5, 1.15))
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def plot_completion_vs_success(config: BenchmarkConfig, records: list[dict], path: Path) -> None:
+    """Completion Chamfer distance (mm^2, log) of each trial against whether the grasp on it held, per planner."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    model = config.model
+    conds = [c for c in config.conditions if c.source == model]
+    fig, axes = plt.subplots(1, len(conds), figsize=(4.5 * len(conds), 3.8), squeeze=False)
+    for ax, cond in zip(axes[0], conds, strict=True):
+        pts = defaultdict(list)
+        for r in records:
+            c = r["conditions"].get(cond.label) if r["status"] == "ok" else None
+            if c and c.get("cloud_metrics"):
+                pts[bool(c["success"])].append(c["cloud_metrics"]["cd_mm2"])
+        data = [pts[False], pts[True]]
+        ax.boxplot(data, tick_labels=[f"failed (n={len(pts[False])})", f"held (n={len(pts[True])})"],
+                   showfliers=False)
+        rng = np.random.default_rng(0)
+        for i, d in enumerate(data):
+            ax.scatter(np.full(len(d), i + 1) + rng.uniform(-0.12, 0.12, len(d)), d, s=8, alpha=0.5)
+        ax.set_yscale("log")
+        ax.set_ylabel("completion CD (mm^2)")
+        ax.set_title(cond.label, fontsize=9)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)

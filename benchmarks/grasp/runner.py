@@ -1,0 +1,267 @@
+"""Running grasp trials: sharded over processes, journaled for resume, one record per trial.
+
+Every (object, trial) pair is independent and seeded (:mod:`sim.trials`). Finished trials are
+appended to ``OUT/trials.jsonl`` (one JSON line each, flushed and fsynced): a run that is killed
+resumes from it without redoing finished trials, and a line cut short by the crash is dropped.
+A trial whose setup or condition raises is recorded as ``crashed`` (with the error) and the run
+goes on. The final ``OUT/trials.json`` is sorted and holds no timings, so the same seed gives the
+same file; timings go to ``OUT/timings.csv``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import traceback
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.grasp.config import BenchmarkConfig, Condition
+
+CRASHED = "crashed"
+SHARD_SIZE = 4
+
+
+@dataclass
+class TrialTrace:
+    """What a recording of one trial needs beyond its record (kept out of the results)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    segmentation: np.ndarray
+    K: np.ndarray
+    T_world_camera: np.ndarray
+    partial: np.ndarray
+    complete: np.ndarray
+    clouds: dict[str, np.ndarray] = field(default_factory=dict)
+    """Cloud of each source (world frame)."""
+    motion: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    """Per condition label: ``t`` (K,) s, ``hand_pos`` (K, 3), ``hand_quat_wxyz`` (K, 4), ``opening`` (K,),
+    ``object_pos`` (K, 3), ``object_quat_wxyz`` (K, 4)."""
+
+
+class TrialRunner:
+    """Runs trials of one configuration in one process: scenes, planners and models are built once."""
+
+    def __init__(self, config: BenchmarkConfig):
+        from benchmarks.grasp.sources import make_source
+        from sim.planning import make_planner
+
+        self.config = config
+        sources = dict.fromkeys(c.source for c in config.conditions)
+        self.sources = {s: make_source(s, config.checkpoint, config.device) for s in sources}
+        self.planners = {p: make_planner(p, gripper=config.trial.gripper)
+                         for p in dict.fromkeys(c.planner for c in config.conditions)}
+        self._world = None
+
+    def world(self, key: str):
+        from sim.trials import TrialWorld
+
+        if self._world is None or self._world.key != key:
+            self.close()
+            self._world = TrialWorld(key, self.config.trial)
+        return self._world
+
+    def close(self) -> None:
+        if self._world is not None:
+            self._world.close()
+            self._world = None
+
+    def run(self, key: str, index: int, record_motion: bool = False) -> tuple[dict, TrialTrace | None]:
+        """One trial: its record (JSON-ready) and, with ``record_motion``, what a recording needs."""
+        from sim.assets import load_catalog
+
+        record = {"object": key, "split": load_catalog().get(key).split, "trial": int(index),
+                  "seed": self.config.trial.seed, "status": "ok", "conditions": {}, "timings": {}}
+        try:
+            world = self.world(key)
+            setup = world.setup(index)
+        except Exception as exc:  # a trial that cannot be set up is recorded, the run goes on
+            record.update(status=CRASHED, error=_error_text(exc))
+            return record, None
+        obs = setup.view.observation
+        record.update(occlusion_ratio=float(obs.occlusion_ratio), occluder=setup.view.occluder_key,
+                      partial_points=int(setup.partial_unique),
+                      object_pose={"position": obs.T_world_object[:3, 3].tolist(),
+                                   "rotation": obs.T_world_object[:3, :3].tolist()},
+                      camera={"distance": setup.view.camera.distance, "azimuth_deg": setup.view.camera.azimuth_deg,
+                              "elevation_deg": setup.view.camera.elevation_deg})
+        record["timings"] = {"setup_s": setup.setup_seconds, "render_s": setup.render_seconds}
+        trace = None
+        if record_motion:
+            trace = TrialTrace(obs.rgb, obs.depth, obs.segmentation, obs.K_depth, obs.T_world_camera,
+                               setup.partial[: setup.partial_unique], setup.complete)
+        clouds = {}
+        for cond in self.config.conditions:
+            record["conditions"][cond.label], record["timings"][cond.label] = self._condition(
+                world, setup, cond, clouds, trace)
+        return record, trace
+
+    def _condition(self, world, setup, cond: Condition, clouds: dict, trace: TrialTrace | None):
+        timings: dict[str, float] = {}
+        try:
+            if cond.source not in clouds:
+                clouds[cond.source] = self.sources[cond.source](setup)
+                timings["cloud_s"] = clouds[cond.source].seconds
+                if trace is not None:
+                    trace.clouds[cond.source] = clouds[cond.source].cloud.astype(np.float32)
+            src = clouds[cond.source]
+            motion = _MotionLog(world.scene) if trace is not None else None
+            result = world.attempt(setup, cond.label, src.cloud, self.planners[cond.planner],
+                                   callback=motion, viewpoint=src.viewpoint)
+            if motion is not None:
+                trace.motion[cond.label] = motion.arrays()
+        except Exception as exc:
+            return {"source": cond.source, "planner": cond.planner, "success": False, "failure_mode": CRASHED,
+                    "error": _error_text(exc)}, timings
+        timings.update(plan_s=result.plan_seconds, execute_s=result.outcome.wall_time)
+        out = result.to_dict()
+        out["outcome"].pop("wall_time")
+        out.pop("plan_seconds")  # timings live apart from results: the same seed gives the same results
+        out.update(source=cond.source, success=bool(result.outcome.success),
+                   failure_mode=result.outcome.failure_mode.value, cloud_metrics=src.metrics)
+        return out, timings
+
+
+class _MotionLog:
+    """Execution callback that samples hand, finger and object poses (for recordings)."""
+
+    def __init__(self, scene):
+        self.scene = scene
+        self.rows: list[np.ndarray] = []
+
+    def __call__(self, t: float, phase: str) -> None:
+        s = self.scene
+        g = s.gripper
+        d = s.data
+        self.rows.append(np.concatenate([[t], d.xpos[g.hand_body], d.xquat[g.hand_body], [g.opening()],
+                                         d.xpos[s.target_body], d.xquat[s.target_body]]))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        a = np.array(self.rows, dtype=np.float32).reshape(-1, 16)
+        return {"t": a[:, 0], "hand_pos": a[:, 1:4], "hand_quat_wxyz": a[:, 4:8], "opening": a[:, 8],
+                "object_pos": a[:, 9:12], "object_quat_wxyz": a[:, 12:16]}
+
+
+def _error_text(exc: BaseException) -> str:
+    return "".join(traceback.format_exception_only(type(exc), exc)).strip()
+
+
+# ---------------------------------------------------------------------------------------------- journal
+class Journal:
+    """``trials.jsonl``: one complete JSON record per line, appended durably."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def load(self) -> dict[tuple[str, int], dict]:
+        """Records written so far; a last line cut short by a crash is removed from the file."""
+        if not self.path.is_file():
+            return {}
+        raw = self.path.read_bytes()
+        good_end = raw.rfind(b"\n") + 1
+        records = {}
+        for line in raw[:good_end].splitlines():
+            if line.strip():
+                r = json.loads(line)
+                records[(r["object"], int(r["trial"]))] = r
+        if good_end != len(raw):
+            with open(self.path, "r+b") as fh:
+                fh.truncate(good_end)
+        return records
+
+    def append(self, record: dict) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(record, sort_keys=True) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def check_or_write_identity(config: BenchmarkConfig) -> None:
+    """``OUT/run.json`` names what the results depend on; another config cannot resume into the folder."""
+    from hgac.io import atomic_write
+
+    path = config.out / "run.json"
+    ident = config.identity()
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old != ident:
+            diff = sorted(k for k in set(old) | set(ident) if old.get(k) != ident.get(k))
+            raise ValueError(f"{config.out} holds results of another configuration (differs in: {', '.join(diff)});"
+                             " use the same settings to resume, or another --out")
+        return
+    config.out.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path, "w") as fh:
+        json.dump(ident, fh, indent=1, sort_keys=True)
+
+
+# ---------------------------------------------------------------------------------------------- pool
+_RUNNER: TrialRunner | None = None
+
+
+def _init_worker(config: BenchmarkConfig) -> None:
+    global _RUNNER
+    import torch
+
+    torch.set_num_threads(1)  # one process per core; more threads per process only fight
+    _RUNNER = TrialRunner(config)
+
+
+def _run_shard(args: tuple[str, list[int], bool]) -> list[tuple[dict, TrialTrace | None]]:
+    key, indices, record_motion = args
+    assert _RUNNER is not None
+    return [_RUNNER.run(key, i, record_motion) for i in indices]
+
+
+def shards(todo: list[tuple[str, int]], size: int = SHARD_SIZE) -> list[tuple[str, list[int]]]:
+    """Group pending trials by object into runs of at most ``size`` (one scene build per shard)."""
+    out: list[tuple[str, list[int]]] = []
+    for key, index in todo:
+        if out and out[-1][0] == key and len(out[-1][1]) < size:
+            out[-1][1].append(index)
+        else:
+            out.append((key, [index]))
+    return out
+
+
+def run_trials(config: BenchmarkConfig, on_trial: Callable[[dict, TrialTrace | None], None] | None = None,
+               record_motion: bool = False) -> list[dict]:
+    """Run every trial of ``config`` not yet in its journal; returns all records, sorted by (object, trial)."""
+    from tqdm import tqdm
+
+    check_or_write_identity(config)
+    journal = Journal(config.out / "trials.jsonl")
+    done = journal.load()
+    wanted = [(k, i) for k in config.objects for i in range(config.trials_per_object)]
+    todo = [t for t in wanted if t not in done]
+    bar = tqdm(total=len(wanted), initial=len(wanted) - len(todo), desc="grasp trials", unit="trial",
+               disable=not config.progress)
+
+    def consume(results: Iterator[list[tuple[dict, TrialTrace | None]]]) -> None:
+        for batch in results:
+            for record, trace in batch:
+                journal.append(record)
+                done[(record["object"], record["trial"])] = record
+                if on_trial is not None:
+                    on_trial(record, trace)
+                bar.update()
+
+    jobs = [(k, idx, record_motion) for k, idx in shards(todo)]
+    if config.workers <= 1 or len(jobs) <= 1:
+        runner = TrialRunner(config)
+        try:
+            consume(iter([runner.run(k, i, record_motion)] for k, idx, _ in jobs for i in idx))
+        finally:
+            runner.close()
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch thread pools
+        with ctx.Pool(min(config.workers, len(jobs)), initializer=_init_worker, initargs=(config,)) as pool:
+            consume(pool.imap(_run_shard, jobs))
+    bar.close()
+    return [done[t] for t in wanted]

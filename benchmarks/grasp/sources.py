@@ -1,0 +1,102 @@
+"""Where the cloud a planner sees comes from: the partial observation, a completion model, or the
+ground truth (the oracle). Every source returns world-frame metres.
+
+A completion is scored against the ground-truth cloud (``hgac.metrics.completion_metrics``), so
+each trial records how good the cloud was next to whether the grasp held.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sim.trials import TrialSetup
+
+BASELINE_SOURCES = ("partial", "oracle")
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SHIPPED_MODELS_DIR = REPO_ROOT / "assets" / "models"
+#: ``--model`` names and the checkpoint shipped for each (trained with hgac.train, provenance beside it)
+SHIPPED_CHECKPOINTS = {
+    "hgacnet": "hgacnet-cpu.pt",
+    "hgacnet-no-image": "hgacnet-cpu-no-image.pt",
+    "xmfnet": "xmfnet-cpu.pt",
+}
+
+
+@dataclass
+class SourceCloud:
+    cloud: np.ndarray
+    """(N, 3) float64 world frame, metres."""
+    viewpoint: np.ndarray | None
+    """Camera position for single-view clouds (orients their normals); None for complete clouds."""
+    seconds: float = 0.0
+    metrics: dict[str, float] = field(default_factory=dict)
+    """Completion metrics against the ground truth (hgac.metrics keys), empty for the baselines."""
+
+
+class PartialSource:
+    """The observed partial cloud (its distinct points)."""
+
+    name = "partial"
+
+    def __call__(self, setup: TrialSetup) -> SourceCloud:
+        return SourceCloud(setup.partial[: setup.partial_unique].astype(np.float64), setup.camera_position)
+
+
+class OracleSource:
+    """The ground-truth complete cloud sampled on the mesh at the settled pose."""
+
+    name = "oracle"
+
+    def __call__(self, setup: TrialSetup) -> SourceCloud:
+        return SourceCloud(setup.complete.astype(np.float64), None)
+
+
+class CompletionSource:
+    """A trained completion model (``hgac.Completer``) run on the partial cloud and the RGB crop."""
+
+    def __init__(self, name: str, checkpoint: str | Path, device: str = "cpu"):
+        from hgac.completer import Completer
+
+        self.name = name
+        self.checkpoint = Path(checkpoint)
+        self.completer = Completer.from_checkpoint(self.checkpoint, device=device)
+
+    def __call__(self, setup: TrialSetup) -> SourceCloud:
+        from hgac.metrics import completion_metrics
+
+        t0 = time.perf_counter()
+        partial = setup.partial.astype(np.float32)
+        cloud = np.asarray(self.completer(partial, setup.rgb_crop), dtype=np.float64)
+        seconds = time.perf_counter() - t0
+        metrics = {k: float(v[0]) for k, v in completion_metrics(cloud, setup.complete.astype(np.float64)).items()}
+        return SourceCloud(cloud, None, seconds, metrics)
+
+
+def resolve_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
+    """The checkpoint of ``--model`` (``--checkpoint`` wins over the shipped one), or a ValueError saying what to do."""
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise ValueError(f"checkpoint {path} does not exist")
+        return path
+    if model not in SHIPPED_CHECKPOINTS:
+        raise ValueError(f"no checkpoint is shipped for --model {model!r} (shipped: {', '.join(SHIPPED_CHECKPOINTS)});"
+                         " pass --checkpoint PATH (a checkpoint written by python -m hgac.train)")
+    path = SHIPPED_MODELS_DIR / SHIPPED_CHECKPOINTS[model]
+    if not path.is_file():
+        raise ValueError(f"the shipped checkpoint of {model!r} is missing ({path}); train one with python -m "
+                         "hgac.train (docs/training.md) and pass --checkpoint PATH")
+    return path
+
+
+def make_source(name: str, checkpoint: str | Path | None = None, device: str = "cpu"):
+    """The cloud source called ``name``: ``partial``, ``oracle`` or a completion model."""
+    if name == "partial":
+        return PartialSource()
+    if name == "oracle":
+        return OracleSource()
+    return CompletionSource(name, resolve_checkpoint(name, checkpoint), device)

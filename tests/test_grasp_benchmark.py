@@ -1,0 +1,211 @@
+"""The grasp benchmark: statistics, journal and resume, determinism, crashes, recording, replay, CLI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks.grasp.config import BenchmarkConfig, Condition, protocol_settings
+from benchmarks.grasp.report import gap_closed, wilson_interval
+from benchmarks.grasp.runner import Journal, shards
+from sim.trials import TrialConfig
+
+KEY = "005_tomato_soup_can"
+CONDITIONS = (Condition("partial", "antipodal"), Condition("oracle", "antipodal"), Condition("partial", "one-sided"))
+SMALL_CAMERA = dict(camera_height=240, camera_width=320)
+
+
+def _config(out: Path, trials: int = 2, **kw) -> BenchmarkConfig:
+    base = dict(conditions=CONDITIONS, objects=(KEY,), trials_per_object=trials,
+                trial=TrialConfig(**SMALL_CAMERA), out=out, progress=False)
+    base.update(kw)
+    return BenchmarkConfig(**base)
+
+
+def test_wilson_interval_matches_reference_values():
+    # reference values of the 95% Wilson score interval (e.g. statsmodels proportion_confint(method="wilson"))
+    assert wilson_interval(5, 10) == pytest.approx((0.236593, 0.763407), abs=1e-6)
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.277533), abs=1e-6)
+    assert wilson_interval(20, 20) == pytest.approx((0.838875, 1.0), abs=1e-6)
+    assert all(np.isnan(wilson_interval(0, 0)))
+
+
+def test_gap_closed():
+    assert gap_closed(0.5, 0.2, 0.8) == pytest.approx(0.5)
+    assert gap_closed(0.2, 0.2, 0.8) == 0.0 and gap_closed(0.8, 0.2, 0.8) == 1.0
+    assert np.isnan(gap_closed(0.5, 0.5, 0.5))
+
+
+def test_condition_and_config_checks(tmp_path):
+    assert Condition.parse("oracle/antipodal") == Condition("oracle", "antipodal")
+    with pytest.raises(ValueError, match="SOURCE/PLANNER"):
+        Condition.parse("oracle")
+    with pytest.raises(ValueError, match="repeat"):
+        _config(tmp_path, conditions=(CONDITIONS[0], CONDITIONS[0]))
+    with pytest.raises(ValueError, match="one completion model"):
+        _config(tmp_path, conditions=(Condition("hgacnet", "antipodal"), Condition("xmfnet", "antipodal")))
+    with pytest.raises(ValueError, match="unknown protocol"):
+        protocol_settings("quick")
+
+
+def test_journal_drops_a_line_cut_short_by_a_crash(tmp_path):
+    j = Journal(tmp_path / "trials.jsonl")
+    j.append({"object": "a", "trial": 0, "x": 1})
+    j.append({"object": "a", "trial": 1, "x": 2})
+    with open(j.path, "a") as fh:
+        fh.write('{"object": "a", "trial": 2, "x"')  # killed mid-write
+    assert set(j.load()) == {("a", 0), ("a", 1)}
+    assert j.path.read_text().endswith("\n") and len(j.path.read_text().splitlines()) == 2
+    j.append({"object": "a", "trial": 2, "x": 3})
+    assert j.load()[("a", 2)]["x"] == 3
+
+
+def test_shards_group_by_object():
+    todo = [("a", 0), ("a", 1), ("a", 2), ("b", 0), ("a", 3)]
+    assert shards(todo, size=2) == [("a", [0, 1]), ("a", [2]), ("b", [0]), ("a", [3])]
+
+
+@pytest.fixture(scope="module")
+def run_two(tmp_path_factory, ycb_all):
+    """Two trials of the soup can under three conditions, with a recording."""
+    from benchmarks.grasp.__main__ import run
+
+    out = tmp_path_factory.mktemp("grasp") / "two"
+    config = _config(out, rerun=out / "recording.rrd")
+    summary = run(config)
+    return config, summary
+
+
+def test_run_writes_every_output(run_two):
+    config, summary = run_two
+    out = config.out
+    for name in ("trials.json", "trials.csv", "timings.csv", "summary.json", "summary.md", "success_per_object.png",
+                 "recording.rrd", "run.json", "trials.jsonl"):
+        assert (out / name).is_file(), name
+    trials = json.loads((out / "trials.json").read_text())["trials"]
+    assert [t["trial"] for t in trials] == [0, 1]
+    for t in trials:
+        assert t["status"] == "ok" and set(t["conditions"]) == {c.label for c in CONDITIONS}
+        assert "timings" not in t
+        for c in t["conditions"].values():
+            assert c["failure_mode"] in {"success", "no_grasp_found", "collision_on_approach", "empty_close",
+                                         "slip_during_lift", "dropped_during_shake", "physics_unstable"}
+            assert c["success"] == (c["failure_mode"] == "success")
+    rates = summary["objects"][KEY]["conditions"]
+    assert rates["oracle/antipodal"]["n"] == 2
+    # the antipodal planner on the complete cloud of a can grasps it
+    assert rates["oracle/antipodal"]["successes"] >= 1
+    t = summary["timings"]["median"]
+    assert t["total_s"] > 0 and t["plan_s"] > 0 and t["physics_s"] > 0 and t["render_s"] > 0
+    assert "oracle/antipodal" in (out / "summary.md").read_text()
+
+
+def test_same_seed_same_results_file_and_resume(run_two, tmp_path):
+    """A run interrupted after one trial and resumed writes the same trials.json as the uninterrupted run."""
+    from benchmarks.grasp.__main__ import run
+
+    config, _ = run_two
+    out = tmp_path / "resumed"
+    run(replace(config, out=out, trials_per_object=1, rerun=None))
+    journal = (out / "trials.jsonl").read_text()
+    seen = []
+    from benchmarks.grasp import runner
+
+    summary = runner.run_trials(replace(config, out=out, rerun=None), on_trial=lambda r, t: seen.append(r["trial"]))
+    assert seen == [1]  # only the missing trial ran
+    assert (out / "trials.jsonl").read_text().startswith(journal)
+    from benchmarks.grasp.report import write_outputs
+
+    write_outputs(replace(config, out=out, rerun=None), summary)
+    assert (out / "trials.json").read_bytes() == (config.out / "trials.json").read_bytes()
+
+
+def test_other_settings_cannot_resume_into_a_results_folder(run_two, tmp_path):
+    from benchmarks.grasp.runner import run_trials
+
+    config, _ = run_two
+    out = tmp_path / "copy"
+    shutil.copytree(config.out, out)
+    other = replace(config, out=out, rerun=None, trial=replace(config.trial, seed=1))
+    with pytest.raises(ValueError, match="another configuration.*trial"):
+        run_trials(other)
+
+
+def test_a_crashing_condition_is_recorded_and_the_run_goes_on(run_two, tmp_path):
+    from benchmarks.grasp.runner import TrialRunner
+
+    config, _ = run_two
+    runner = TrialRunner(replace(config, out=tmp_path))
+
+    def broken(setup):
+        raise RuntimeError("model exploded")
+
+    runner.sources["oracle"] = broken
+    record, _ = runner.run(KEY, 0)
+    runner.close()
+    assert record["status"] == "ok"
+    assert record["conditions"]["oracle/antipodal"]["failure_mode"] == "crashed"
+    assert "model exploded" in record["conditions"]["oracle/antipodal"]["error"]
+    assert record["conditions"]["partial/antipodal"]["failure_mode"] != "crashed"
+
+
+def test_recording_is_valid_and_small(run_two):
+    config, _ = run_two
+    rrd = config.out / "recording.rrd"
+    rerun_bin = Path(sys.executable).with_name("rerun")
+    assert rerun_bin.is_file(), "the rerun-sdk wheel ships the rerun binary"
+    res = subprocess.run([str(rerun_bin), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    per_trial = rrd.stat().st_size / config.trials_per_object
+    assert per_trial < 1.5e6, f"{per_trial / 1e3:.0f} kB per trial"
+
+
+def test_replay_reproduces_the_recorded_outcome(run_two, tmp_path):
+    from benchmarks.grasp.__main__ import outcomes, replay
+
+    config, _ = run_two
+    new, old = replay(config.out, f"{KEY}:1", rrd=tmp_path / "replay.rrd")
+    assert outcomes(new) == outcomes(old)
+    assert (tmp_path / "replay.rrd").stat().st_size > 0
+    with pytest.raises(ValueError, match="OBJECT:INDEX"):
+        replay(config.out, "025_mug")
+    with pytest.raises(ValueError, match="no finished trial"):
+        replay(config.out, f"{KEY}:7")
+
+
+def test_cli_errors_are_clear(tmp_path, capsys):
+    from benchmarks.grasp.__main__ import main
+
+    rc = main(["--model", "hgacnet-no-local", "--objects", KEY, "--trials", "1", "--out", str(tmp_path / "x")])
+    assert rc == 1 and "--checkpoint" in capsys.readouterr().err
+    rc = main(["--model", "hgacnet", "--checkpoint", str(tmp_path / "missing.pt"), "--objects", KEY,
+               "--out", str(tmp_path / "y")])
+    assert rc == 1 and "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
+def test_a_completion_model_condition(tmp_path, ycb_all):
+    """A (tiny, untrained) checkpoint plugs in as a cloud source: its completions are scored against the truth."""
+    from tiny_config import TINY
+
+    from benchmarks.grasp.__main__ import conditions_for, run
+    from hgac.checkpoint import save_checkpoint
+    from hgac.models import create_model
+
+    model = create_model("hgacnet", seed=0, **TINY).eval()
+    ckpt = save_checkpoint(tmp_path / "tiny.pt", model, model.config.to_dict(), model_name="tiny", model_seed=0)
+    config = _config(tmp_path / "out", trials=1, conditions=conditions_for("tiny", "antipodal"), checkpoint=str(ckpt))
+    summary = run(config)
+    assert summary["model"] == "tiny" and set(summary["gap_closed"]) == {"antipodal"}
+    metrics = summary["objects"][KEY]["completion"]
+    assert metrics["cd_mm2"] > 0 and 0 <= metrics["fscore@5mm"] <= 1
+    assert (config.out / "completion_vs_success.png").is_file()
+    rec = json.loads((config.out / "trials.json").read_text())["trials"][0]
+    assert rec["conditions"]["tiny/antipodal"]["cloud_metrics"]["cd_mm2"] == pytest.approx(metrics["cd_mm2"])
