@@ -59,8 +59,9 @@ class ExecutionConfig:
     """The object's COM must end at least this much above where it started."""
     tug_distance: float = 0.02
     """Amplitude of each translational tug of the hand."""
-    tug_time: float = 0.25
-    """Duration of one tug (out and back): peak acceleration 2 pi^2 d / T^2 = 6.3 m/s^2 at the defaults."""
+    tug_time: float = 0.5
+    """Duration of one tug, out and back (0.5 s, as GraspDataGen's tugs): peak acceleration 2 pi^2 d / T^2 =
+    1.6 m/s^2 for the translations and 28 rad/s^2 for the twists at the defaults."""
     twist_angle_deg: float = 20.0
     """Amplitude of the twists about the closing axis."""
     shake: bool = True

@@ -39,6 +39,10 @@ class TrialConfig:
     """Points of the partial cloud (resampled as in the dataset) and of the ground-truth cloud."""
     depth_noise: str = "none"
     """``none`` or ``realsense`` (see :mod:`sim.noise`)."""
+    upright_probability: float = 0.5
+    """Chance a trial drops the object upright (its canonical OBJ z up, random yaw) rather than in a uniformly
+    random orientation. Random drops mostly leave boxes lying flat, which an 8 cm gripper cannot grasp at all;
+    upright drops are the poses a person sets objects down in. Each trial records which it drew."""
     view: ViewDistribution = field(default_factory=lambda: ViewDistribution(occluder_probability=0.0))
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
@@ -50,6 +54,8 @@ class TrialConfig:
             raise ValueError(f"depth_noise must be none or realsense, got {self.depth_noise!r}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if not 0.0 <= self.upright_probability <= 1.0:
+            raise ValueError(f"upright_probability must be in [0, 1], got {self.upright_probability}")
 
 
 @dataclass
@@ -74,6 +80,8 @@ class TrialSetup:
     """MuJoCo state (``Scene.get_state``) after settling, occluders parked: every condition starts here."""
     setup_seconds: float
     render_seconds: float
+    upright: bool = False
+    """Whether the object was dropped upright (else in a uniformly random orientation)."""
 
     @property
     def camera_position(self) -> np.ndarray:
@@ -132,14 +140,16 @@ class TrialWorld:
         """
         from sim.camera import object_crop
         from sim.observe import complete_cloud, resample_to
-        from sim.views import sample_view
+        from sim.views import random_rotation, sample_view, upright_rotation
 
         c = self.config
         rng = np.random.default_rng([c.seed, self.class_index, index])
         t0 = time.perf_counter()
         r0 = self.renderer.seconds
+        upright = bool(rng.random() < c.upright_probability)
         view = sample_view(self.scene, self.renderer, c.view, rng,
-                           noise=c.noise if c.depth_noise == "realsense" else None)
+                           noise=c.noise if c.depth_noise == "realsense" else None,
+                           rotation=upright_rotation if upright else random_rotation)
         obs = view.observation
         partial = resample_to(obs.partial_world, c.n_points, rng).astype(np.float32)
         complete = complete_cloud(self.scene, c.n_points, rng)
@@ -148,7 +158,7 @@ class TrialWorld:
         self.scene.forward()
         return TrialSetup(self.key, self.class_index, index, view, partial, min(len(obs.partial_world), c.n_points),
                           complete, rgb_crop, K_crop, self.scene.get_state(), time.perf_counter() - t0,
-                          self.renderer.seconds - r0)
+                          self.renderer.seconds - r0, upright)
 
     def attempt(self, setup: TrialSetup, condition: str, cloud: np.ndarray, planner,
                 callback: StepCallback | None = None, viewpoint: np.ndarray | None = None) -> ConditionResult:

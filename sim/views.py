@@ -163,18 +163,31 @@ def _add_occluder(scene: Scene, renderer: SceneRenderer, camera: CameraPose, dis
     return None, settle
 
 
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random rotation (3, 3): dropped this way, an object lands in one of its stable poses."""
+    return Rotation.random(random_state=rng).as_matrix()
+
+
+def upright_rotation(rng: np.random.Generator) -> np.ndarray:
+    """The object's canonical upright pose (its OBJ frame's z up, as the YCB scans stand) turned by a random yaw."""
+    yaw = float(rng.uniform(-np.pi, np.pi))
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def sample_view(scene: Scene, renderer: SceneRenderer, dist: ViewDistribution, rng: np.random.Generator,
-                noise: DepthNoiseConfig | None = None) -> View:
+                noise: DepthNoiseConfig | None = None, rotation=random_rotation) -> View:
     """Drop the target, settle it, place the camera (and maybe an occluder) and observe.
 
+    ``rotation(rng) -> (3, 3)`` draws the orientation the object is dropped in (default: uniform).
     Raises :class:`SimulationError` if no acceptable view is found in ``dist.view_attempts``.
     """
     for _ in range(dist.view_attempts):
         scene.reset()
         scene.restore_primitive_sizes()
-        rotation = Rotation.random(random_state=rng).as_matrix()
+        orientation = rotation(rng)
         xy = rng.uniform(-dist.target_xy, dist.target_xy, size=2)
-        scene.drop_target(rotation, xy)
+        scene.drop_target(orientation, xy)
         try:
             settle = scene.settle()
         except SimulationError:

@@ -191,4 +191,4 @@ def test_physics_settings_are_what_makes_grasps_hold(ycb):
     weak = _successes(PhysicsConfig(), GripperConfig(grip_force=3.0))
     assert ours >= 5, ours
     assert defaults <= 2, defaults
-    assert weak <= 1, weak
+    assert weak <= 2, weak

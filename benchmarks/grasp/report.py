@@ -69,6 +69,10 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> dict:
         sel = [r for r in records if r["split"] == split]
         if sel:
             groups[split] = sel
+    for name, upright in (("upright poses", True), ("random poses", False)):
+        sel = [r for r in records if r.get("upright") is upright]
+        if sel:
+            groups[name] = sel
     overall = {g: {lab: _rate(condition_rows(rows, lab)) for lab in labels} for g, rows in groups.items()}
     gaps = {}
     if config.model is not None:

@@ -83,7 +83,8 @@ class TrialRunner:
             record.update(status=CRASHED, error=_error_text(exc))
             return record, None
         obs = setup.view.observation
-        record.update(occlusion_ratio=float(obs.occlusion_ratio), occluder=setup.view.occluder_key,
+        record.update(upright=setup.upright, occlusion_ratio=float(obs.occlusion_ratio),
+                      occluder=setup.view.occluder_key,
                       partial_points=int(setup.partial_unique),
                       object_pose={"position": obs.T_world_object[:3, 3].tolist(),
                                    "rotation": obs.T_world_object[:3, :3].tolist()},

@@ -21,9 +21,14 @@ SHIPPED_MODELS_DIR = REPO_ROOT / "assets" / "models"
 #: ``--model`` names and the checkpoint shipped for each (trained with hgac.train, provenance beside it)
 SHIPPED_CHECKPOINTS = {
     "hgacnet": "hgacnet-cpu.pt",
-    "hgacnet-no-image": "hgacnet-cpu-no-image.pt",
+    "hgacnet-cpu": "hgacnet-cpu.pt",
+    "hgacnet-no-image": "hgacnet-no-image-cpu.pt",
+    "hgacnet-no-image-cpu": "hgacnet-no-image-cpu.pt",
     "xmfnet": "xmfnet-cpu.pt",
+    "xmfnet-cpu": "xmfnet-cpu.pt",
 }
+"""The shipped models are the CPU-sized configs (``*-cpu``), trained on this project's own data; the paper-sized
+configs need a GPU to train (docs/training.md) and are passed with ``--checkpoint``."""
 
 
 @dataclass
@@ -84,7 +89,8 @@ def resolve_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
             raise ValueError(f"checkpoint {path} does not exist")
         return path
     if model not in SHIPPED_CHECKPOINTS:
-        raise ValueError(f"no checkpoint is shipped for --model {model!r} (shipped: {', '.join(SHIPPED_CHECKPOINTS)});"
+        shipped = ", ".join(k for k in SHIPPED_CHECKPOINTS if not k.endswith("-cpu"))
+        raise ValueError(f"no checkpoint is shipped for --model {model!r} (shipped: {shipped});"
                          " pass --checkpoint PATH (a checkpoint written by python -m hgac.train)")
     path = SHIPPED_MODELS_DIR / SHIPPED_CHECKPOINTS[model]
     if not path.is_file():

@@ -1,0 +1,98 @@
+"""Package a trained run as a shipped model: ``assets/models/<name>.pt`` and its provenance.
+
+    python -m benchmarks.grasp.ship RUN_DIR --name hgacnet-cpu [--evaluation EVAL_DIR ...]
+
+Copies ``RUN_DIR/best.pt`` (weights only, without the frozen image encoder when it can be rebuilt)
+and writes ``assets/models/<name>.json``: the training command and config, the dataset's generator
+settings and seed, the best validation metrics, the evaluation summaries given, the file's SHA-256
+and the git commit it was trained at.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def _train_command(cfg: dict) -> str:
+    args = ["python", "-m", "hgac.train"]
+    for k, v in cfg.items():
+        flag = "--" + k.replace("_", "-")
+        if v is None or v == [] or v == {} or (isinstance(v, bool) and not v):
+            continue
+        if isinstance(v, bool):
+            args.append(flag)
+        elif isinstance(v, list):
+            args += [flag, *map(str, v)]
+        elif isinstance(v, dict):
+            args += [flag, json.dumps(v)]
+        else:
+            args += [flag, str(v)]
+    return shlex.join(args)
+
+
+def provenance(run: Path, name: str, evaluations: list[Path]) -> dict:
+    from hgac.checkpoint import file_sha256
+
+    cfg = json.loads((run / "train_config.json").read_text())
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    val = [r for r in rows if r.get("kind") == "val"]
+    best = min(val, key=lambda r: r["cd"]) if val else None
+    data = Path(cfg["data"])
+    dataset = json.loads((data / "dataset.json").read_text()) if (data / "dataset.json").is_file() else {}
+    evals = {}
+    for e in evaluations:
+        m = json.loads((Path(e) / "metrics.json").read_text())
+        evals[str(e)] = {k: m[k] for k in ("split", "overall", "by_split", "by_object") if k in m}
+    return {
+        "name": name, "file": f"{name}.pt", "sha256": file_sha256(run / "best.pt"),
+        "train_command": _train_command(cfg), "train_config": cfg,
+        "steps": max((r.get("step", 0) for r in rows), default=0), "best_validation": best,
+        "dataset": {"path": cfg["data"], "generator": dataset.get("generator"),
+                    "objects": [o["key"] for o in dataset.get("objects", [])],
+                    "generate_command": "python -m sim.generate --out {} --samples-per-object N --seed {}".format(
+                        cfg["data"], (dataset.get("generator") or {}).get("seed"))},
+        "evaluations": evals, "git_commit": _git_commit(),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.grasp.ship", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", type=Path, help="training output folder (best.pt, train_config.json, metrics.jsonl)")
+    p.add_argument("--name", required=True, help="shipped name, e.g. hgacnet-cpu")
+    p.add_argument("--evaluation", type=Path, nargs="*", default=[], help="hgac.evaluate output folders")
+    p.add_argument("--out", type=Path, default=SHIPPED_MODELS_DIR)
+    a = p.parse_args(argv)
+    if not (a.run / "best.pt").is_file():
+        print(f"error: {a.run} has no best.pt", file=sys.stderr)
+        return 1
+    from hgac.io import atomic_write
+
+    prov = provenance(a.run, a.name, a.evaluation)
+    a.out.mkdir(parents=True, exist_ok=True)
+    with atomic_write(a.out / f"{a.name}.pt") as fh, open(a.run / "best.pt", "rb") as src:
+        shutil.copyfileobj(src, fh)
+    with atomic_write(a.out / f"{a.name}.json", "w") as fh:
+        json.dump(prov, fh, indent=1)
+    print(f"shipped {a.out / a.name}.pt ({(a.out / f'{a.name}.pt').stat().st_size / 1e6:.1f} MB) with provenance")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
