@@ -483,3 +483,35 @@ def test_voxel_downsample_keeps_first_point_per_voxel():
     pts = np.array([[0.0, 0, 0], [0.001, 0, 0], [0.004, 0, 0], [0.0, 0, 0], [0.0041, 0.0, 0.0]])
     assert voxel_downsample(pts, 0.003).tolist() == [0, 2]
     assert voxel_downsample(pts, 0.0).tolist() == [0, 1, 2, 4]
+
+
+def mug_surface(rng: np.random.Generator, n: int, radius=0.04, wall=0.005, height=0.09) -> np.ndarray:
+    """A thick-walled open cup: outer and inner walls 5 mm apart, bottom, rim ring (no normals given)."""
+    areas = np.array([2 * np.pi * radius * height, 2 * np.pi * (radius - wall) * height, np.pi * radius ** 2,
+                      np.pi * (radius ** 2 - (radius - wall) ** 2)])
+    k = rng.multinomial(n, areas / areas.sum())
+    t = [rng.random(m) * 2 * np.pi for m in k]
+    outer = np.c_[radius * np.cos(t[0]), radius * np.sin(t[0]), rng.random(k[0]) * height]
+    inner = np.c_[(radius - wall) * np.cos(t[1]), (radius - wall) * np.sin(t[1]),
+                  wall + rng.random(k[1]) * (height - wall)]
+    r = radius * np.sqrt(rng.random(k[2]))
+    bottom = np.c_[r * np.cos(t[2]), r * np.sin(t[2]), np.zeros(k[2])]
+    r = np.sqrt((radius - wall) ** 2 + rng.random(k[3]) * (radius ** 2 - (radius - wall) ** 2))
+    rim = np.c_[r * np.cos(t[3]), r * np.sin(t[3]), np.full(k[3], height)]
+    return np.r_[outer, inner, bottom, rim]
+
+
+def test_thin_wall_rim_grasps_need_unsigned_normals():
+    """At 2048 points a 5 mm wall is one surface to the normal fit: propagated outward signs give the inner
+    wall the outer wall's sign, so the signed test finds no rim pinch; the default (normal axes) does, and the
+    open fingers' collision check keeps them out of the wall."""
+    cloud = mug_surface(np.random.default_rng(0), 2048)
+    signed = make_planner("antipodal", signed_normals=True).plan(cloud, np.random.default_rng(1))
+    grasps = make_planner("antipodal").plan(cloud, np.random.default_rng(1))
+    assert signed == []
+    assert len(grasps) >= 5
+    assert_collision_free(grasps, cloud)
+    for g in grasps:
+        radial = g.position[:2] / np.linalg.norm(g.position[:2])
+        assert abs(np.dot(g.closing_axis[:2], radial)) > 0.9  # pinching the wall across its thickness
+        assert g.contact_width <= 0.012 and g.position[2] > 0.09 - 0.05  # the wall, reached from the rim

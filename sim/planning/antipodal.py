@@ -63,6 +63,12 @@ class AntipodalConfig(PlannerConfig):
     """Nearest partner considered: closer points lie on the seed's own surface."""
     w_antipodality: float = 1.0
     """Score weight of the antipodality term."""
+    signed_normals: bool = False
+    """Use the normals' signs (n1 outward and opposing the contact line, n2 along it). Off by default: the
+    friction-cone test then uses the normal *axes* (|u . n| >= cos cone). Estimated outward signs are wrong
+    on walls thinner than the point spacing (a mug's or a bowl's wall, a clamp's handle at 2048 points:
+    docs/planning.md), which removed most grasps on those objects; a pair across a gap or through a wall,
+    which only the signs would reject, is rejected by the collision check of the open fingers."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -131,7 +137,9 @@ class AntipodalPlanner:
         rows, cols = [], []
         for b, length2, (along,) in seed_offsets(pts, pts[seeds], nrm[seeds]):
             inward = -along  # (p2 - p1) . (-n1)
-            ok = (inward > 0) & (inward * inward >= cos_cone * cos_cone * length2)
+            ok = inward * inward >= cos_cone * cos_cone * length2
+            if cfg.signed_normals:
+                ok &= inward > 0
             ok &= (length2 <= reach2) & (length2 >= min2)
             r, c = np.nonzero(ok)
             rows.append(seeds[b + r])
@@ -141,6 +149,8 @@ class AntipodalPlanner:
         u = d / np.linalg.norm(d, axis=1)[:, None]
         cos1 = -np.einsum("ij,ij->i", u, nrm[i])
         cos2 = np.einsum("ij,ij->i", u, nrm[j])
+        if not cfg.signed_normals:
+            cos1, cos2 = np.abs(cos1), np.abs(cos2)
         keep = (cos1 >= cos_cone) & (cos2 >= cos_cone)
         i, j = i[keep], j[keep]
         ang = np.arccos(np.clip(cos1[keep], -1, 1)) + np.arccos(np.clip(cos2[keep], -1, 1))

@@ -63,9 +63,11 @@ class PlannerConfig:
     max_approach_z: float = 0.1
     """Largest world-z component of the approach direction (unit vector): 0 is horizontal, -1
     straight down; 0.1 allows at most ~5.7 degrees upwards, never from below the table."""
-    depths: tuple[float, ...] = (0.0, 0.005, 0.01)
-    """Offsets of the TCP past the grasp centre along the approach, metres (positive: deeper; up
-    to ``pad_size / 2`` keeps the centre under the pads)."""
+    depths: tuple[float, ...] = (-0.008, -0.004, 0.0, 0.005, 0.01)
+    """Offsets of the TCP past the grasp centre along the approach, metres (positive: deeper,
+    negative: shallower; within ``pad_size / 2`` the centre stays between the pads). Shallower
+    offsets keep the fingertips off the table for thin objects lying flat (a marker, scissors):
+    with the pads at the fingertips, a TCP at the centre of a 2 cm object puts the tips in the table."""
     clearance: float = 0.01
     """Per side: the pre-grasp opening is ``contact_width + 2 * clearance`` (capped at the
     gripper's ``max_opening``)."""
