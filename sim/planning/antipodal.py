@@ -11,9 +11,9 @@ Method (one call of :meth:`AntipodalPlanner.plan`):
 2. draw ``n_seeds`` seed points p1 (normal n1) with the caller's generator; for each, look up
    partners p2 closer than ``max_opening - 2 * min_clearance`` and at least
    ``min_contact_width`` away, and keep those with the contact line ``u = (p2 - p1) / |p2 - p1|``
-   inside both friction cones: ``angle(u, -n1) <= cone`` and ``angle(u, n2) <= cone`` (n2 outward,
-   so it points along u on the far side). The best partner (antipodality below) stays; a pair found
-   from both ends is kept once;
+   inside both friction cones: ``|u . n1| >= cos(cone)`` and ``|u . n2| >= cos(cone)`` (normal axes;
+   with ``signed_normals``, ``angle(u, -n1) <= cone`` and ``angle(u, n2) <= cone``, n2 outward). The
+   ``partners_per_seed`` best partners (antipodality below) stay; a pair found from both ends is kept once;
 3. grasp centre ``(p1 + p2) / 2``, closing axis u, opening ``min(|p2 - p1| + 2 * clearance,
    max_opening)``; ``n_approaches`` approaches about u x ``depths`` (see :mod:`sim.planning.base`);
 4. check (table, swept-hand collision, pad support) and rank by
@@ -63,6 +63,10 @@ class AntipodalConfig(PlannerConfig):
     """Nearest partner considered: closer points lie on the seed's own surface."""
     w_antipodality: float = 1.0
     """Score weight of the antipodality term."""
+    partners_per_seed: int = 4
+    """Best partners kept per seed (by antipodality). One is not enough: the best partner of a point on a
+    mug's outer wall is often the inner wall across the opening, whose grasps all collide, while the
+    inner wall 5 mm behind the seed (a rim pinch) ranks lower."""
     signed_normals: bool = False
     """Use the normals' signs (n1 outward and opposing the contact line, n2 along it). Off by default: the
     friction-cone test then uses the normal *axes* (|u . n| >= cos cone). Estimated outward signs are wrong
@@ -74,10 +78,23 @@ class AntipodalConfig(PlannerConfig):
         super().__post_init__()
         if not 0.0 < self.friction_cone_deg < 90.0:
             raise ValueError(f"friction_cone_deg must be in (0, 90), got {self.friction_cone_deg}")
+        if self.partners_per_seed < 1:
+            raise ValueError(f"partners_per_seed must be >= 1, got {self.partners_per_seed}")
         if not self.min_contact_width >= 0:
             raise ValueError(f"min_contact_width must be >= 0 m, got {self.min_contact_width}")
         if not self.w_antipodality >= 0:
             raise ValueError(f"w_antipodality must be >= 0, got {self.w_antipodality}")
+
+
+def _best_per_group(group: np.ndarray, key: np.ndarray, tie: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` smallest ``key`` of each ``group`` value (ties broken by the smaller ``tie``)."""
+    if len(group) == 0:
+        return np.zeros(0, dtype=int)
+    order = np.lexsort((tie, key, group))
+    g = group[order]
+    starts = np.r_[0, np.nonzero(g[1:] != g[:-1])[0] + 1]
+    rank = np.arange(len(g)) - np.repeat(starts, np.diff(np.r_[starts, len(g)]))
+    return order[rank < k]
 
 
 class AntipodalPlanner:
@@ -152,20 +169,55 @@ class AntipodalPlanner:
         if not cfg.signed_normals:
             cos1, cos2 = np.abs(cos1), np.abs(cos2)
         keep = (cos1 >= cos_cone) & (cos2 >= cos_cone)
+        i, j, u, cos1, cos2 = i[keep], j[keep], u[keep], cos1[keep], cos2[keep]
+        # the pads' corridors are tested on each seed's best few pairs only (by the cosines' sum, i.e. the
+        # antipodality order): testing every pair costs 10x more on a cylinder, where most pairs pass the cones
+        top = _best_per_group(i, -(cos1 + cos2), j, 2 * cfg.partners_per_seed)
+        i, j, u, cos1, cos2 = i[top], j[top], u[top], cos1[top], cos2[top]
+        keep = self._corridors_free(pts, pts[i], pts[j], u)
         i, j = i[keep], j[keep]
         ang = np.arccos(np.clip(cos1[keep], -1, 1)) + np.arccos(np.clip(cos2[keep], -1, 1))
         antipodality = 1.0 - ang / (2 * math.radians(cfg.friction_cone_deg))
         if len(i) == 0:
             return i, j, antipodality
-        # best partner per seed (ties: the lower index), then one copy of each unordered pair
-        order = np.lexsort((j, -antipodality, i))
-        first = np.r_[True, i[order][1:] != i[order][:-1]]
-        sel = order[first]
+        # the best partners_per_seed partners of each seed (ties: the lower index), then one copy of each pair
+        sel = _best_per_group(i, -antipodality, j, cfg.partners_per_seed)
         i, j, antipodality = i[sel], j[sel], antipodality[sel]
         lo, hi = np.minimum(i, j), np.maximum(i, j)
         _, once = np.unique(lo * n + hi, return_index=True)
         once = np.sort(once)
         return i[once], j[once], antipodality[once]
+
+    def _corridors_free(self, pts: np.ndarray, p1: np.ndarray, p2: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(P,) whether the pads can reach both contacts: no point in the square corridor (pad side, along u)
+        from ``clearance`` outside each contact to ``collision_margin`` outside it.
+
+        Approach-independent, so it prunes a pair before it is expanded into candidate poses: a pair across
+        a mug's opening (inner wall to inner wall, the outer wall 5 mm behind the far contact) would put a
+        pad inside the wall, and otherwise crowds the candidate budget before the rim pinches are checked.
+        Only points within the corridors' reach of each contact are tested (KD-tree ball query).
+        """
+        from scipy.spatial import cKDTree
+
+        cfg, g = self.config, self.gripper
+        half = g.pad_size / 2
+        lo, hi = cfg.collision_margin, cfg.clearance + g.pad_thickness
+        ok = np.ones(len(p1), dtype=bool)
+        if len(p1) == 0:
+            return ok
+        tree = cKDTree(pts)
+        reach = math.hypot(hi, half * math.sqrt(2))
+        k = min(len(pts), 128)  # ~ the points of 3 mm voxels within reach on a flat surface
+        for contact, sign in ((p1, -1.0), (p2, 1.0)):
+            dist, idx = tree.query(contact, k=k, distance_upper_bound=reach)
+            valid = np.isfinite(dist.reshape(len(contact), -1))
+            idx = np.where(valid, idx.reshape(len(contact), -1), 0)
+            rel = pts[idx] - contact[:, None, :]  # (P, k, 3)
+            s = sign * np.einsum("pkj,pj->pk", rel, u)  # distance outwards, beyond the contact
+            lateral2 = np.einsum("pkj,pkj->pk", rel, rel) - s * s
+            blocked = valid & (s > lo) & (s < hi) & (lateral2 < half * half)
+            ok &= ~blocked.any(axis=1)
+        return ok
 
     def _candidates(self, prepared: PreparedCloud, rng: np.random.Generator) -> Candidates:
         cfg = self.config

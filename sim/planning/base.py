@@ -71,7 +71,7 @@ class PlannerConfig:
     clearance: float = 0.01
     """Per side: the pre-grasp opening is ``contact_width + 2 * clearance`` (capped at the
     gripper's ``max_opening``)."""
-    min_clearance: float = 0.005
+    min_clearance: float = 0.0025
     """Per side, at the full opening: objects wider than ``max_opening - 2 * min_clearance`` are
     not attempted."""
     pregrasp_distance: float = 0.10
