@@ -124,6 +124,10 @@ def replay(out: Path, trial_id: str, rrd: Path | None = None, spawn: bool = Fals
     if not sep or not index.isdigit():
         raise ValueError(f"--trial is OBJECT:INDEX, e.g. 025_mug:3; got {trial_id!r}")
     config = load_run_config(out)
+    recorded_sha = json.loads((Path(out) / "run.json").read_text()).get("checkpoint_sha256")
+    if recorded_sha is not None and config.identity().get("checkpoint_sha256") != recorded_sha:
+        raise ValueError(f"the checkpoint of {out} has changed since the run (SHA-256 differs): a replay "
+                         "would not reproduce it")
     recorded = Journal(Path(out) / "trials.jsonl").load().get((key, int(index)))
     if recorded is None:
         raise ValueError(f"{out} has no finished trial {key}:{index}")

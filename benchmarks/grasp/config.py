@@ -81,6 +81,10 @@ class BenchmarkConfig:
             elif is_dataclass(v):
                 v = json.loads(json.dumps(asdict(v)))
             out[f.name] = v
+        if self.model is not None:  # a retrained shipped model must not resume into old results
+            from benchmarks.grasp.sources import checkpoint_fingerprint
+
+            out["checkpoint_sha256"] = checkpoint_fingerprint(self.model, self.checkpoint)
         return out
 
 

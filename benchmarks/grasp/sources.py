@@ -99,6 +99,21 @@ def resolve_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
     return path
 
 
+def checkpoint_fingerprint(model: str, checkpoint: str | Path | None) -> str | None:
+    """SHA-256 of the checkpoint ``--model`` resolves to (None when it cannot be resolved)."""
+    import hashlib
+
+    try:
+        path = resolve_checkpoint(model, checkpoint)
+    except ValueError:
+        return None
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def make_source(name: str, checkpoint: str | Path | None = None, device: str = "cpu"):
     """The cloud source called ``name``: ``partial``, ``oracle`` or a completion model."""
     if name == "partial":
