@@ -27,7 +27,7 @@ Method (one call of :meth:`AntipodalPlanner.plan`):
 
 Friction: a contact force inside the cone of half-angle ``atan(mu)`` around the surface normal
 does not slip, so a grasp whose contact line lies within ``cone`` of both normals can be held by
-squeezing alone when ``mu >= tan(cone)``. The default 15 degrees needs ``mu >= 0.27``; the
+squeezing alone when ``mu >= tan(cone)``. The default 25 degrees needs ``mu >= 0.47``; the
 simulated pads and objects have mu >= 1 (``atan`` = 45 degrees): the margin absorbs errors of the
 estimated normals and of a completed cloud's surface.
 """
@@ -56,11 +56,12 @@ from sim.planning.grasp import Grasp
 class AntipodalConfig(PlannerConfig):
     """Antipodal planner settings (plus the shared :class:`PlannerConfig` ones). Metres, degrees."""
 
-    friction_cone_deg: float = 15.0
+    friction_cone_deg: float = 25.0
     """Half-angle of the friction cone both contact normals must hold the contact line in;
     a grasp in it holds for a friction coefficient >= tan(cone)."""
-    min_contact_width: float = 0.005
-    """Nearest partner considered: closer points lie on the seed's own surface."""
+    min_contact_width: float = 0.002
+    """Nearest partner considered (a bowl's wall is ~3 mm thick). Closer points on the seed's own surface
+    fail the cone test anyway: their contact line is tangent to it."""
     w_antipodality: float = 1.0
     """Score weight of the antipodality term."""
     partners_per_seed: int = 4
