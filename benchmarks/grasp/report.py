@@ -203,7 +203,7 @@ def plot_success(summary: dict, path: Path) -> None:
 
     labels = summary["conditions"]
     objects = list(summary["objects"]) + [g for g in summary["overall"]]
-    fig, ax = plt.subplots(figsize=(max(8, 0.55 * len(objects) * max(1, len(labels)) / 2), 4.5))
+    fig, ax = plt.subplots(figsize=(min(16.0, max(8.0, 0.18 * len(objects) * len(labels))), 4.5))
     width = 0.8 / len(labels)
     x = np.arange(len(objects))
     for j, lab in enumerate(labels):
