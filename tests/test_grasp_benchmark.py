@@ -209,3 +209,32 @@ def test_a_completion_model_condition(tmp_path, ycb_all):
     assert (config.out / "completion_vs_success.png").is_file()
     rec = json.loads((config.out / "trials.json").read_text())["trials"][0]
     assert rec["conditions"]["tiny/antipodal"]["cloud_metrics"]["cd_mm2"] == pytest.approx(metrics["cd_mm2"])
+
+
+@pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
+def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
+    from tiny_config import TINY
+
+    from benchmarks.grasp.ship import main as ship
+    from hgac.checkpoint import file_sha256, save_checkpoint
+    from hgac.models import create_model
+
+    run, data = tmp_path / "run", tmp_path / "data"
+    data.mkdir()
+    (data / "dataset.json").write_text(json.dumps({"generator": {"seed": 7}, "objects": [{"key": "025_mug"}]}))
+    model = create_model("hgacnet", seed=0, **TINY)
+    save_checkpoint(run / "best.pt", model, model.config.to_dict(), model_name="tiny", model_seed=0)
+    (run / "train_config.json").write_text(json.dumps({"data": str(data), "config": "hgacnet-cpu", "epochs": 2,
+                                                       "per_object": False, "lr_milestones": [0.6, 0.85]}))
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in (
+        {"kind": "train", "step": 1}, {"kind": "val", "step": 2, "cd": 0.5}, {"kind": "val", "step": 4, "cd": 0.3},
+        {"kind": "val", "step": 6, "cd": 0.4})) + "\n")
+    assert ship([str(run), "--name", "tiny-cpu", "--out", str(tmp_path / "models")]) == 0
+    shipped = tmp_path / "models" / "tiny-cpu.pt"
+    prov = json.loads((tmp_path / "models" / "tiny-cpu.json").read_text())
+    assert shipped.read_bytes() == (run / "best.pt").read_bytes()
+    assert prov["sha256"] == file_sha256(shipped)
+    assert prov["best_validation"]["step"] == 4 and prov["steps"] == 6
+    assert prov["dataset"]["generator"]["seed"] == 7 and prov["dataset"]["objects"] == ["025_mug"]
+    assert "--lr-milestones 0.6 0.85" in prov["train_command"] and "--per-object" not in prov["train_command"]
+    assert ship([str(tmp_path / "nothing"), "--name", "x", "--out", str(tmp_path / "models")]) == 1
