@@ -12,7 +12,7 @@ The protocol (every duration in simulated seconds, every distance in metres, wor
 4. *Lift* ``lift_height`` and *hold* ``hold_time``. The object's centre of mass must rise by at
    least ``success_height`` with both fingers still touching it, else ``slip_during_lift``.
 5. *Disturb*: short tugs of the hand along +-x, +-y, +-z of the world and twists about the
-   closing axis (out and back, a smooth sin^2 profile), as a robot shaking an object would. The
+   closing axis through the TCP (out and back, a smooth sin^2 profile), as a robot shaking an object would. The
    same lift and contact test afterwards, else ``dropped_during_shake``.
 
 Physics is watched throughout: a non-finite state, a body moving faster than
@@ -132,6 +132,8 @@ class _Runner:
         self.m, self.d = scene.model, scene.data
         self.steps = 0
         self.t0 = float(self.d.time)
+        for i in range(int(mujoco.mjtWarning.mjNWARNING)):  # counts survive set_state: a blow-up of an
+            self.d.warning[i].number = 0                     # earlier grasp must not hide this one's
         self.warnings0 = self._warning_counts()
 
     def _warning_counts(self) -> np.ndarray:
@@ -284,10 +286,17 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, ou
     if c.shake:
         top = d.mocap_pos[gripper.mocap_id].copy()
         q_top = d.mocap_quat[gripper.mocap_id].copy()
+        rot_top = np.zeros(9)
+        mujoco.mju_quat2Mat(rot_top, q_top)
+        tcp_arm = gripper.config.tcp_offset * rot_top.reshape(3, 3)[:, 2]  # hand origin -> TCP, world
         for name, shift, rotvec in _tug_profiles(c, grasp.closing_axis):
             def tug(s: float, shift=shift, rotvec=rotvec) -> None:
                 a = np.sin(np.pi * s) ** 2
-                gripper.move_target(top + a * shift, _quat_mul(_rotvec_to_quat(a * rotvec), q_top))
+                q = _rotvec_to_quat(a * rotvec)
+                turned = np.zeros(3)
+                mujoco.mju_rotVecQuat(turned, -tcp_arm, q)
+                # twists turn about the closing axis through the TCP (between the pads), not the palm
+                gripper.move_target(top + tcp_arm + turned + a * shift, _quat_mul(q, q_top))
 
             runner.run(c.tug_time, name, tug)
         runner.run(0.1, "shake")

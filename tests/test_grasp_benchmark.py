@@ -14,7 +14,7 @@ import pytest
 
 from benchmarks.grasp.config import BenchmarkConfig, Condition, protocol_settings
 from benchmarks.grasp.report import gap_closed, wilson_interval
-from benchmarks.grasp.runner import Journal, shards
+from benchmarks.grasp.runner import Journal
 from sim.trials import TrialConfig
 
 KEY = "005_tomato_soup_can"
@@ -67,9 +67,8 @@ def test_journal_drops_a_line_cut_short_by_a_crash(tmp_path):
     assert j.load()[("a", 2)]["x"] == 3
 
 
-def test_shards_group_by_object():
-    todo = [("a", 0), ("a", 1), ("a", 2), ("b", 0), ("a", 3)]
-    assert shards(todo, size=2) == [("a", [0, 1]), ("a", [2]), ("b", [0]), ("a", [3])]
+def test_gap_closed_is_undefined_without_a_gap():
+    assert np.isnan(gap_closed(0.55, 0.6, 0.5))  # the oracle does worse than the partial cloud
 
 
 @pytest.fixture(scope="module")
@@ -125,6 +124,39 @@ def test_same_seed_same_results_file_and_resume(run_two, tmp_path):
 
     write_outputs(replace(config, out=out, rerun=None), summary)
     assert (out / "trials.json").read_bytes() == (config.out / "trials.json").read_bytes()
+
+
+def test_two_workers_give_the_same_results_file(run_two, tmp_path):
+    from benchmarks.grasp.report import write_outputs
+    from benchmarks.grasp.runner import run_trials
+
+    config, _ = run_two
+    two = replace(config, out=tmp_path / "two-workers", workers=2, rerun=None)
+    write_outputs(two, run_trials(two))
+    assert (two.out / "trials.json").read_bytes() == (config.out / "trials.json").read_bytes()
+
+
+def test_a_folder_is_written_by_one_run_at_a_time(run_two, tmp_path):
+    from benchmarks.grasp.runner import output_lock, run_trials
+
+    config, _ = run_two
+    busy = replace(config, out=tmp_path / "busy", rerun=None)
+    with output_lock(busy.out), pytest.raises(ValueError, match="another benchmark run"):
+        run_trials(busy)
+
+
+def test_crashed_trials_are_retried_on_resume(run_two, tmp_path):
+    from benchmarks.grasp.runner import Journal, run_trials
+
+    config, _ = run_two
+    out = tmp_path / "retry"
+    shutil.copytree(config.out, out)
+    records = Journal(out / "trials.jsonl").load()
+    crashed = dict(records[(KEY, 1)], status="crashed", error="RuntimeError: transient", conditions={})
+    (out / "trials.jsonl").write_text(json.dumps(records[(KEY, 0)]) + "\n" + json.dumps(crashed) + "\n")
+    seen = []
+    again = run_trials(replace(config, out=out, rerun=None), on_trial=lambda r, t: seen.append(r["trial"]))
+    assert seen == [1] and again[1]["status"] == "ok"
 
 
 def test_other_settings_cannot_resume_into_a_results_folder(run_two, tmp_path):

@@ -117,13 +117,21 @@ def test_failure_modes(can):
     cases = {
         # closes on air 15 cm to the side of the can
         FailureMode.EMPTY_CLOSE: Grasp(com + [0.15, 0, 0], TOP_DOWN, 0.08),
-        # starts with the palm inside the can
-        FailureMode.COLLISION_ON_APPROACH: Grasp(np.array([com[0], com[1], 0.02]), TOP_DOWN, 0.08),
     }
     for mode, grasp in cases.items():
         out = execute_grasp(can, grasp)
         can.set_state(state)
         assert out.failure_mode is mode and not out.success, (mode, out.detail)
+    # a horizontal approach along +x whose pre-grasp pose (14 cm behind the TCP) puts the palm in the can
+    along_x = np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]])  # closing y, approach +x
+    start_inside = execute_grasp(can, Grasp(com + [0.14, 0, 0], along_x, 0.08))
+    can.set_state(state)
+    assert start_inside.failure_mode is FailureMode.COLLISION_ON_APPROACH
+    assert "starts in contact" in start_inside.detail
+    # the palm reaching into the can from above is blocked short of its target
+    blocked = execute_grasp(can, Grasp(np.array([com[0], com[1], 0.02]), TOP_DOWN, 0.08))
+    can.set_state(state)
+    assert blocked.failure_mode is FailureMode.COLLISION_ON_APPROACH and "blocked" in blocked.detail
     # an approach that drives the fingertips into the table: stopped there
     low = execute_grasp(can, Grasp(com + [0.15, 0, -com[2] - 0.01], TOP_DOWN, 0.08))
     can.set_state(state)
@@ -147,6 +155,9 @@ def test_instability_is_reported_never_a_success(can, tmp_path, monkeypatch):
     can.set_state(state)
     assert out.failure_mode is FailureMode.PHYSICS_UNSTABLE and not out.success
     assert "non-finite" in out.detail or "BADQVEL" in out.detail
+    again = execute_grasp(can, grasp, callback=blow_up)  # MuJoCo's warning count is still 1 from the first
+    can.set_state(state)
+    assert again.failure_mode is FailureMode.PHYSICS_UNSTABLE, again.detail
     fast = execute_grasp(can, grasp, ExecutionConfig(max_speed=0.05))  # any honest motion is "too fast"
     can.set_state(state)
     assert fast.failure_mode is FailureMode.PHYSICS_UNSTABLE and "m/s" in fast.detail

@@ -62,8 +62,9 @@ def config_from_args(a: argparse.Namespace) -> BenchmarkConfig:
     objects = tuple(e.key for e in load_catalog().resolve(a.objects)) if a.objects else tuple(proto["objects"])
     trial = replace(proto["trial"], seed=a.seed)
     out = a.out or Path("runs/grasp") / f"{a.model}-{a.protocol}"
+    trials = a.trials if a.trials is not None else proto["trials_per_object"]
     return BenchmarkConfig(conditions=conditions_for(a.model, a.planner), objects=objects,
-                           trials_per_object=a.trials or proto["trials_per_object"], trial=trial,
+                           trials_per_object=trials, trial=trial,
                            checkpoint=a.checkpoint, out=out, workers=max(1, a.workers), device=a.device,
                            rerun=None if a.no_rerun else (a.rerun or out / "recording.rrd"),
                            progress=not a.no_progress)
@@ -79,6 +80,9 @@ def run(config: BenchmarkConfig) -> dict:
     require_installed(config.objects)
     if config.model is not None:
         resolve_checkpoint(config.model, config.checkpoint)  # fail before any trial runs
+    from benchmarks.grasp.runner import check_or_write_identity
+
+    check_or_write_identity(config)  # refuse another configuration before a recording is started
     recorder = None
     if config.rerun is not None:
         from benchmarks.grasp.recording import TrialRecorder
@@ -109,7 +113,8 @@ def load_run_config(out: Path) -> BenchmarkConfig:
     ident = json.loads(path.read_text())
     return BenchmarkConfig(conditions=tuple(Condition.parse(c) for c in ident["conditions"]), objects=(),
                            trials_per_object=1, trial=trial_config_from_dict(ident["trial"]),
-                           checkpoint=ident.get("checkpoint"), out=Path(out), rerun=None, progress=False)
+                           checkpoint=ident.get("checkpoint"), out=Path(out), device=ident.get("device", "cpu"),
+                           rerun=None, progress=False)
 
 
 def replay(out: Path, trial_id: str, rrd: Path | None = None, spawn: bool = False) -> tuple[dict, dict]:
@@ -131,6 +136,9 @@ def replay(out: Path, trial_id: str, rrd: Path | None = None, spawn: bool = Fals
     recorded = Journal(Path(out) / "trials.jsonl").load().get((key, int(index)))
     if recorded is None:
         raise ValueError(f"{out} has no finished trial {key}:{index}")
+    if recorded.get("status") != "ok":
+        raise ValueError(f"trial {key}:{index} of {out} crashed in its setup ({recorded.get('error')}): "
+                         "nothing to replay")
     runner = TrialRunner(config)
     try:
         record, trace = runner.run(key, int(index), record_motion=rrd is not None or spawn)
@@ -179,6 +187,8 @@ def main(argv=None) -> int:
         return 0 if same else 3
     p = build_parser()
     a = p.parse_args(argv)
+    if a.trials is not None and a.trials < 1:
+        p.error(f"--trials must be >= 1, got {a.trials}")
     try:
         config = config_from_args(a)
         summary = run(config)

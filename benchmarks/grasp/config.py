@@ -50,7 +50,8 @@ class BenchmarkConfig:
     """Where to write the Rerun recording of every trial (None: no recording)."""
     progress: bool = True
 
-    RUN_FIELDS = ("out", "workers", "device", "rerun", "progress", "objects", "trials_per_object")
+    RUN_FIELDS = ("out", "workers", "rerun", "progress", "objects", "trials_per_object")
+    """Fields that never change a trial's result (``device`` does: CUDA kernels round differently)."""
 
     def __post_init__(self) -> None:
         if self.trials_per_object < 1:
@@ -94,7 +95,7 @@ def protocol_settings(name: str) -> dict:
     * ``default``: 6 objects (5 known shapes, boxes, cans, a bottle, a mug, and the unknown sugar
       box), 4 trials each, no occluders, noise-free depth: a few minutes on 2 CPU cores.
     * ``full``: all 21 objects (18 known, 3 unknown), 20 trials each, an occluder in front of the
-      object half of the time and RealSense-like depth noise, as in the training data.
+      object half of the time (a box or a cylinder) and RealSense-like depth noise, as in the training data.
     """
     if name == "default":
         return {"objects": ("003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle",

@@ -3,8 +3,8 @@
 Layout (entity paths are reused by every trial, so the viewer's entity count stays flat however
 many trials a run has):
 
-* ``world``: z-up world frame, metres. ``world/camera`` (pose + pinhole, MuJoCo's RUB camera
-  axes) with ``rgb``, ``depth`` and ``segmentation`` images at half the camera's resolution;
+* ``world``: z-up world frame, metres. ``world/camera`` (pose + pinhole of the OpenCV camera frame,
+  RDF axes) with ``rgb``, ``depth`` and ``segmentation`` images at half the camera's resolution;
   ``world/clouds/<source>`` the partial, completed and ground-truth clouds; ``world/object``
   the object's pose over time with its (decimated) mesh; ``world/gripper`` the hand's pose, its
   palm and fingers; ``world/grasps/<source>_<planner>`` each condition's planned grasp.
@@ -13,7 +13,8 @@ many trials a run has):
 
 Timelines: ``trial`` (sequence: the trial's position in the run) selects a trial;
 ``replay_time`` (seconds) plays every condition of every trial back to back, each in its own
-slot of ``SLOT_SECONDS``; ``sim_time`` is the simulated time inside the condition.
+slot of ``SLOT_SECONDS`` placed by the trial's number (so the files of a resumed run line up);
+``sim_time`` is the simulated time inside the condition.
 One recording id per run (from its configuration), so the files of a resumed run
 (``recording.rrd``, ``recording.1.rrd``, ...) open together as one recording.
 """
@@ -28,8 +29,8 @@ import numpy as np
 
 from benchmarks.grasp.runner import TrialTrace
 
-SLOT_SECONDS = 8.0
-"""Replay-timeline seconds per condition (a trial's physics lasts ~5.5 s of simulated time)."""
+SLOT_SECONDS = 10.0
+"""Replay-timeline seconds per condition (a grasp's physics lasts ~7.4 s of simulated time)."""
 APP_ID = "hgac-grasp-benchmark"
 
 
@@ -89,6 +90,7 @@ class TrialRecorder:
             self.stream.send_blueprint(blueprint())
         self.gripper = gripper_config
         self.slot = 0
+        self.conditions_per_trial = max(1, len(identity.get("conditions", [])))
         self._object = None
         self._meshes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -134,6 +136,7 @@ class TrialRecorder:
     # --------------------------------------------------------------------------------------- per trial
     def log_trial(self, record: dict, trace: TrialTrace | None, trial_number: int) -> None:
         rr, s = self.rr, self.stream
+        self.slot = trial_number * self.conditions_per_trial
         s.set_time("trial", sequence=trial_number)
         s.set_time("replay_time", duration=self.slot * SLOT_SECONDS)
         s.set_time("sim_time", duration=0.0)
@@ -159,7 +162,9 @@ class TrialRecorder:
         step = 2  # half resolution keeps the file small; the clouds carry the full detail
         h, w = trace.depth.shape
         K = trace.K.copy()
-        K[:2] /= step
+        # pixel u of the subsampled image is pixel step*u of the full one (centres at u + 0.5)
+        K[:2, :2] /= step
+        K[:2, 2] = K[:2, 2] / step + 0.5 * (1 - 1 / step)
         T = trace.T_world_camera
         # the recorded images are those of the OpenCV camera frame: RDF axes
         s.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))

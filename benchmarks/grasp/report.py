@@ -45,8 +45,11 @@ def condition_rows(records: list[dict], label: str) -> list[dict]:
 
 
 def gap_closed(model: float, partial: float, oracle: float) -> float:
-    """(model - partial) / (oracle - partial): 0 = no better than the partial cloud, 1 = as good as the truth."""
-    if not all(np.isfinite([model, partial, oracle])) or oracle == partial:
+    """(model - partial) / (oracle - partial): 0 = no better than the partial cloud, 1 = as good as the truth.
+
+    NaN when the oracle does not beat the partial cloud (there is no gap to close, and the ratio's sign
+    would flip: a model worse than the partial cloud would look like progress)."""
+    if not all(np.isfinite([model, partial, oracle])) or oracle <= partial:
         return float("nan")
     return (model - partial) / (oracle - partial)
 
@@ -84,6 +87,17 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> dict:
     return {"conditions": labels, "model": config.model, "checkpoint": config.checkpoint,
             "objects": by_object, "overall": overall, "gap_closed": gaps, "timings": timing_summary(records, labels),
             "n_trials": len(records), "crashed_setups": sum(r["status"] != "ok" for r in records)}
+
+
+def _json_safe(x):
+    """``x`` with NaN/inf floats as None (strict JSON)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x
 
 
 def _mean_metrics(rows: list[dict]) -> dict:
@@ -165,16 +179,17 @@ def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
         json.dump({"config": config.identity(), "trials": results}, fh, indent=1, sort_keys=True)
     with atomic_write(out / "trials.csv", "w") as fh:
         w = csv.writer(fh)
-        w.writerow(["object", "split", "trial", "seed", "occlusion_ratio", "partial_points", "condition", "success",
-                    "failure_mode", "n_grasps", "cd_mm2", "fscore@5mm", "detail"])
+        w.writerow(["object", "split", "trial", "seed", "upright", "occlusion_ratio", "partial_points", "condition",
+                    "success", "failure_mode", "n_grasps", "cd_mm2", "fscore@5mm", "detail"])
         for r in records:
             for lab in labels:
                 c = condition_rows([r], lab)[0]
                 m = c.get("cloud_metrics", {})
-                w.writerow([r["object"], r["split"], r["trial"], r["seed"], r.get("occlusion_ratio", ""),
-                            r.get("partial_points", ""), lab, int(bool(c["success"])), c["failure_mode"],
-                            c.get("n_grasps", ""), m.get("cd_mm2", ""), m.get("fscore@5mm", ""),
-                            c.get("outcome", {}).get("detail", c.get("error", ""))])
+                detail = c.get("outcome", {}).get("detail", c.get("error", r.get("error", "")))
+                w.writerow([r["object"], r["split"], r["trial"], r["seed"], r.get("upright", ""),
+                            r.get("occlusion_ratio", ""), r.get("partial_points", ""), lab, int(bool(c["success"])),
+                            c["failure_mode"], c.get("n_grasps", ""), m.get("cd_mm2", ""), m.get("fscore@5mm", ""),
+                            detail])
     with atomic_write(out / "timings.csv", "w") as fh:
         w = csv.writer(fh)
         w.writerow(["object", "trial", "render_s", "physics_s", "plan_s", "completion_s", "total_s"])
@@ -185,7 +200,7 @@ def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
                                                        ("render_s", "physics_s", "plan_s", "completion_s", "total_s"))])
     summary = summarize(config, records)
     with atomic_write(out / "summary.json", "w") as fh:
-        json.dump(summary, fh, indent=1)
+        json.dump(_json_safe(summary), fh, indent=1, allow_nan=False)
     with atomic_write(out / "summary.md", "w") as fh:
         fh.write(markdown(summary))
     plot_success(summary, out / "success_per_object.png")

@@ -4,16 +4,19 @@ Every (object, trial) pair is independent and seeded (:mod:`sim.trials`). Finish
 appended to ``OUT/trials.jsonl`` (one JSON line each, flushed and fsynced): a run that is killed
 resumes from it without redoing finished trials, and a line cut short by the crash is dropped.
 A trial whose setup or condition raises is recorded as ``crashed`` (with the error) and the run
-goes on. The final ``OUT/trials.json`` is sorted and holds no timings, so the same seed gives the
-same file; timings go to ``OUT/timings.csv``.
+goes on; a resumed run retries crashed trials. The final ``OUT/trials.json`` is sorted and holds
+no timings, so the same seed gives the same file; timings go to ``OUT/timings.csv``. One run at a
+time per folder (``OUT/.lock``).
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import traceback
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +25,6 @@ import numpy as np
 from benchmarks.grasp.config import BenchmarkConfig, Condition
 
 CRASHED = "crashed"
-SHARD_SIZE = 4
 
 
 @dataclass
@@ -52,8 +54,15 @@ class TrialRunner:
 
         self.config = config
         sources = dict.fromkeys(c.source for c in config.conditions)
+        if set(sources) - {"partial", "oracle"}:
+            import torch
+
+            # CPU reductions may round differently with another thread count: one thread in every process
+            # (pool worker, single process, replay), so results never depend on --workers
+            torch.set_num_threads(1)
         self.sources = {s: make_source(s, config.checkpoint, config.device) for s in sources}
-        self.planners = {p: make_planner(p, gripper=config.trial.gripper)
+        pregrasp = config.trial.execution.pregrasp_distance  # the planner sweeps what the executor travels
+        self.planners = {p: make_planner(p, gripper=config.trial.gripper, pregrasp_distance=pregrasp)
                          for p in dict.fromkeys(c.planner for c in config.conditions)}
         self._world = None
 
@@ -206,63 +215,99 @@ _RUNNER: TrialRunner | None = None
 
 def _init_worker(config: BenchmarkConfig) -> None:
     global _RUNNER
-    import torch
-
-    torch.set_num_threads(1)  # one process per core; more threads per process only fight
     _RUNNER = TrialRunner(config)
 
 
-def _run_shard(args: tuple[str, list[int], bool]) -> list[tuple[dict, TrialTrace | None]]:
-    key, indices, record_motion = args
+def _run_one(args: tuple[str, int, bool]) -> tuple[dict, TrialTrace | None]:
+    key, index, record_motion = args
     assert _RUNNER is not None
-    return [_RUNNER.run(key, i, record_motion) for i in indices]
+    return _RUNNER.run(key, index, record_motion)
 
 
-def shards(todo: list[tuple[str, int]], size: int = SHARD_SIZE) -> list[tuple[str, list[int]]]:
-    """Group pending trials by object into runs of at most ``size`` (one scene build per shard)."""
-    out: list[tuple[str, list[int]]] = []
-    for key, index in todo:
-        if out and out[-1][0] == key and len(out[-1][1]) < size:
-            out[-1][1].append(index)
-        else:
-            out.append((key, [index]))
-    return out
+def is_finished(record: dict) -> bool:
+    """A record that needs no rerun: crashed setups and conditions are retried by a resumed run."""
+    return record.get("status") == "ok" and all(c.get("failure_mode") != CRASHED
+                                                for c in record.get("conditions", {}).values())
+
+
+@contextmanager
+def output_lock(out: Path):
+    """Hold an exclusive lock on ``OUT/.lock``: two runs cannot write one folder."""
+    out.mkdir(parents=True, exist_ok=True)
+    fh = open(out / ".lock", "w")  # noqa: SIM115 -- held for the whole run
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise ValueError(f"another benchmark run is writing to {out}") from None
+    try:
+        yield
+    finally:
+        fh.close()
 
 
 def run_trials(config: BenchmarkConfig, on_trial: Callable[[dict, TrialTrace | None], None] | None = None,
                record_motion: bool = False) -> list[dict]:
-    """Run every trial of ``config`` not yet in its journal; returns all records, sorted by (object, trial)."""
+    """Run every trial of ``config`` not yet finished in its journal; returns all records, sorted by (object, trial).
+
+    With ``workers > 1`` trials run in a process pool one per task, and each is journaled as soon as it
+    finishes; a worker that dies stops the run with an error (the journal keeps what finished).
+    """
+    with output_lock(config.out):
+        return _run_trials_locked(config, on_trial, record_motion)
+
+
+def _run_trials_locked(config, on_trial, record_motion) -> list[dict]:
     from tqdm import tqdm
 
     check_or_write_identity(config)
     journal = Journal(config.out / "trials.jsonl")
-    done = journal.load()
+    done = {k: r for k, r in journal.load().items() if is_finished(r)}
     wanted = [(k, i) for k in config.objects for i in range(config.trials_per_object)]
     todo = [t for t in wanted if t not in done]
     bar = tqdm(total=len(wanted), initial=len(wanted) - len(todo), desc="grasp trials", unit="trial",
                disable=not config.progress)
 
-    def consume(results: Iterator[list[tuple[dict, TrialTrace | None]]]) -> None:
-        for batch in results:
-            for record, trace in batch:
-                journal.append(record)
-                done[(record["object"], record["trial"])] = record
-                if on_trial is not None:
-                    on_trial(record, trace)
-                bar.update()
+    def consume(record: dict, trace: TrialTrace | None) -> None:
+        journal.append(record)
+        done[(record["object"], record["trial"])] = record
+        if on_trial is not None:
+            on_trial(record, trace)
+        bar.update()
 
-    jobs = [(k, idx, record_motion) for k, idx in shards(todo)]
-    if config.workers <= 1 or len(jobs) <= 1:
+    if config.workers <= 1 or len(todo) <= 1:
         runner = TrialRunner(config)
         try:
-            consume(iter([runner.run(k, i, record_motion)] for k, idx, _ in jobs for i in idx))
+            for k, i in todo:
+                consume(*runner.run(k, i, record_motion))
         finally:
             runner.close()
-    else:
+    elif todo:
         import multiprocessing as mp
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        from concurrent.futures.process import BrokenProcessPool
 
+        _validate_sources(config)  # a bad checkpoint fails here, not as workers that keep dying
         ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch thread pools
-        with ctx.Pool(min(config.workers, len(jobs)), initializer=_init_worker, initargs=(config,)) as pool:
-            consume(pool.imap(_run_shard, jobs))
+        with ProcessPoolExecutor(min(config.workers, len(todo)), mp_context=ctx, initializer=_init_worker,
+                                 initargs=(config,)) as pool:
+            pending = {pool.submit(_run_one, (k, i, record_motion)) for k, i in todo}
+            try:
+                while pending:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in finished:
+                        consume(*f.result())
+            except BrokenProcessPool as exc:
+                for f in pending:
+                    f.cancel()
+                raise RuntimeError(f"a benchmark worker died ({exc}); finished trials are kept in "
+                                   f"{journal.path}: run the same command again to resume") from exc
     bar.close()
     return [done[t] for t in wanted]
+
+
+def _validate_sources(config: BenchmarkConfig) -> None:
+    from benchmarks.grasp.sources import make_source
+
+    for s in dict.fromkeys(c.source for c in config.conditions):
+        make_source(s, config.checkpoint, config.device)
