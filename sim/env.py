@@ -131,7 +131,8 @@ class YCBGraspEnv(gym.Env):
     episode's observation again. Calling :meth:`step` before :meth:`reset` or after the episode ended
     raises :class:`gymnasium.error.ResetNeeded`.
 
-    **Reset info**: ``object`` (catalog key), ``class_index``, ``trial_index``, ``occlusion_ratio``
+    **Reset info**: ``object`` (catalog key), ``class_index``, ``trial_index``, ``upright`` (dropped upright
+    or in a random orientation, see ``TrialConfig.upright_probability``), ``occlusion_ratio``
     (fraction of the target's silhouette hidden by the occluder), ``occluder`` (its kind or None),
     ``partial_unique``, ``rgb_crop`` / ``rgb_crop_intrinsics`` (the object-centred crop a completion model
     sees and its K), and ``privileged``: ground truth that is **not part of the observation** (for oracles,
@@ -278,6 +279,7 @@ class YCBGraspEnv(gym.Env):
             "object": key,
             "class_index": setup.class_index,
             "trial_index": setup.index,
+            "upright": bool(setup.upright),
             "occlusion_ratio": float(obs.occlusion_ratio),
             "occluder": setup.view.occluder_key,
             "partial_unique": int(setup.partial_unique),
