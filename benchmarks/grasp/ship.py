@@ -5,7 +5,7 @@
 Copies ``RUN_DIR/best.pt`` (weights only, without the frozen image encoder when it can be rebuilt)
 and writes ``assets/models/<name>.json``: the training command and config, the dataset's generator
 settings and seed, the best validation metrics, the evaluation summaries given, the file's SHA-256
-and the git commit it was trained at.
+and the git commit at shipping time (the checkpoint records the trainer's own config and data fingerprint).
 """
 
 from __future__ import annotations
@@ -55,19 +55,27 @@ def provenance(run: Path, name: str, evaluations: list[Path]) -> dict:
     best = min(val, key=lambda r: r["cd"]) if val else None
     data = Path(cfg["data"])
     dataset = json.loads((data / "dataset.json").read_text()) if (data / "dataset.json").is_file() else {}
+    keys = [o["key"] for o in dataset.get("objects", [])]
+    per_object = len(list((data / "samples" / keys[0]).glob("*.npz"))) if keys else None
     evals = {}
     for e in evaluations:
         m = json.loads((Path(e) / "metrics.json").read_text())
-        evals[str(e)] = {k: m[k] for k in ("split", "overall", "by_split", "by_object") if k in m}
+        agg = m.get("aggregates", {})
+        evals[str(e)] = {"command": m.get("run", {}).get("command"), "split": m.get("run", {}).get(
+            "config", {}).get("split"), "object_splits": agg.get("object_splits"), "overall": agg.get("overall")}
     return {
         "name": name, "file": f"{name}.pt", "sha256": file_sha256(run / "best.pt"),
         "train_command": _train_command(cfg), "train_config": cfg,
         "steps": max((r.get("step", 0) for r in rows), default=0), "best_validation": best,
         "dataset": {"path": cfg["data"], "generator": dataset.get("generator"),
                     "objects": [o["key"] for o in dataset.get("objects", [])],
-                    "generate_command": "python -m sim.generate --out {} --samples-per-object N --seed {}".format(
-                        cfg["data"], (dataset.get("generator") or {}).get("seed"))},
-        "evaluations": evals, "git_commit": _git_commit(),
+                    "samples_per_object": per_object,
+                    "generate_command": f"python -m sim.generate --out {cfg['data']} --samples-per-object "
+                                        f"{per_object} --seed {(dataset.get('generator') or {}).get('seed')}"},
+        "features_command": (f"python -m hgac.features --data {cfg['data']} --config {cfg['config']} --out "
+                             f"{cfg['image_features']} --seed {cfg.get('seed', 0)}" if cfg.get("image_features")
+                             else None),
+        "evaluations": evals, "git_commit_when_shipped": _git_commit(),
     }
 
 
