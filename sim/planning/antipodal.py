@@ -43,13 +43,11 @@ from sim.gripper import GripperConfig
 from sim.planning.base import (
     ApproachFrames,
     Candidates,
+    PlannerBase,
     PlannerConfig,
     PreparedCloud,
-    prepare_cloud,
-    rank_candidates,
     seed_offsets,
 )
-from sim.planning.grasp import Grasp
 
 
 @dataclass(frozen=True)
@@ -98,44 +96,19 @@ def _best_per_group(group: np.ndarray, key: np.ndarray, tie: np.ndarray, k: int)
     return order[rank < k]
 
 
-class AntipodalPlanner:
+class AntipodalPlanner(PlannerBase):
     """Antipodal grasps on a cloud that shows the object's opposite sides (complete or completed)."""
 
     name = "antipodal"
 
     def __init__(self, config: AntipodalConfig = AntipodalConfig(), gripper: GripperConfig = GripperConfig()):  # noqa: B008
-        self.config = config
-        self.gripper = gripper
-        self.hand = config.hand_model(gripper)
+        super().__init__(config, gripper)
         if gripper.max_opening - 2 * config.min_clearance <= config.min_contact_width:
             raise ValueError("max_opening - 2 * min_clearance leaves no graspable width")
 
-    def plan(self, cloud: np.ndarray, rng: np.random.Generator, *, normals: np.ndarray | None = None,
-             viewpoint: np.ndarray | None = None, table_height: float = 0.0) -> list[Grasp]:
-        """Grasps for ``cloud`` (N, 3), world frame, metres, ranked best first.
-
-        Args:
-            cloud: the object's points (no table points).
-            rng: draws the seed points; the same cloud and generator state give the same grasps.
-            normals: (N, 3) outward normals of ``cloud``; estimated when None.
-            viewpoint: camera position (3,), world; orients estimated normals towards it (partial
-                cloud). Without it they are oriented outward by propagation (full cloud).
-            table_height: world z of the table plane, metres.
-
-        Returns:
-            Up to ``max_grasps`` grasps (``planner="antipodal"``, ``details`` = score terms); ``[]``
-            when none is found, including for a cloud of fewer than ``min_points`` distinct points.
-
-        Raises:
-            ValueError: empty, non-finite or non-(N, 3) cloud; normals of another shape; bad viewpoint.
-        """
+    def score_weights(self) -> dict[str, float]:
         cfg = self.config
-        prepared = prepare_cloud(cloud, normals, viewpoint, table_height, cfg)
-        if prepared is None:
-            return []
-        cands = self._candidates(prepared, rng)
-        weights = {"antipodality": cfg.w_antipodality, "centering": cfg.w_centering, "top_down": cfg.w_top_down}
-        return rank_candidates(cands, prepared, self.hand, weights, cfg.w_support, table_height, cfg, self.name)
+        return {"antipodality": cfg.w_antipodality, "centering": cfg.w_centering, "top_down": cfg.w_top_down}
 
     def contact_pairs(self, prepared: PreparedCloud, rng: np.random.Generator
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -129,6 +129,52 @@ class PlannerConfig:
         return HandModel(gripper, self.pregrasp_distance, self.collision_margin, self.table_margin, self.support_grid)
 
 
+class PlannerBase:
+    """What both planners share: :meth:`plan` (input checks, cloud preparation, collision check and
+    ranking). A subclass sets ``name`` and provides ``_candidates`` and ``score_weights``."""
+
+    name = ""
+
+    def __init__(self, config: PlannerConfig, gripper: GripperConfig):
+        self.config = config
+        self.gripper = gripper
+        self.hand = config.hand_model(gripper)
+
+    def score_weights(self) -> dict[str, float]:
+        """Weights of the planner's score terms known before the collision check (support is added to them)."""
+        raise NotImplementedError
+
+    def _candidates(self, prepared: PreparedCloud, rng: np.random.Generator) -> Candidates:
+        raise NotImplementedError
+
+    def plan(self, cloud: np.ndarray, rng: np.random.Generator, *, normals: np.ndarray | None = None,
+             viewpoint: np.ndarray | None = None, table_height: float = 0.0) -> list[Grasp]:
+        """Grasps for ``cloud`` (N, 3), world frame, metres, ranked best first.
+
+        Args:
+            cloud: the object's points (no table points).
+            rng: draws the seed points; the same cloud and generator state give the same grasps.
+            normals: (N, 3) outward normals of ``cloud``; estimated when None.
+            viewpoint: camera position (3,), world; orients estimated normals towards it (partial
+                cloud). Without it they are oriented outward by propagation (full cloud).
+            table_height: world z of the table plane, metres.
+
+        Returns:
+            Up to ``max_grasps`` grasps (``planner=self.name``, ``details`` = score terms); ``[]``
+            when none is found, including for a cloud of fewer than ``min_points`` distinct points.
+
+        Raises:
+            ValueError: empty, non-finite or non-(N, 3) cloud; normals of another shape; bad viewpoint.
+        """
+        cfg = self.config
+        prepared = prepare_cloud(cloud, normals, viewpoint, table_height, cfg)
+        if prepared is None:
+            return []
+        cands = self._candidates(prepared, rng)
+        return rank_candidates(cands, prepared, self.hand, self.score_weights(), cfg.w_support, table_height, cfg,
+                               self.name)
+
+
 @dataclass
 class PreparedCloud:
     """A planner's view of its input: the reduced cloud and its unit outward normals (world, m)."""
