@@ -270,3 +270,20 @@ def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
     assert prov["dataset"]["generator"]["seed"] == 7 and prov["dataset"]["objects"] == ["025_mug"]
     assert "--lr-milestones 0.6 0.85" in prov["train_command"] and "--per-object" not in prov["train_command"]
     assert ship([str(tmp_path / "nothing"), "--name", "x", "--out", str(tmp_path / "models")]) == 1
+
+
+def test_compare_joins_runs_of_the_same_trials_and_refuses_others(run_two, tmp_path):
+    from benchmarks.grasp.compare import compare
+
+    config, _ = run_two
+    table = compare([config.out, config.out])
+    assert table.splitlines()[0].count("`partial/antipodal`") == 1 and KEY in table
+    other = tmp_path / "other"
+    shutil.copytree(config.out, other)
+    trials = json.loads((other / "trials.json").read_text())
+    trials["trials"][0]["conditions"]["oracle/antipodal"]["failure_mode"] = "empty_close"
+    (other / "trials.json").write_text(json.dumps(trials))
+    with pytest.raises(ValueError, match="disagree on oracle/antipodal"):
+        compare([config.out, other])
+    with pytest.raises(ValueError, match="not a finished benchmark run"):
+        compare([config.out, tmp_path / "missing"])

@@ -1,0 +1,79 @@
+"""One table from several benchmark runs of the same trials (one per completion model).
+
+    python -m benchmarks.grasp.compare runs/grasp/hgacnet-full runs/grasp/hgacnet-no-image-full [--out FILE.md]
+
+The runs must share their trials (seed, protocol, planner): their ``partial`` and ``oracle`` conditions are then
+the same trials with the same outcomes, which is checked, and each run adds its model's column. Prints a
+markdown table of success per object and group (95% Wilson intervals) and each model's gap closed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from benchmarks.grasp.report import _pct
+
+
+def load(out: Path) -> tuple[dict, dict, dict]:
+    out = Path(out)
+    for name in ("summary.json", "trials.json"):
+        if not (out / name).is_file():
+            raise ValueError(f"{out} has no {name}: not a finished benchmark run")
+    summary = json.loads((out / "summary.json").read_text())
+    trials = json.loads((out / "trials.json").read_text())
+    return summary, trials["config"], {(t["object"], t["trial"]): t for t in trials["trials"]}
+
+
+def compare(outs: list[Path]) -> str:
+    runs = [load(o) for o in outs]
+    base_summary, base_config, base_trials = runs[0]
+    shared = [lab for lab in base_summary["conditions"] if lab.split("/")[0] in ("partial", "oracle")]
+    for (_, config, trials), out in zip(runs[1:], outs[1:], strict=True):
+        if config["trial"] != base_config["trial"] or set(trials) != set(base_trials):
+            raise ValueError(f"{out} ran other trials than {outs[0]} (seed, protocol or objects differ)")
+        for key, t in trials.items():
+            for lab in shared:
+                if t["conditions"].get(lab) != base_trials[key]["conditions"].get(lab):
+                    raise ValueError(f"{out} and {outs[0]} disagree on {lab} of trial {key}: not comparable")
+    columns = [(base_summary, lab) for lab in shared if lab.startswith("partial/")]
+    for summary, _, _ in runs:
+        columns += [(summary, lab) for lab in summary["conditions"] if lab.split("/")[0] not in ("partial", "oracle")]
+    columns += [(base_summary, lab) for lab in shared if lab.startswith("oracle/")]
+    lines = ["| object | split | " + " | ".join(f"`{lab}`" for _, lab in columns) + " |",
+             "|---|---|" + "---|" * len(columns)]
+    for key, o in base_summary["objects"].items():
+        lines.append(f"| {key} | {o['split']} | " + " | ".join(_pct(s["objects"][key]["conditions"][lab])
+                                                           for s, lab in columns) + " |")
+    for group in base_summary["overall"]:
+        lines.append(f"| **{group}** | | " + " | ".join(f"**{_pct(s['overall'][group][lab])}**"
+                                                      for s, lab in columns) + " |")
+    lines.append("")
+    for summary, _, _ in runs:
+        for planner, gaps in summary.get("gap_closed", {}).items():
+            vals = ", ".join(f"{g} {v:.2f}" if v is not None else f"{g} n/a" for g, v in gaps.items())
+            lines.append(f"* gap closed by `{summary['model']}` ({planner}): {vals}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.grasp.compare", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", type=Path, nargs="+", help="benchmark output folders")
+    p.add_argument("--out", type=Path, default=None, help="also write the table here")
+    a = p.parse_args(argv)
+    try:
+        table = compare(a.runs)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(table)
+    if a.out is not None:
+        a.out.write_text(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
