@@ -44,3 +44,36 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+@contextmanager
+def folder_lock(folder: str | Path, busy_message: str) -> Iterator[None]:
+    """Hold an exclusive lock on ``folder/.lock`` for the block; ``ValueError(busy_message)`` when another
+    process holds it (two runs must never write one output folder)."""
+    import fcntl
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    fh = open(folder / ".lock", "w")  # noqa: SIM115 -- held for the whole block
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise ValueError(busy_message) from None
+    try:
+        yield
+    finally:
+        fh.close()
+
+
+def json_safe(x):
+    """``x`` with NaN/inf floats replaced by None, recursively through dicts, lists and tuples (strict JSON)."""
+    import math
+
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    return x

@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from hgac.io import json_safe
 from sim.grasp_task import execute_grasp
 from sim.planning.grasp import Grasp
 from sim.scene import COLLISION_GROUP, SimulationError
@@ -82,17 +83,6 @@ def grasp_from_action(action: np.ndarray) -> Grasp:
     rot = np.zeros(9)
     mujoco.mju_quat2Mat(rot, q / norm)
     return Grasp(a[:3].copy(), rot.reshape(3, 3), float(a[7]), planner="action")
-
-
-def _json_ready(x: Any) -> Any:
-    """``x`` with NaN floats as None (so infos compare equal and serialise), recursively."""
-    if isinstance(x, float):
-        return None if math.isnan(x) else x
-    if isinstance(x, dict):
-        return {k: _json_ready(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_ready(v) for v in x]
-    return x
 
 
 class YCBGraspEnv(gym.Env):
@@ -324,7 +314,7 @@ class YCBGraspEnv(gym.Env):
         else:
             outcome = execute_grasp(world.scene, grasp, self.config.execution)
             info.update(success=bool(outcome.success), failure_mode=outcome.failure_mode.value,
-                        detail=outcome.detail, grasp=_json_ready(grasp.to_dict()),
+                        detail=outcome.detail, grasp=json_safe(grasp.to_dict()),
                         outcome=outcome.to_dict(wall_time=False))
             reward = 1.0 if outcome.success else 0.0
         self.last_step_seconds = time.perf_counter() - t0

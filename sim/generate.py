@@ -16,7 +16,6 @@ and gives the same bytes. Every sample is written to a temporary file and rename
 from __future__ import annotations
 
 import argparse
-import fcntl
 import json
 import sys
 from collections.abc import Iterable, Sequence
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from hgac.data.ycb_complete import SCHEMA_VERSION
-from hgac.io import atomic_write
+from hgac.io import atomic_write, folder_lock
 from sim.noise import DepthNoiseConfig
 from sim.physics import PhysicsConfig
 from sim.views import ViewDistribution
@@ -316,17 +315,8 @@ def generate(config: GenerateConfig, progress: bool = True) -> list[Path]:
 
     tasks = plan_tasks(config)
     require_installed(sorted({t.key for t in tasks} | {k for t in tasks for k in t.occluders}))
-    config.out.mkdir(parents=True, exist_ok=True)
-    lock = open(config.out / ".lock", "w")  # noqa: SIM115 -- held for the whole run
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        lock.close()
-        raise ValueError(f"another sim.generate run is writing to {config.out}") from None
-    try:
+    with folder_lock(config.out, f"another sim.generate run is writing to {config.out}"):
         return _generate_locked(config, tasks, progress)
-    finally:
-        lock.close()
 
 
 def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: bool) -> list[Path]:

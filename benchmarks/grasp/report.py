@@ -89,17 +89,6 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> dict:
             "n_trials": len(records), "crashed_setups": sum(r["status"] != "ok" for r in records)}
 
 
-def _json_safe(x):
-    """``x`` with NaN/inf floats as None (strict JSON)."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    return x
-
-
 def _mean_metrics(rows: list[dict]) -> dict:
     if not rows:
         return {}
@@ -170,7 +159,7 @@ def markdown(summary: dict) -> str:
 
 def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
     """Write trials.json (sorted, no timings), trials.csv, timings.csv, summary.json/md, plots; return the summary."""
-    from hgac.io import atomic_write
+    from hgac.io import atomic_write, json_safe
 
     out = config.out
     labels = [c.label for c in config.conditions]
@@ -200,7 +189,7 @@ def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
                                                        ("render_s", "physics_s", "plan_s", "completion_s", "total_s"))])
     summary = summarize(config, records)
     with atomic_write(out / "summary.json", "w") as fh:
-        json.dump(_json_safe(summary), fh, indent=1, allow_nan=False)
+        json.dump(json_safe(summary), fh, indent=1, allow_nan=False)
     with atomic_write(out / "summary.md", "w") as fh:
         fh.write(markdown(summary))
     plot_success(summary, out / "success_per_object.png")

@@ -11,12 +11,10 @@ time per folder (``OUT/.lock``).
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import traceback
 from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -230,20 +228,11 @@ def is_finished(record: dict) -> bool:
                                                 for c in record.get("conditions", {}).values())
 
 
-@contextmanager
 def output_lock(out: Path):
-    """Hold an exclusive lock on ``OUT/.lock``: two runs cannot write one folder."""
-    out.mkdir(parents=True, exist_ok=True)
-    fh = open(out / ".lock", "w")  # noqa: SIM115 -- held for the whole run
-    try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        fh.close()
-        raise ValueError(f"another benchmark run is writing to {out}") from None
-    try:
-        yield
-    finally:
-        fh.close()
+    """An exclusive lock on ``OUT/.lock``: two runs cannot write one folder."""
+    from hgac.io import folder_lock
+
+    return folder_lock(out, f"another benchmark run is writing to {out}")
 
 
 def run_trials(config: BenchmarkConfig, on_trial: Callable[[dict, TrialTrace | None], None] | None = None,
