@@ -21,39 +21,16 @@ import time
 
 import numpy as np
 
+from sim.planning.synthetic import box_surface, cylinder_surface
+
 CAMERA = np.array([0.4, 0.25, 0.35])
-
-
-def _box(rng: np.random.Generator, n: int, size=(0.05, 0.05, 0.10)) -> tuple[np.ndarray, np.ndarray]:
-    size = np.asarray(size)
-    areas = np.array([size[1] * size[2]] * 2 + [size[0] * size[2]] * 2 + [size[0] * size[1]] * 2)
-    face = rng.choice(6, n, p=areas / areas.sum())
-    axis, sign = face // 2, np.where(face % 2 == 0, 1.0, -1.0)
-    pts = (rng.random((n, 3)) - 0.5) * size
-    pts[np.arange(n), axis] = sign * size[axis] / 2
-    nrm = np.zeros((n, 3))
-    nrm[np.arange(n), axis] = sign
-    return pts + [0.0, 0.0, size[2] / 2], nrm
-
-
-def _cylinder(rng: np.random.Generator, n: int, radius=0.03, height=0.12) -> tuple[np.ndarray, np.ndarray]:
-    wall, cap = 2 * np.pi * radius * height, np.pi * radius ** 2
-    on_wall = rng.random(n) < wall / (wall + 2 * cap)
-    t = rng.random(n) * 2 * np.pi
-    r = np.where(on_wall, radius, radius * np.sqrt(rng.random(n)))
-    top = rng.random(n) < 0.5
-    z = np.where(on_wall, rng.random(n) * height, np.where(top, height, 0.0))
-    pts = np.c_[r * np.cos(t), r * np.sin(t), z]
-    nrm = np.where(on_wall[:, None], np.c_[np.cos(t), np.sin(t), np.zeros(n)],
-                   np.c_[np.zeros((n, 2)), np.where(top, 1.0, -1.0)])
-    return pts, nrm
 
 
 def clouds(n: int) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
     """Name -> (cloud (n, 3), viewpoint or None)."""
     rng = np.random.default_rng(0)
     out = {}
-    for name, shape in (("box", _box), ("cylinder", _cylinder)):
+    for name, shape in (("box", box_surface), ("cylinder", cylinder_surface)):
         pts, _ = shape(rng, n)
         out[f"{name}/complete"] = (pts, None)
         dense, nrm = shape(rng, 8 * n)
