@@ -77,3 +77,13 @@ def json_safe(x):
     if isinstance(x, (list, tuple)):
         return [json_safe(v) for v in x]
     return x
+
+
+def config_identity(config, skip: tuple[str, ...] = ()) -> dict:
+    """The fields of a (nested) config dataclass, except ``skip``, as JSON-ready values (tuples become lists):
+    what a run's output folder records so that a resume with other settings can be refused."""
+    import dataclasses
+    import json
+
+    return {f.name: json.loads(json.dumps(dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v))
+            for f in dataclasses.fields(config) if f.name not in skip for v in [getattr(config, f.name)]}

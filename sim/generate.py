@@ -19,13 +19,13 @@ import argparse
 import json
 import sys
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from hgac.data.ycb_complete import SCHEMA_VERSION
-from hgac.io import atomic_write, folder_lock
+from hgac.io import atomic_write, config_identity, folder_lock
 from sim.noise import DepthNoiseConfig
 from sim.physics import PhysicsConfig
 from sim.views import ViewDistribution
@@ -93,13 +93,7 @@ class GenerateConfig:
 
     def identity(self) -> dict:
         """The settings that determine the samples' content (JSON-ready)."""
-        out = {}
-        for f in fields(self):
-            if f.name in self.RUN_FIELDS:
-                continue
-            v = getattr(self, f.name)
-            out[f.name] = json.loads(json.dumps(asdict(v))) if is_dataclass(v) else v
-        return out
+        return config_identity(self, self.RUN_FIELDS)
 
 
 @dataclass

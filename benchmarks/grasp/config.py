@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from sim.trials import TrialConfig
@@ -72,16 +71,10 @@ class BenchmarkConfig:
 
     def identity(self) -> dict:
         """What determines the results (JSON-ready): the resume check compares it."""
-        out = {}
-        for f in fields(self):
-            if f.name in self.RUN_FIELDS:
-                continue
-            v = getattr(self, f.name)
-            if f.name == "conditions":
-                v = [c.label for c in v]
-            elif is_dataclass(v):
-                v = json.loads(json.dumps(asdict(v)))
-            out[f.name] = v
+        from hgac.io import config_identity
+
+        out = config_identity(self, (*self.RUN_FIELDS, "conditions"))
+        out["conditions"] = [c.label for c in self.conditions]
         if self.model is not None:  # a retrained shipped model must not resume into old results
             from benchmarks.grasp.sources import checkpoint_fingerprint
 
