@@ -1,6 +1,7 @@
 """``python -m sim.generate``: a YCB-Complete-style completion dataset rendered in MuJoCo.
 
     python -m sim.generate --out DIR [--objects KEY ...] [--samples-per-object N] [--seed S] [--workers W]
+        [--backend local|ray] [--address ADDR]
 
 Each sample is one settled pose of one YCB object seen by one camera (sometimes behind an
 occluder): a 224x224 RGB crop around the object, the partial cloud back-projected from the (optionally noisy)
@@ -11,11 +12,17 @@ the same pose, and the camera and object poses. The format is specified in
 Sample ``i`` of object ``o`` is drawn from its own seed (``seed``, class index of ``o``, ``i``),
 so a run can be split over workers, interrupted and resumed, or extended with more samples,
 and gives the same bytes. Every sample is written to a temporary file and renamed into place.
+
+Backends (:mod:`sim.parallel`): ``local`` (default) runs ``--workers`` spawned processes that write
+samples themselves; ``ray`` runs (object, index-range) shards as Ray tasks that return the encoded
+samples to this process, which writes them (a Ray worker that dies is rerun; nothing is written
+twice or lost, and the cluster needs no shared file system). Both give the same bytes.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 from collections.abc import Iterable, Sequence
@@ -27,6 +34,7 @@ import numpy as np
 from hgac.data.ycb_complete import SCHEMA_VERSION
 from hgac.io import atomic_write, config_identity, folder_lock
 from sim.noise import DepthNoiseConfig
+from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, ray_map_shards, shards_of
 from sim.physics import PhysicsConfig
 from sim.views import ViewDistribution
 
@@ -69,8 +77,10 @@ class GenerateConfig:
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     """The depth noise model used when ``depth_noise == "realsense"``."""
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    """Where samples are made (local processes or Ray); never changes a sample."""
 
-    RUN_FIELDS = ("out", "objects", "samples_per_object", "workers")
+    RUN_FIELDS = ("out", "objects", "samples_per_object", "workers", "backend")
 
     def __post_init__(self) -> None:
         checks = [
@@ -200,14 +210,22 @@ class SampleWriter:
             sample["segmentation"] = obs.segmentation.astype(np.uint8)
         return sample
 
+    def encode(self, task: SampleTask) -> bytes:
+        """The ``.npz`` file of one sample, as bytes (what both backends write)."""
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **self.make_sample(task))
+        return buffer.getvalue()
+
     def write(self, task: SampleTask) -> Path:
         path = sample_path(self.config.out, task.key, task.index)
-        if path.is_file():
-            return path
-        sample = self.make_sample(task)
-        with atomic_write(path) as fh:  # a file under its final name is always complete
-            np.savez_compressed(fh, **sample)
+        if not path.is_file():
+            write_sample(path, self.encode(task))
         return path
+
+
+def write_sample(path: Path, data: bytes) -> None:
+    with atomic_write(path) as fh:  # a file under its final name is always complete
+        fh.write(data)
 
 
 _WORKER: SampleWriter | None = None
@@ -221,6 +239,17 @@ def _worker_init(config: GenerateConfig) -> None:
 def _worker_write(task: SampleTask) -> str:
     assert _WORKER is not None
     return str(_WORKER.write(task))
+
+
+def _encode_shard(config: GenerateConfig, tasks: list[SampleTask]) -> list[tuple[str, int, bytes]]:
+    """Ray task: the encoded samples of one shard (one object). The writer (and its compiled scene) is
+    kept between tasks that the same worker process runs for the same config."""
+    global _WORKER
+    if _WORKER is None or _WORKER.config != config:
+        if _WORKER is not None:
+            _WORKER.close()
+        _WORKER = SampleWriter(config)
+    return [(t.key, t.index, _WORKER.encode(t)) for t in tasks]
 
 
 def asset_fingerprint(key: str) -> str:
@@ -321,7 +350,13 @@ def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: 
     todo = [t for t in tasks if not sample_path(config.out, t.key, t.index).is_file()]
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc="generating samples", unit="sample",
                disable=not progress)
-    if config.workers <= 1:
+    if config.backend.name == "ray":
+        shards = shards_of(todo, lambda t: t.key, config.backend.shard_size)
+        for _, encoded in ray_map_shards(_encode_shard, config, shards, config.backend, config.workers):
+            for key, index, data in encoded:
+                write_sample(sample_path(config.out, key, index), data)
+                bar.update()
+    elif config.workers <= 1:
         writer = SampleWriter(config)
         try:
             for t in todo:
@@ -348,7 +383,10 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
     p.add_argument("--objects", nargs="*", default=[], help="catalog keys (default: all 21 YCB-Video objects)")
     p.add_argument("--samples-per-object", type=int, default=d.samples_per_object)
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--workers", type=int, default=d.workers, help="parallel processes (one scene each)")
+    p.add_argument("--workers", type=int, default=d.workers,
+                   help="parallel processes (one scene each); with --backend ray and no --address, the CPUs of "
+                        "the local Ray instance")
+    add_backend_arguments(p)
     p.add_argument("--n-points", type=int, default=d.n_points, help="points per partial and complete cloud")
     p.add_argument("--rgb-size", type=int, default=d.rgb_size, help="side of the stored RGB crop, pixels")
     p.add_argument("--camera-size", type=int, nargs=2, default=(d.camera_height, d.camera_width),
@@ -369,7 +407,7 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
                               camera_height=a.camera_size[0], camera_width=a.camera_size[1],
                               camera_fovy_deg=a.camera_fovy, depth_noise=a.depth_noise,
                               occluder_probability=a.occluder_probability, n_ycb_occluders=a.ycb_occluders,
-                              save_depth=a.save_depth)
+                              save_depth=a.save_depth, backend=backend_from_args(a))
     except ValueError as exc:
         p.error(str(exc))
 
@@ -385,7 +423,7 @@ def main(argv: Iterable[str] | None = None) -> int:
         return 2
     try:
         paths = generate(config)
-    except (AssetError, ValueError, SimulationError) as exc:
+    except (AssetError, ValueError, SimulationError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(f"{len(paths)} samples in {config.out}")

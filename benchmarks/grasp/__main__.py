@@ -2,7 +2,7 @@
 
     python -m benchmarks.grasp --model hgacnet [--protocol default|full] [--objects KEY ...] [--trials N]
         [--seed S] [--planner antipodal|one-sided] [--checkpoint PATH] [--out DIR] [--workers W]
-        [--device cpu|cuda] [--rerun PATH | --no-rerun]
+        [--device cpu|cuda] [--rerun PATH | --no-rerun] [--backend local|ray [--address ADDR]]
     python -m benchmarks.grasp replay OUT --trial OBJECT:INDEX [--rrd PATH | --spawn]
 
 Each trial settles one YCB object in a seeded random pose, observes it once with the simulated
@@ -52,11 +52,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", type=Path, default=None, help="recording path (default: OUT/recording.rrd)")
     p.add_argument("--no-rerun", action="store_true", help="do not record")
     p.add_argument("--no-progress", action="store_true")
+    from sim.parallel import add_backend_arguments
+
+    add_backend_arguments(p)
     return p
 
 
 def config_from_args(a: argparse.Namespace) -> BenchmarkConfig:
     from sim.assets import load_catalog
+    from sim.parallel import backend_from_args
 
     proto = protocol_settings(a.protocol)
     objects = tuple(e.key for e in load_catalog().resolve(a.objects)) if a.objects else tuple(proto["objects"])
@@ -67,7 +71,7 @@ def config_from_args(a: argparse.Namespace) -> BenchmarkConfig:
                            trials_per_object=trials, trial=trial,
                            checkpoint=a.checkpoint, out=out, workers=max(1, a.workers), device=a.device,
                            rerun=None if a.no_rerun else (a.rerun or out / "recording.rrd"),
-                           progress=not a.no_progress)
+                           progress=not a.no_progress, backend=backend_from_args(a))
 
 
 def run(config: BenchmarkConfig) -> dict:
@@ -192,7 +196,7 @@ def main(argv=None) -> int:
     try:
         config = config_from_args(a)
         summary = run(config)
-    except (AssetError, ValueError) as exc:
+    except (AssetError, ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     from benchmarks.grasp.report import markdown

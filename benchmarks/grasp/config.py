@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from sim.parallel import BackendConfig
 from sim.trials import TrialConfig
 from sim.views import ViewDistribution
 
@@ -48,8 +49,10 @@ class BenchmarkConfig:
     rerun: Path | None = None
     """Where to write the Rerun recording of every trial (None: no recording)."""
     progress: bool = True
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    """Where trials run (local processes or Ray tasks); never changes a result."""
 
-    RUN_FIELDS = ("out", "workers", "rerun", "progress", "objects", "trials_per_object")
+    RUN_FIELDS = ("out", "workers", "rerun", "progress", "objects", "trials_per_object", "backend")
     """Fields that never change a trial's result (``device`` does: CUDA kernels round differently)."""
 
     def __post_init__(self) -> None:

@@ -222,6 +222,19 @@ def _run_one(args: tuple[str, int, bool]) -> tuple[dict, TrialTrace | None]:
     return _RUNNER.run(key, index, record_motion)
 
 
+def _run_shard(context: tuple[BenchmarkConfig, bool], shard: list[tuple[str, int]]
+               ) -> list[tuple[dict, TrialTrace | None]]:
+    """Ray task: the records (and traces) of one shard of trials of one object. The runner (scenes,
+    planners, model) is kept between tasks that the same worker process runs for the same config."""
+    global _RUNNER
+    config, record_motion = context
+    if _RUNNER is None or _RUNNER.config != config:
+        if _RUNNER is not None:
+            _RUNNER.close()
+        _RUNNER = TrialRunner(config)
+    return [_RUNNER.run(key, index, record_motion) for key, index in shard]
+
+
 def is_finished(record: dict) -> bool:
     """A record that needs no rerun: crashed setups and conditions are retried by a resumed run."""
     return record.get("status") == "ok" and all(c.get("failure_mode") != CRASHED
@@ -240,7 +253,9 @@ def run_trials(config: BenchmarkConfig, on_trial: Callable[[dict, TrialTrace | N
     """Run every trial of ``config`` not yet finished in its journal; returns all records, sorted by (object, trial).
 
     With ``workers > 1`` trials run in a process pool one per task, and each is journaled as soon as it
-    finishes; a worker that dies stops the run with an error (the journal keeps what finished).
+    finishes; a worker that dies stops the run with an error (the journal keeps what finished). With the
+    Ray backend, (object, trial-range) shards run as Ray tasks; a task whose worker dies is rerun, and a
+    shard's records are journaled when the shard comes back (:mod:`sim.parallel`).
     """
     with output_lock(config.out):
         return _run_trials_locked(config, on_trial, record_motion)
@@ -264,7 +279,16 @@ def _run_trials_locked(config, on_trial, record_motion) -> list[dict]:
             on_trial(record, trace)
         bar.update()
 
-    if config.workers <= 1 or len(todo) <= 1:
+    if config.backend.name == "ray" and todo:
+        from sim.parallel import ray_map_shards, shards_of
+
+        _validate_sources(config)
+        shards = shards_of(todo, lambda t: t[0], config.backend.shard_size)
+        for _, results in ray_map_shards(_run_shard, (config, record_motion), shards, config.backend,
+                                         config.workers):
+            for record, trace in results:
+                consume(record, trace)
+    elif config.workers <= 1 or len(todo) <= 1:
         runner = TrialRunner(config)
         try:
             for k, i in todo:

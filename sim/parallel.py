@@ -1,0 +1,148 @@
+"""Where independent, seeded work runs: local processes (the default) or a Ray cluster.
+
+Data generation (:mod:`sim.generate`) and the grasp benchmark (``benchmarks.grasp``) both consist of
+items that are seeded one by one (a sample ``(object, index)``, a trial ``(object, index)``), so the
+result of an item never depends on where, when or next to what it runs. The local backend runs them in
+a pool of spawned processes on this machine and needs nothing beyond the project's dependencies. The
+Ray backend (``pip install 'hgac[ray]'``) groups them into *shards* of one object and a range of
+indices (one scene compile per shard), runs each shard as a Ray task and hands its results back to the
+driver process, which alone writes files. That is what makes worker failures harmless:
+
+* a worker process that dies (killed, out of memory, segfault in a native library) fails its task;
+  Ray runs the task again (``max_retries`` times) on another worker, and the driver only ever receives
+  the results of the attempt that finished, so no item is lost or written twice;
+* the cluster's machines need no shared file system: samples and trial records travel back to the
+  driver through Ray's object store.
+
+Ray itself is imported only when the Ray backend is asked for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+BACKENDS = ("local", "ray")
+RAY_INSTALL_HINT = "the ray backend needs Ray: pip install 'hgac[ray]' (or pip install 'ray>=2.40')"
+
+Item = TypeVar("Item")
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """How a job is spread out. None of these settings changes a result, only where items run."""
+
+    name: str = "local"
+    """``local`` (processes on this machine; ``workers`` of them) or ``ray``."""
+    address: str | None = None
+    """Ray cluster to join (``ray://HOST:10001``, ``HOST:6379`` or ``auto``); None: start a local Ray
+    instance with ``workers`` CPUs (or use the one this process already initialised)."""
+    shard_size: int = 10
+    """Items (of one object) per Ray task: bigger shards compile fewer scenes, smaller ones lose less
+    work when a worker dies and balance better."""
+    max_retries: int = 3
+    """How often Ray reruns a task whose worker died before the job fails."""
+
+    def __post_init__(self) -> None:
+        if self.name not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.name!r}")
+        if self.shard_size < 1:
+            raise ValueError(f"shard_size must be >= 1, got {self.shard_size}")
+        if self.max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
+        if self.address is not None and self.name != "ray":
+            raise ValueError(f"--address {self.address} is for the ray backend; add --backend ray")
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``--backend``, ``--address``, ``--shard-size`` and ``--max-retries`` flags (shared by the CLIs)."""
+    d = BackendConfig()
+    parser.add_argument("--backend", choices=BACKENDS, default=d.name,
+                        help="local: processes on this machine (--workers); ray: Ray tasks, one per shard")
+    parser.add_argument("--address", default=None,
+                        help="Ray cluster address (default: start a local Ray instance with --workers CPUs)")
+    parser.add_argument("--shard-size", type=int, default=d.shard_size,
+                        help="items of one object per Ray task (ray backend)")
+    parser.add_argument("--max-retries", type=int, default=d.max_retries,
+                        help="reruns of a Ray task whose worker died (ray backend)")
+
+
+def backend_from_args(args: argparse.Namespace) -> BackendConfig:
+    return BackendConfig(name=args.backend, address=args.address, shard_size=args.shard_size,
+                         max_retries=args.max_retries)
+
+
+def shards_of(items: Sequence[Item], key: Callable[[Item], Any], size: int) -> list[list[Item]]:
+    """``items`` cut into runs of consecutive items with the same ``key`` (the object), at most ``size`` each."""
+    shards: list[list[Item]] = []
+    for item in items:
+        if shards and len(shards[-1]) < size and key(shards[-1][-1]) == key(item):
+            shards[-1].append(item)
+        else:
+            shards.append([item])
+    return shards
+
+
+def import_ray():
+    try:
+        import ray
+    except ImportError as exc:
+        raise RuntimeError(RAY_INSTALL_HINT) from exc
+    return ray
+
+
+def ensure_ray(backend: BackendConfig, workers: int) -> None:
+    """Connect to ``backend.address``, or start a local Ray instance, unless this process already has one.
+
+    Workers inherit ``MUJOCO_GL`` (offscreen rendering) through the job's runtime environment.
+    """
+    ray = import_ray()
+    if ray.is_initialized():
+        return
+    env = {k: os.environ[k] for k in ("MUJOCO_GL", "HGAC_CACHE_DIR", "HGAC_YCB_DIR") if k in os.environ}
+    env.setdefault("MUJOCO_GL", "egl")
+    runtime_env = {"env_vars": env}
+    if backend.address is None:
+        # a local instance talks over loopback only
+        ray.init(num_cpus=max(1, workers), include_dashboard=False, runtime_env=runtime_env,
+                 log_to_driver=False, _node_ip_address="127.0.0.1")
+    else:
+        ray.init(address=backend.address, runtime_env=runtime_env, log_to_driver=False)
+
+
+def ray_map_shards(fn: Callable[[Any, list], list], context: Any, shards: Sequence[list],
+                   backend: BackendConfig, workers: int = 1) -> Iterator[tuple[int, list]]:
+    """Run ``fn(context, shard)`` for every shard as a Ray task; yield ``(shard index, result)`` as they finish.
+
+    ``fn`` must be a module-level function (workers import it by name) and ``context`` picklable. A task
+    whose worker dies is rerun up to ``backend.max_retries`` times; an exception raised by ``fn`` itself
+    is not retried (the items are seeded: it would raise again) and ends the job. Results of finished
+    shards have been yielded by then, so a caller that journals them loses nothing.
+    """
+    ray = import_ray()
+    ensure_ray(backend, workers)
+    remote = ray.remote(num_cpus=1, max_retries=backend.max_retries, retry_exceptions=False)(fn)
+    context_ref = ray.put(context)
+    pending = {remote.remote(context_ref, shard): n for n, shard in enumerate(shards)}
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                n = pending.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayTaskError as exc:
+                    cause = getattr(exc, "cause", None) or exc
+                    raise RuntimeError(f"shard {n} failed in a Ray worker: {type(cause).__name__}: {cause}\n"
+                                       f"{exc}") from exc
+                except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
+                        ray.exceptions.ObjectLostError) as exc:
+                    raise RuntimeError(f"shard {n}: its Ray worker died {backend.max_retries + 1} times "
+                                       f"({type(exc).__name__})") from exc
+                yield n, result
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)

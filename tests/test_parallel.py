@@ -1,0 +1,111 @@
+"""The Ray backend (sim.parallel): shards, retries of dead workers, and results identical to the local backend."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from sim.parallel import BackendConfig, ray_map_shards, shards_of
+
+ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[test]' installs it)")
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """A local Ray instance of 2 CPUs for this module (the backend joins an instance that is already up)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    # workers import this module's task functions by name: put the tests folder on their path
+    env = {"MUJOCO_GL": os.environ["MUJOCO_GL"], "PYTHONPATH": str(Path(__file__).parent)}
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1",
+             runtime_env={"env_vars": env})
+    yield
+    ray.shutdown()
+
+
+def test_shards_are_runs_of_one_key_and_bounded_size():
+    items = [("a", 0), ("a", 1), ("a", 2), ("b", 0), ("a", 3), ("b", 1), ("b", 2)]
+    shards = shards_of(items, key=lambda t: t[0], size=2)
+    assert shards == [[("a", 0), ("a", 1)], [("a", 2)], [("b", 0)], [("a", 3)], [("b", 1), ("b", 2)]]
+    assert shards_of([], key=lambda t: t, size=3) == []
+
+
+def test_backend_settings_are_checked():
+    with pytest.raises(ValueError, match="backend must be one of"):
+        BackendConfig(name="dask")
+    with pytest.raises(ValueError, match="shard_size"):
+        BackendConfig(name="ray", shard_size=0)
+    with pytest.raises(ValueError, match="--backend ray"):
+        BackendConfig(name="local", address="auto")
+
+
+def _square_or_die_once(marker_dir: str, shard: list[int]) -> list[int]:
+    """Kills its own worker process the first time it sees shard [2, 3] (a marker file remembers)."""
+    marker = Path(marker_dir) / "died"
+    if 2 in shard and not marker.exists():
+        marker.write_text(str(os.getpid()))
+        os._exit(1)  # a hard crash: no exception, no clean-up, as a segfault or an OOM kill
+    return [x * x for x in shard]
+
+
+def _raise_or_die(mode: str, shard: list[int]) -> list[int]:
+    if mode == "raise":
+        raise ValueError(f"bad shard {shard}")
+    os._exit(1)
+
+
+def test_a_dead_worker_is_retried_and_nothing_is_lost_or_doubled(local_ray, tmp_path):
+    shards = [[0, 1], [2, 3], [4, 5], [6]]
+    results = dict(ray_map_shards(_square_or_die_once, str(tmp_path), shards, BackendConfig(name="ray")))
+    assert (tmp_path / "died").is_file(), "the worker should have died once"
+    assert sorted(results) == [0, 1, 2, 3]
+    assert [results[n] for n in range(4)] == [[0, 1], [4, 9], [16, 25], [36]]
+
+
+def test_errors_are_not_retried_and_endless_deaths_fail_the_job(local_ray):
+    with pytest.raises(RuntimeError, match="shard 0 failed in a Ray worker.*bad shard"):
+        list(ray_map_shards(_raise_or_die, "raise", [[1]], BackendConfig(name="ray")))
+    with pytest.raises(RuntimeError, match="worker died 2 times"):
+        list(ray_map_shards(_raise_or_die, "die", [[1]], BackendConfig(name="ray", max_retries=1)))
+
+
+@pytest.mark.ycb
+def test_ray_generates_the_same_bytes_as_local_processes(local_ray, ycb_all, tmp_path):
+    from sim.generate import GenerateConfig, generate
+
+    base = GenerateConfig(out=tmp_path / "local", objects=("061_foam_brick", "009_gelatin_box"),
+                          samples_per_object=3, camera_height=240, camera_width=320)
+    generate(base, progress=False)
+    on_ray = replace(base, out=tmp_path / "ray", backend=BackendConfig(name="ray", shard_size=2))
+    generate(on_ray, progress=False)
+    local = sorted(p.relative_to(base.out) for p in (base.out / "samples").glob("*/*.npz"))
+    assert len(local) == 6
+    assert sorted(p.relative_to(on_ray.out) for p in (on_ray.out / "samples").glob("*/*.npz")) == local
+    for rel in local:
+        assert (base.out / rel).read_bytes() == (on_ray.out / rel).read_bytes(), rel
+    # the dataset header does not depend on the backend: a ray run resumes a local one and vice versa
+    assert json.loads((base.out / "dataset.json").read_text())["generator"] == \
+        json.loads((on_ray.out / "dataset.json").read_text())["generator"]
+
+
+@pytest.mark.ycb
+def test_ray_runs_the_same_grasp_trials_as_local_processes(local_ray, ycb_all, tmp_path):
+    from benchmarks.grasp.config import BenchmarkConfig, Condition
+    from benchmarks.grasp.report import write_outputs
+    from benchmarks.grasp.runner import run_trials
+    from sim.trials import TrialConfig
+
+    local = BenchmarkConfig(conditions=(Condition("partial", "antipodal"), Condition("oracle", "antipodal")),
+                            objects=("005_tomato_soup_can", "061_foam_brick"), trials_per_object=2,
+                            trial=TrialConfig(camera_height=240, camera_width=320), out=tmp_path / "local",
+                            progress=False)
+    write_outputs(local, run_trials(local))
+    on_ray = replace(local, out=tmp_path / "ray", backend=BackendConfig(name="ray", shard_size=1))
+    seen = []
+    write_outputs(on_ray, run_trials(on_ray, on_trial=lambda record, trace: seen.append(trace is not None)))
+    assert len(seen) == 4
+    assert (on_ray.out / "trials.json").read_bytes() == (local.out / "trials.json").read_bytes()
+    assert (on_ray.out / "run.json").read_bytes() == (local.out / "run.json").read_bytes()
