@@ -488,3 +488,98 @@ def test_thin_wall_rim_grasps_need_unsigned_normals():
         radial = g.position[:2] / np.linalg.norm(g.position[:2])
         assert abs(np.dot(g.closing_axis[:2], radial)) > 0.9  # pinching the wall across its thickness
         assert g.contact_width <= 0.012 and g.position[2] > 0.09 - 0.05  # the wall, reached from the rim
+
+
+# ------------------------------------------------------------ fast path == pre-issue-6 reference
+def grasp_bytes(grasps: list[Grasp]) -> list:
+    """Everything a grasp holds, exactly (bytes of the pose, floats of the rest)."""
+    return [(g.position.tobytes(), g.rotation.tobytes(), g.width, g.score, g.contact_width, g.planner,
+             sorted(g.details.items())) for g in grasps]
+
+
+def _benchmark_cloud(name):
+    from benchmarks.planning_speed import clouds
+
+    cloud, viewpoint = clouds(2048)[name]
+    return cloud, {"viewpoint": viewpoint}
+
+
+def _reference_case(case: str):
+    """(cloud, plan keyword arguments) of the equivalence cases."""
+    if case.startswith(("box/", "cylinder/")):
+        return _benchmark_cloud(case)
+    rng = np.random.default_rng(7)
+    if case == "box with normals":
+        pts, nrm = box_surface(rng, 2048)
+        return pts, {"normals": nrm}
+    if case == "box lying on a raised table":
+        return box_surface(rng, 2048, size=(0.1, 0.05, 0.02), z0=0.1)[0], {"table_height": 0.1}
+    if case == "mug":
+        return mug_surface(np.random.default_rng(0), 2048), {}
+    if case == "box 16k points":  # some antipodal contacts have > 128 neighbours: the k-nearest rule applies
+        return box_surface(np.random.default_rng(3), 16384)[0], {}
+    raise KeyError(case)
+
+
+REFERENCE_CASES = ("box/complete", "box/partial", "cylinder/complete", "cylinder/partial", "box with normals",
+                   "box lying on a raised table", "mug", "box 16k points")
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+@pytest.mark.parametrize("case", REFERENCE_CASES)
+def test_planners_return_the_reference_grasps(name, case):
+    """The optimised planners return exactly the grasps of the implementation the published benchmark tables
+    were made with (sim.planning.reference): same candidates, scores, order, bit for bit."""
+    from sim.planning.reference import plan_reference
+
+    cloud, kwargs = _reference_case(case)
+    planner = make_planner(name)
+    for seed in (0, 1) if case.startswith(("box/", "cylinder/")) else (0,):
+        new = planner.plan(cloud, np.random.default_rng(seed), **kwargs)
+        old = plan_reference(planner, cloud, np.random.default_rng(seed), **kwargs)
+        assert grasp_bytes(new) == grasp_bytes(old), f"{case}, seed {seed}"
+
+
+@pytest.mark.parametrize("key", ["025_mug", "024_bowl", "051_large_clamp"])
+def test_planners_return_the_reference_grasps_on_ycb_meshes(ycb, key):
+    """The same on 2048 points sampled on YCB meshes (thin walls, a handle), standing on the table."""
+    from sim.assets import load_object
+    from sim.observe import sample_surface
+    from sim.planning.reference import plan_reference
+
+    ycb([key])
+    a = load_object(key)
+    cloud = sample_surface(a.surface_vertices, a.surface_faces, 2048, np.random.default_rng(1))
+    cloud -= [cloud[:, 0].mean(), cloud[:, 1].mean(), cloud[:, 2].min()]
+    found = 0
+    for name in PLANNERS:
+        planner = make_planner(name)
+        new = planner.plan(cloud, np.random.default_rng(0))
+        old = plan_reference(planner, cloud, np.random.default_rng(0))
+        assert grasp_bytes(new) == grasp_bytes(old), name
+        found += len(new)
+    assert found > 0
+
+
+def test_corridor_check_matches_the_reference_per_pair(antipodal):
+    """The pad-corridor test of the fast path (per distinct contact, bounded) gives the per-pair reference's
+    verdict for every pair, on a mug (thin walls: many pairs blocked) and a dense box (the 128-nearest rule)."""
+    from sim.planning.base import prepare_cloud
+    from sim.planning.reference import _corridors_free
+
+    for cloud in (mug_surface(np.random.default_rng(0), 2048), box_surface(np.random.default_rng(3), 16384)[0]):
+        prep = prepare_cloud(cloud, None, None, 0.0, antipodal.config)
+        pts, nrm = prep.points, prep.normals
+        rng = np.random.default_rng(0)
+        i = rng.integers(0, len(pts), 3000)
+        j = rng.integers(0, len(pts), 3000)
+        keep = np.linalg.norm(pts[j] - pts[i], axis=1) > 1e-3
+        i, j = i[keep], j[keep]
+        u = (pts[j] - pts[i]) / np.linalg.norm(pts[j] - pts[i], axis=1)[:, None]
+        # pairs inside both friction cones (what the planner passes), the bound relies on it
+        cone = math.cos(math.radians(antipodal.config.friction_cone_deg))
+        ok = (np.abs(np.einsum("ij,ij->i", u, nrm[i])) >= cone) & (np.abs(np.einsum("ij,ij->i", u, nrm[j])) >= cone)
+        i, j, u = i[ok], j[ok], u[ok]
+        expected = _corridors_free(antipodal, pts, pts[i], pts[j], u)
+        assert 0 < expected.sum() < len(expected)
+        assert np.array_equal(antipodal._corridors_free(pts, nrm, i, j, u), expected)

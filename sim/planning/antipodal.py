@@ -148,7 +148,7 @@ class AntipodalPlanner(PlannerBase):
         # antipodality order): testing every pair costs 10x more on a cylinder, where most pairs pass the cones
         top = _best_per_group(i, -(cos1 + cos2), j, 2 * cfg.partners_per_seed)
         i, j, u, cos1, cos2 = i[top], j[top], u[top], cos1[top], cos2[top]
-        keep = self._corridors_free(pts, pts[i], pts[j], u)
+        keep = self._corridors_free(pts, nrm, i, j, u)
         i, j = i[keep], j[keep]
         ang = np.arccos(np.clip(cos1[keep], -1, 1)) + np.arccos(np.clip(cos2[keep], -1, 1))
         antipodality = 1.0 - ang / (2 * math.radians(cfg.friction_cone_deg))
@@ -162,35 +162,76 @@ class AntipodalPlanner(PlannerBase):
         once = np.sort(once)
         return i[once], j[once], antipodality[once]
 
-    def _corridors_free(self, pts: np.ndarray, p1: np.ndarray, p2: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """(P,) whether the pads can reach both contacts: no point in the square corridor (pad side, along u)
-        from ``clearance`` outside each contact to ``collision_margin`` outside it.
+    def _corridors_free(self, pts: np.ndarray, nrm: np.ndarray, i: np.ndarray, j: np.ndarray, u: np.ndarray
+                        ) -> np.ndarray:
+        """(P,) whether the pads can reach both contacts ``pts[i]``, ``pts[j]``: no point in the square corridor
+        (pad side, along u) from ``clearance`` outside each contact to ``collision_margin`` outside it.
 
         Approach-independent, so it prunes a pair before it is expanded into candidate poses: a pair across
         a mug's opening (inner wall to inner wall, the outer wall 5 mm behind the far contact) would put a
         pad inside the wall, and otherwise crowds the candidate budget before the rim pinches are checked.
-        Only points within the corridors' reach of each contact are tested (KD-tree ball query).
+
+        The points tested are, for each contact, its ``k = 128`` nearest points closer than the corridor's
+        reach (KD-tree; :func:`sim.planning.reference._corridors_free` queries them exactly so, per pair).
+        Here (same result, tested): a point can only block if it lies within ``r = hypot(clearance +
+        pad_thickness, pad_size / 2)`` of the contact, so the neighbours within r are gathered once per
+        distinct contact (the P pairs share a few hundred; a KD-tree pair search), and the 128-nearest
+        rule only matters for a contact with more than 128 of them, which gets the k-nearest query instead.
+        Then, per (contact, neighbour), a bound that holds for every pair at that contact drops the
+        neighbours no pair can be blocked by: the contact line u lies within the friction cone of the
+        contact's normal n, so the distance outwards is at most ``|rel . n| + sin(cone) * |rel_t|`` (rel_t:
+        the neighbour's offset along the tangent plane), which must exceed both ``collision_margin`` and
+        ``sqrt(|rel|^2 - (pad_size / 2)^2)``. The pairs' own tests run on what is left, with the same
+        arithmetic as the per-pair form.
         """
         from scipy.spatial import cKDTree
 
         cfg, g = self.config, self.gripper
         half = g.pad_size / 2
         lo, hi = cfg.collision_margin, cfg.clearance + g.pad_thickness
-        ok = np.ones(len(p1), dtype=bool)
-        if len(p1) == 0:
+        n_pairs = len(i)
+        ok = np.ones(n_pairs, dtype=bool)
+        if n_pairs == 0:
             return ok
-        tree = cKDTree(pts)
+        slack = 1e-9
         reach = math.hypot(hi, half * math.sqrt(2))
         k = min(len(pts), 128)  # ~ the points of 3 mm voxels within reach on a flat surface
-        for contact, sign in ((p1, -1.0), (p2, 1.0)):
-            dist, idx = tree.query(contact, k=k, distance_upper_bound=reach)
-            valid = np.isfinite(dist.reshape(len(contact), -1))
-            idx = np.where(valid, idx.reshape(len(contact), -1), 0)
-            rel = pts[idx] - contact[:, None, :]  # (P, k, 3)
-            s = sign * np.einsum("pkj,pj->pk", rel, u)  # distance outwards, beyond the contact
-            lateral2 = np.einsum("pkj,pkj->pk", rel, rel) - s * s
-            blocked = valid & (s > lo) & (s < hi) & (lateral2 < half * half)
-            ok &= ~blocked.any(axis=1)
+        radius = math.hypot(hi, half) * (1 + slack)  # blocked: lateral < half and s < hi
+        contacts, inverse = np.unique(np.r_[i, j], return_inverse=True)
+        tree = cKDTree(pts)
+        near = cKDTree(pts[contacts]).sparse_distance_matrix(tree, radius, output_type="ndarray")
+        owner, nbr = near["i"], near["j"]
+        count = np.bincount(owner, minlength=len(contacts))
+        crowded = np.nonzero(count > k)[0]
+        if len(crowded):  # the old rule: the k nearest within reach
+            keep = ~np.isin(owner, crowded)
+            owner, nbr = owner[keep], nbr[keep]
+            dist, idx = tree.query(pts[contacts[crowded]], k=k, distance_upper_bound=reach)
+            valid = np.isfinite(dist.reshape(len(crowded), -1))
+            rows, cols = np.nonzero(valid)
+            owner = np.r_[owner, crowded[rows]]
+            nbr = np.r_[nbr, idx.reshape(len(crowded), -1)[rows, cols]]
+        c = contacts[owner]
+        rel = pts[nbr] - pts[c]
+        rel2 = np.einsum("ij,ij->i", rel, rel)
+        h = np.abs(np.einsum("ij,ij->i", rel, nrm[c]))
+        tangential = np.sqrt(np.maximum(rel2 - h * h, 0.0))
+        sin_cone = math.sin(math.radians(cfg.friction_cone_deg)) + 1e-6
+        most = (h + sin_cone * tangential) * (1 + slack) + slack * 1e-3  # bound on s for every pair at c
+        need = np.maximum(lo, np.sqrt(np.maximum(rel2 - half * half, 0.0)))
+        keep = (most > need) & (rel2 < radius * radius)
+        owner, rel, rel2 = owner[keep], rel[keep], rel2[keep]
+        for side, sign in ((inverse[:n_pairs], -1.0), (inverse[n_pairs:], 1.0)):
+            # every (neighbour entry, pair at the entry's contact), the entry's copies in a run
+            by_contact = np.argsort(side, kind="stable")
+            first = np.r_[0, np.cumsum(np.bincount(side, minlength=len(contacts)))]
+            length = (first[1:] - first[:-1])[owner]
+            offset = np.arange(int(length.sum())) - np.repeat(np.cumsum(length) - length, length)
+            pair = by_contact[np.repeat(first[owner], length) + offset]
+            s = sign * np.einsum("ij,ij->i", np.repeat(rel, length, axis=0), u[pair])  # distance outwards
+            lateral2 = np.repeat(rel2, length) - s * s
+            blocked = (s > lo) & (s < hi) & (lateral2 < half * half)
+            ok[pair[blocked]] = False
         return ok
 
     def _candidates(self, prepared: PreparedCloud, rng: np.random.Generator) -> Candidates:
@@ -207,12 +248,11 @@ class AntipodalPlanner(PlannerBase):
         s_idx = np.repeat(s_idx, len(depths))
         k_idx = np.repeat(k_idx, len(depths))
         depth = np.tile(depths, len(s_idx) // len(depths))
-        rot = frames.rotations(s_idx, k_idx)
-        tcp = centre[s_idx] + depth[:, None] * rot[:, :, 2]
         opening = np.minimum(width[s_idx] + 2 * cfg.clearance, self.gripper.max_opening)
-        terms = {
+        cands = Candidates(frames, s_idx, k_idx, centre[s_idx], opening, width[s_idx], depth, {})
+        cands.terms = {
             "antipodality": antipodality[s_idx],
             "centering": prepared.centering(centre)[s_idx],
-            "top_down": np.maximum(0.0, -rot[:, 2, 2]),
+            "top_down": np.maximum(0.0, -cands.world_z[:, 2]),
         }
-        return Candidates(rot, tcp, opening, width[s_idx], depth, terms)
+        return cands

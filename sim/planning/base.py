@@ -293,6 +293,13 @@ class ApproachFrames:
         """(S, K) world-z component of each approach direction."""
         return self.cos[None] * self.u[:, None, 2] + self.sin[None] * self.v[:, None, 2]
 
+    def world_z(self, s: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """(M, 3): the last row of :meth:`rotations` ``(s, k)`` (world z of the hand's x, y and approach axes),
+        computed alone, with the same arithmetic (so the values are identical)."""
+        c, sn = self.cos[k], self.sin[k]
+        uz, vz = self.u[s, 2], self.v[s, 2]
+        return np.stack([self.x[s, 2], sn * uz - c * vz, c * uz + sn * vz], axis=-1)
+
     def rotations(self, s: np.ndarray, k: np.ndarray) -> np.ndarray:
         """Rotations (M, 3, 3) (columns: x, y, approach) of the (seed ``s``, approach ``k``) pairs."""
         c, sn = self.cos[k][:, None], self.sin[k][:, None]
@@ -304,12 +311,22 @@ class ApproachFrames:
 
 @dataclass
 class Candidates:
-    """Flat arrays of M candidate grasps (world frame, metres) and their pre-check score terms."""
+    """M candidate grasps (world frame, metres) and their pre-check score terms.
 
-    rotation: np.ndarray
-    """(M, 3, 3)."""
-    tcp: np.ndarray
-    """(M, 3)."""
+    A candidate is a (closing axis ``axis``, approach ``approach``) pair of ``frames``, a grasp centre and a
+    TCP depth past it. Rotations and TCPs are built only for the candidates that get collision-checked
+    (:meth:`rotation`, :meth:`tcp`): a call proposes ~20 000 and checks a few hundred. What the table test
+    and the ranking need of all of them is kept: ``world_z`` (the rotations' last rows) and ``tcp_z``.
+    """
+
+    frames: ApproachFrames | None
+    """The closing axes and approaches (None when M = 0)."""
+    axis: np.ndarray
+    """(M,) int: row of ``frames`` (closing axis)."""
+    approach: np.ndarray
+    """(M,) int: approach about it."""
+    centre: np.ndarray
+    """(M, 3) grasp centre."""
     opening: np.ndarray
     """(M,) pre-grasp pad distance."""
     contact_width: np.ndarray
@@ -318,14 +335,36 @@ class Candidates:
     """(M,) TCP offset past the grasp centre."""
     terms: dict[str, np.ndarray]
     """Score terms in [0, 1] known before the collision check, each (M,)."""
+    world_z: np.ndarray = None  # type: ignore[assignment]
+    """(M, 3) world z of the hand's x, y and approach axes (set from ``frames``)."""
+    tcp_z: np.ndarray = None  # type: ignore[assignment]
+    """(M,) world z of the TCP."""
+
+    def __post_init__(self) -> None:
+        if self.world_z is None:
+            if self.frames is None:
+                self.world_z = np.zeros((0, 3))
+            else:
+                self.world_z = self.frames.world_z(self.axis, self.approach)
+        if self.tcp_z is None:
+            self.tcp_z = self.centre[:, 2] + self.depth * self.world_z[:, 2]
 
     @staticmethod
     def empty() -> Candidates:
         z = np.zeros(0)
-        return Candidates(np.zeros((0, 3, 3)), np.zeros((0, 3)), z, z, z, {})
+        i = np.zeros(0, dtype=np.int64)
+        return Candidates(None, i, i, np.zeros((0, 3)), z, z, z, {})
 
     def __len__(self) -> int:
-        return len(self.tcp)
+        return len(self.depth)
+
+    def rotation(self, c: np.ndarray) -> np.ndarray:
+        """(len(c), 3, 3) rotations of candidates ``c`` (hand axes as columns)."""
+        return self.frames.rotations(self.axis[c], self.approach[c])
+
+    def tcp(self, c: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        """(len(c), 3) TCPs of candidates ``c``, given their ``rotation(c)``."""
+        return self.centre[c] + self.depth[c][:, None] * rotation[:, :, 2]
 
 
 def rank_candidates(cands: Candidates, prepared: PreparedCloud, hand: HandModel, weights: dict[str, float],
@@ -333,8 +372,8 @@ def rank_candidates(cands: Candidates, prepared: PreparedCloud, hand: HandModel,
     """Check and rank candidates (see the module docstring); best first, at most ``max_grasps``."""
     if len(cands) == 0:
         return []
-    ok = cands.rotation[:, 2, 2] <= config.max_approach_z + 1e-12
-    ok &= hand.table_clear(cands.rotation, cands.tcp, cands.opening, table_height)
+    ok = cands.world_z[:, 2] <= config.max_approach_z + 1e-12
+    ok &= hand.table_clear_z(cands.world_z, cands.tcp_z, cands.opening, table_height)
     idx = np.nonzero(ok)[0]
     if len(idx) == 0:
         return []
@@ -354,8 +393,8 @@ def rank_candidates(cands: Candidates, prepared: PreparedCloud, hand: HandModel,
             break  # no unchecked candidate can enter the best k
         pos = order[s:s + config.chunk_size]
         c = idx[pos]
-        free, support, cover = hand.check_cloud(prepared.obstacles, cands.rotation[c], cands.tcp[c],
-                                                cands.opening[c],
+        rot = cands.rotation(c)
+        free, support, cover = hand.check_cloud(prepared.obstacles, rot, cands.tcp(c, rot), cands.opening[c],
                                                 chunk=config.chunk_size)
         good = free & (support >= config.min_support)
         if not good.any():
@@ -373,12 +412,14 @@ def rank_candidates(cands: Candidates, prepared: PreparedCloud, hand: HandModel,
     support = np.concatenate(kept_support)
     cover = np.concatenate(kept_cover)
     rank = np.lexsort((pos, -score))[:k]  # score descending, ties in checking order
+    chosen = idx[pos[rank]]
+    rotation = cands.rotation(chosen)
+    tcp = cands.tcp(chosen, rotation)
     grasps = []
-    for r in rank:
-        c = idx[pos[r]]
+    for n, (r, c) in enumerate(zip(rank, chosen, strict=True)):
         details = {name: float(cands.terms[name][c]) for name in weights}
         details.update(support=float(cover[r]), support_points=float(support[r]), depth=float(cands.depth[c]),
                        opening=float(cands.opening[c]))
-        grasps.append(Grasp(cands.tcp[c], cands.rotation[c], float(cands.opening[c]), float(score[r]),
+        grasps.append(Grasp(tcp[n], rotation[n], float(cands.opening[c]), float(score[r]),
                             float(cands.contact_width[c]), planner, details))
     return grasps

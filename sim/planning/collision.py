@@ -124,11 +124,28 @@ class HandModel:
         ``rotation`` (M, 3, 3), ``tcp`` (M, 3), ``opening`` (M,). A box's lowest corner takes, on
         each hand axis, the end whose world z is lower, so its height is a sum of per-axis minima.
         """
-        boxes = self.boxes(opening)
-        origin_z = tcp[:, 2] - self.tcp_offset * rotation[:, 2, 2]
-        rz = rotation[:, 2, :]  # world z of each hand axis, (M, 3)
-        ends = boxes * rz[:, None, None, :]  # (M, B, 2, 3)
-        lowest = origin_z[:, None] + ends.min(axis=2).sum(axis=2)  # (M, B)
+        return self.table_clear_z(rotation[:, 2, :], tcp[:, 2], opening, table_height)
+
+    def table_clear_z(self, world_z: np.ndarray, tcp_z: np.ndarray, opening: np.ndarray,
+                      table_height: float) -> np.ndarray:
+        """:meth:`table_clear` from what it needs of the poses: ``world_z`` (M, 3), the rotations' last
+        rows (world z of the hand's x, y and approach axes), and ``tcp_z`` (M,), the TCPs' heights.
+
+        Per box and hand axis, ``min(lo * r, hi * r)`` on (M,) arrays (the box ends ``lo``, ``hi`` at each
+        candidate's opening, r the axis' world z), summed over the axes as an (M, boxes, 3) array.
+        """
+        w = np.minimum(np.asarray(opening, dtype=np.float64), self.gripper.max_opening)
+        world_z = np.asarray(world_z, dtype=np.float64)
+        origin_z = tcp_z - self.tcp_offset * world_z[:, 2]
+        base, rate = self._swept, self._rate
+        ends = np.empty((len(w), len(base), 3))
+        for b in range(len(base)):
+            for a in range(3):
+                r = world_z[:, a]
+                lo = (base[b, 0, a] + rate[b, 0, a] * w) * r
+                hi = (base[b, 1, a] + rate[b, 1, a] * w) * r
+                np.minimum(lo, hi, out=ends[:, b, a])
+        lowest = origin_z[:, None] + ends.sum(axis=2)  # (M, B)
         return (lowest >= table_height + self.table_margin).all(axis=1)
 
     def check_cloud(self, points: np.ndarray, rotation: np.ndarray, tcp: np.ndarray, opening: np.ndarray,

@@ -8,6 +8,10 @@ import numpy as np
 
 from sim.camera import rotation_to_quat_wxyz
 
+_EYE = np.eye(3)
+_ORTHONORMAL_TOL = 1e-5 + 1e-5 * _EYE
+"""np.allclose's bound for ``r.T @ r`` against the identity: atol 1e-5 plus rtol 1e-5 times |identity|."""
+
 
 @dataclass(frozen=True)
 class Grasp:
@@ -37,7 +41,10 @@ class Grasp:
         r = np.asarray(self.rotation, dtype=np.float64).reshape(3, 3)
         if not (np.isfinite(p).all() and np.isfinite(r).all()):
             raise ValueError("grasp pose has non-finite values")
-        if not np.allclose(r.T @ r, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0:
+        # np.allclose(r.T @ r, I, atol=1e-5) and det(r) >= 0, without their overhead (a planner builds 20 per call)
+        gram = r.T @ r - _EYE
+        det = float(np.dot(r[0], np.cross(r[1], r[2])))
+        if not (np.abs(gram) <= _ORTHONORMAL_TOL).all() or det < 0:
             raise ValueError("grasp rotation must be a proper rotation matrix (orthonormal, det +1)")
         if not self.width > 0:
             raise ValueError(f"grasp width must be > 0 m, got {self.width}")

@@ -76,11 +76,12 @@ def orient_outward(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
     # Riemannian-graph weight 1 - |n_i . n_j| (Hoppe et al.), plus a cost for edges that run along
     # the normals rather than along the surface (from one side of a thin wall to the other); the
     # small constant keeps exactly parallel pairs as edges (a sparse graph drops explicit zeros)
+    n_rows, n_cols = normals[rows], normals[cols]  # gathered once (each is used twice)
     offset = points[cols] - points[rows]
     offset /= np.maximum(np.linalg.norm(offset, axis=1), 1e-12)[:, None]
-    across = np.maximum(np.abs(np.einsum("ij,ij->i", normals[rows], offset)),
-                        np.abs(np.einsum("ij,ij->i", normals[cols], offset)))
-    weight = 1.0 - np.abs(np.einsum("ij,ij->i", normals[rows], normals[cols])) + ACROSS_WEIGHT * across + 1e-6
+    across = np.maximum(np.abs(np.einsum("ij,ij->i", n_rows, offset)),
+                        np.abs(np.einsum("ij,ij->i", n_cols, offset)))
+    weight = 1.0 - np.abs(np.einsum("ij,ij->i", n_rows, n_cols)) + ACROSS_WEIGHT * across + 1e-6
     graph = coo_matrix((weight, (rows, cols)), shape=(n, n)).tocsr()
     tree = minimum_spanning_tree(graph)
     n_parts, label = connected_components(tree, directed=False)

@@ -89,13 +89,14 @@ class OneSidedPlanner(PlannerBase):
         return {"alignment": cfg.w_alignment, "centering": cfg.w_centering, "top_down": cfg.w_top_down}
 
     def _axis_neighbourhoods(self, prepared: PreparedCloud, seeds: np.ndarray, frames: ApproachFrames
-                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per seed, the points that can fall in one of its pad slabs, padded to (S, L).
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per seed, the points that can fall in one of its pad slabs, as a flat list grouped by seed.
 
         Those within ``max_opening`` of the seed along the closing axis and within the slab's reach
         of the axis (the pad square's corner at the deepest depth), by
-        :func:`sim.planning.base.seed_offsets`. Returns point indices, a validity mask and the
-        points' float32 coordinates x, u, v in the seed's (x, u, v) basis (origin at the seed).
+        :func:`sim.planning.base.seed_offsets`. Returns the seed (row of ``seeds``) and point index of
+        each entry, grouped by seed with the points in ascending index, and the points' float32
+        coordinates x, u, v in the seed's (x, u, v) basis (origin at the seed).
         """
         pts = prepared.points
         half_pad = self.gripper.pad_size / 2
@@ -107,20 +108,8 @@ class OneSidedPlanner(PlannerBase):
             cols.append(c)
             coords.append([qx[r, c], qu[r, c], qv[r, c]])
         row, col = np.concatenate(rows), np.concatenate(cols)
-        qx, qu, qv = (np.concatenate([c[a] for c in coords]) for a in range(3))
-        counts = np.bincount(row, minlength=len(seeds))
-        slot = np.arange(len(row)) - np.r_[0, np.cumsum(counts)[:-1]][row]
-        shape = (len(seeds), max(int(counts.max()), 1))
-        index = np.zeros(shape, dtype=np.int64)
-        mask = np.zeros(shape, dtype=bool)
-        index[row, slot] = col
-        mask[row, slot] = True
-        out = []
-        for values in (qx, qu, qv):
-            a = np.zeros(shape, dtype=np.float32)
-            a[row, slot] = values
-            out.append(a)
-        return index, mask, out[0], out[1], out[2]
+        qx, qu, qv = (np.concatenate([c[a] for c in coords]).astype(np.float32) for a in range(3))
+        return row, col, qx, qu, qv
 
     def _candidates(self, prepared: PreparedCloud, rng: np.random.Generator) -> Candidates:
         cfg, grip = self.config, self.gripper
@@ -131,38 +120,48 @@ class OneSidedPlanner(PlannerBase):
         s_idx, k_idx = np.nonzero(frames.approach_z() <= cfg.max_approach_z)  # F (seed, approach) pairs
         if len(s_idx) == 0:
             return Candidates.empty()
-        index, mask, qx, qu, qv = self._axis_neighbourhoods(prepared, seeds, frames)
-        # sort each seed's neighbours along x, so that a slab's extreme points are its first and
-        # last members (boolean argmax instead of masked float reductions per depth)
-        order = np.argsort(np.where(mask, qx, np.inf), axis=1, kind="stable")
-        index, mask, qx, qu, qv = (np.take_along_axis(a, order, axis=1) for a in (index, mask, qx, qu, qv))
-        # hand y and z of every neighbour for every (seed, approach) pair, (F, L)
-        c = frames.cos[k_idx].astype(np.float32)[:, None]
-        sn = frames.sin[k_idx].astype(np.float32)[:, None]
-        qu_f, qv_f = qu[s_idx], qv[s_idx]
+        row, col, qx, qu, qv = self._axis_neighbourhoods(prepared, seeds, frames)
+        # every (pair, neighbour of the pair's seed), pair-major, the neighbours in point order
+        per_seed = np.bincount(row, minlength=len(seeds))
+        first = np.r_[0, np.cumsum(per_seed)[:-1]]
+        length = per_seed[s_idx]
+        pair = np.repeat(np.arange(len(s_idx)), length)
+        entry = np.arange(len(pair)) + np.repeat(first[s_idx] - (np.cumsum(length) - length), length)
+        # hand y and z of each: the strip |y| < pad / 2, then the slab |z - depth| < pad / 2 (float32)
+        c = frames.cos[k_idx].astype(np.float32)
+        sn = frames.sin[k_idx].astype(np.float32)
         half_pad = np.float32(grip.pad_size / 2)
-        strip = mask[s_idx] & (np.abs(sn * qu_f - c * qv_f) < half_pad)
-        hz = c * qu_f + sn * qv_f
-        last = index.shape[1] - 1
-        rows = np.arange(len(s_idx))
+        strip = np.nonzero(np.abs(sn[pair] * qu[entry] - c[pair] * qv[entry]) < half_pad)[0]
+        pair, entry = pair[strip], entry[strip]
+        hz = c[pair] * qu[entry] + sn[pair] * qv[entry]
+        x_all = qx[entry]
         parts: list[tuple[np.ndarray, ...]] = []
         for depth in cfg.depths:
-            slab = strip & (np.abs(hz - np.float32(depth)) < half_pad)
-            count = slab.sum(axis=1)
-            near = slab.argmax(axis=1)  # first member
-            far = last - slab[:, ::-1].argmax(axis=1)  # last member
-            x0 = qx[s_idx, near].astype(np.float64)
-            x1 = qx[s_idx, far].astype(np.float64)
+            member = np.nonzero(np.abs(hz - np.float32(depth)) < half_pad)[0]
+            if len(member) == 0:
+                continue
+            m_pair, m_x = pair[member], x_all[member]
+            start = np.nonzero(np.r_[True, m_pair[1:] != m_pair[:-1]])[0]  # each pair's run of members
+            count = np.diff(np.r_[start, len(member)])
+            f = m_pair[start]
+            run = np.repeat(np.arange(len(start)), count)
+            # the slab's extreme points: the least x (ties: the lowest point index, i.e. its first member with
+            # that x) and the greatest x (ties: the highest point index, its last member with that x)
+            lowest = np.nonzero(m_x == np.minimum.reduceat(m_x, start)[run])[0]
+            near = member[lowest[np.r_[True, run[lowest][1:] != run[lowest][:-1]]]]
+            highest = np.nonzero(m_x == np.maximum.reduceat(m_x, start)[run])[0]
+            far = member[highest[np.r_[run[highest][1:] != run[highest][:-1], True]]]
+            x0 = x_all[near].astype(np.float64)
+            x1 = x_all[far].astype(np.float64)
             extent = x1 - x0
             ok = (count >= max(cfg.min_support, 1)) & (extent >= cfg.min_extent)
             ok &= extent <= grip.max_opening - 2 * cfg.min_clearance
-            f = rows[ok]
-            if len(f) == 0:
+            if not ok.any():
                 continue
-            near, far, x0, x1, extent = near[f], far[f], x0[f], x1[f], extent[f]
+            f, near, far, x0, x1, extent = f[ok], near[ok], far[ok], x0[ok], x1[ok], extent[ok]
             x_axis = frames.x[s_idx[f]]
-            n_near = nrm[index[s_idx[f], near]]
-            n_far = nrm[index[s_idx[f], far]]
+            n_near = nrm[col[entry[near]]]
+            n_far = nrm[col[entry[far]]]
             alignment = 0.5 * (np.maximum(0.0, -np.einsum("ij,ij->i", n_near, x_axis))
                                + np.maximum(0.0, np.einsum("ij,ij->i", n_far, x_axis)))
             centre = pts[seeds[s_idx[f]]] + (0.5 * (x0 + x1))[:, None] * x_axis
@@ -170,12 +169,11 @@ class OneSidedPlanner(PlannerBase):
         if not parts:
             return Candidates.empty()
         f, depth, extent, alignment, centre = (np.concatenate(col) for col in zip(*parts, strict=True))
-        rot = frames.rotations(s_idx[f], k_idx[f])
-        tcp = centre + depth[:, None] * rot[:, :, 2]
         if cfg.open_fully:
             opening = np.full(len(f), grip.max_opening)
         else:
             opening = np.minimum(extent + 2 * cfg.clearance, grip.max_opening)
-        terms = {"alignment": alignment, "centering": prepared.centering(centre),
-                 "top_down": np.maximum(0.0, -rot[:, 2, 2])}
-        return Candidates(rot, tcp, opening, extent, depth, terms)
+        cands = Candidates(frames, s_idx[f], k_idx[f], centre, opening, extent, depth, {})
+        cands.terms = {"alignment": alignment, "centering": prepared.centering(centre),
+                       "top_down": np.maximum(0.0, -cands.world_z[:, 2])}
+        return cands
