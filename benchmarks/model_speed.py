@@ -2,6 +2,7 @@
 
     python -m benchmarks.model_speed [--models hgacnet-cpu hgacnet xmfnet-cpu] [--threads N]
                                      [--infer-runs 7] [--train-steps 3] [--train-batch 8] [--json FILE]
+                                     [--compare-legacy]
 
 For every model and both image paths (``live``: the frozen Swin runs on the RGB batch; ``cached``: precomputed
 image tokens are passed instead, as a feature cache would):
@@ -15,21 +16,196 @@ image tokens are passed instead, as a feature cache would):
 Inputs are random (unit-ball partial and ground-truth clouds of 2048 points, uniform RGB); weights are random
 (the Swin's ``frozen-random`` fallback, which runs exactly like pretrained weights). The torch thread count
 and the load average before and after are printed with the table: the machine is shared, so check the load.
+
+``--compare-legacy``: the same measurements for the current code and for the pre-optimisation code paths
+(:func:`legacy_paths`, kept here verbatim as the reference), INTERLEAVED call by call on the same model, weights
+and inputs (the machine is noisy: medians of alternating calls are comparable, separate runs are not), with the
+largest difference between the two outputs. ``tests/test_model.py`` checks the same equivalence at tiny sizes.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
+from torch import Tensor
 
 DEFAULT_MODELS = ("hgacnet-cpu", "hgacnet", "xmfnet-cpu")
+
+
+# ----------------------------------------------------------------------------------- the pre-optimisation paths
+# Verbatim copies of the code before the CPU-latency work (issue 6), patched in by legacy_paths(): the reference
+# for tests/test_model.py's equivalence tests and for --compare-legacy. They use the same parameters (state dict
+# keys unchanged), so one model runs both ways.
+
+
+class _LegacyNeighbourMax(torch.autograd.Function):
+    """``out[b, m, c] = max_j x[b, idx[b, m, j], c]``; saves only the arg-max rows ``[B, M, C]`` for backward."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, idx: Tensor) -> Tensor:  # type: ignore[override]
+        from hgac.models.hga_encoder import gather_neighbours
+
+        out, arg = gather_neighbours(x, idx).max(dim=2)
+        ctx.save_for_backward(idx.gather(2, arg))  # source row of each maximum
+        ctx.n = x.shape[1]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
+        (src,) = ctx.saved_tensors
+        b, _, c = grad.shape
+        return grad.new_zeros(b, ctx.n, c).scatter_add_(1, src, grad), None
+
+
+def _legacy_knn_graph(xyz: Tensor, k: int) -> Tensor:
+    from hgac.ops import knn
+
+    with torch.no_grad():
+        _, idx = knn(xyz.detach(), xyz.detach(), k)
+    return idx
+
+
+def _legacy_group_stats(self, a: Tensor, nb: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+    from hgac.models.hga_encoder import gather_neighbours
+
+    bsz, n, c = a.shape
+    k = idx.shape[-1]
+    shift_a, shift_n = a.detach().mean(1, keepdim=True), nb.detach().mean(1, keepdim=True)  # for precision
+    a0, n0 = a - shift_a, nb - shift_n
+    deg = torch.zeros(bsz, n, dtype=a.dtype, device=a.device)
+    deg.scatter_add_(1, idx.reshape(bsz, -1), torch.ones(1, dtype=a.dtype, device=a.device).expand(bsz, n * k))
+    deg = deg.unsqueeze(-1)  # in-degree of every point in the kNN graph
+    s = gather_neighbours(n0, idx).sum(2)  # S_i
+    count = n * k
+    m1 = (k * a0.sum(1) + (deg * n0).sum(1)) / count  # [B, C] per-channel mean of the shifted responses
+    m2 = (k * a0.square().sum(1) + 2.0 * (a0 * s).sum(1) + (deg * n0.square()).sum(1)) / count
+    var_c = (m2 - m1.square()).clamp_min(0.0)
+    mean_c = m1 + (shift_a + shift_n).squeeze(1)
+    g = self.norm.num_groups
+    mean_c, var_c = mean_c.view(bsz, g, -1), var_c.view(bsz, g, -1)
+    mu = mean_c.mean(-1)
+    var = (var_c + (mean_c - mu.unsqueeze(-1)).square()).mean(-1)
+    return mu, var
+
+
+def _legacy_gd_forward(self, xyz: Tensor, feats: Tensor, idx: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    if idx is None:
+        idx = _legacy_knn_graph(xyz, self.k)
+    a, nb = self.edge_terms(xyz, feats)
+    mu, var = _legacy_group_stats(self, a, nb, idx)
+    per_group = self.out_dim // self.norm.num_groups
+    rstd = (var + self.norm.eps).rsqrt().repeat_interleave(per_group, dim=1)  # [B, C]
+    mu = mu.repeat_interleave(per_group, dim=1)
+    scale = self.norm.weight * rstd
+    shift = self.norm.bias - mu * scale
+    sign = torch.where(self.norm.weight.detach() < 0, -1.0, 1.0).to(a.dtype)  # max where gamma >= 0, else min
+    extreme = sign * _LegacyNeighbourMax.apply(nb * sign, idx)
+    out = F.leaky_relu(scale.unsqueeze(1) * (a + extreme) + shift.unsqueeze(1), self.slope)
+    return out, idx
+
+
+def _legacy_mscf_forward(self, global_feats, local_feats, image_tokens, global_index):
+    from hgac.models.mscf import MSCFOutput
+
+    g = self.psi_global(global_feats)
+    l = self.psi_local(local_feats) if self.psi_local is not None else None
+    img = None
+    if self.psi_image is not None:
+        if image_tokens is None or len(image_tokens) != len(self.psi_image):
+            raise ValueError(f"MSCF needs {len(self.psi_image)} image token set(s)")
+        img = torch.cat([psi(t) for psi, t in zip(self.psi_image, image_tokens, strict=True)], dim=1)
+    sets: dict[str, tuple[Tensor, str]] = {}  # name -> (tensor, scale: g | l | I)
+    if self.use_attention:
+        sets["gg"] = (self.attn_global_global(g), "g")
+        if l is not None:
+            sets["gl"] = (self.attn_global_local(g, l), "g")
+            sets["ll"] = (self.attn_local_local(l), "l")
+        if img is not None:
+            sets["Ig"] = (self.attn_image_global(g, img), "g")
+            if l is not None:
+                sets["Il"] = (self.attn_image_local(l, img), "l")
+    else:
+        sets["g"] = (g, "g")
+        if l is not None:
+            sets["l"] = (l, "l")
+        if img is not None:
+            sets["I"] = (img, "I")
+    ordered = [sets[n] for n in self.set_names]
+    if self.layout == "tokens":
+        fused = torch.cat([t for t, _ in ordered], dim=1)
+    else:
+        n_global = g.shape[1]
+        index = global_index.unsqueeze(-1).expand(-1, -1, self.latent_dim)
+        cols = []
+        for t, scale in ordered:
+            if scale == "l":
+                t = t.gather(1, index)  # the global points' own rows of the local set
+            elif scale == "I":
+                t = t.mean(dim=1, keepdim=True).expand(-1, n_global, -1)
+            cols.append(t)
+        fused = torch.cat(cols, dim=-1)
+    return MSCFOutput(fused, g, img)
+
+
+def _legacy_attention_forward(self, query: Tensor, context: Tensor | None = None) -> Tensor:
+    q = self.norm_q(query)
+    if self.cross:
+        if context is None:
+            raise ValueError("CrossAttention needs a context set")
+        kv = self.norm_context(context)
+    else:
+        kv = q
+    x = query + self.attn(q, kv, kv, need_weights=False)[0]
+    return x + self.ffn(self.norm_ffn(x))
+
+
+def _legacy_self_attention_forward(self, query: Tensor, context: Tensor | None = None) -> Tensor:
+    return _legacy_attention_forward(self, query)
+
+
+def _legacy_gad_score(self, feats: Tensor, idx: Tensor) -> Tensor:
+    from hgac.models.hga_encoder import gather_neighbours
+
+    w = self.score_conv.weight.flatten()  # [2C]: w_d on (f_j - f_i), w_c on f_i
+    w_d, w_c = w[: self.in_dim], w[self.in_dim :]
+    u = feats @ w_d  # [B, N]
+    v = feats @ (w_c - w_d) + self.score_conv.bias
+    return v + gather_neighbours(u.unsqueeze(-1), idx).squeeze(-1).amax(dim=-1)
+
+
+def _legacy_patches() -> list[tuple[object, str, object]]:
+    from hgac.models.hga_encoder import GraphAttentionDownsampling, GraphDescriptor
+    from hgac.models.mscf import MSCF, AttentionLayer, SelfAttention
+
+    return [(GraphDescriptor, "forward", _legacy_gd_forward), (MSCF, "forward", _legacy_mscf_forward),
+            (AttentionLayer, "forward", _legacy_attention_forward),
+            (SelfAttention, "forward", _legacy_self_attention_forward),
+            (GraphAttentionDownsampling, "score", _legacy_gad_score)]
+
+
+@contextlib.contextmanager
+def legacy_paths() -> Iterator[None]:
+    """Run the models with the pre-optimisation code paths inside the ``with`` block (class-level patches, so
+    every model instance is affected; not thread-safe). Same parameters, same outputs to float tolerance."""
+    patches = _legacy_patches()
+    saved = [(owner, name, owner.__dict__[name]) for owner, name, _ in patches]
+    try:
+        for owner, name, fn in patches:
+            setattr(owner, name, fn)
+        yield
+    finally:
+        for owner, name, fn in saved:
+            setattr(owner, name, fn)
 
 
 def _clouds(b: int, n: int, g: torch.Generator) -> torch.Tensor:
@@ -37,19 +213,31 @@ def _clouds(b: int, n: int, g: torch.Generator) -> torch.Tensor:
     return x / x.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
 
 
-def _timed(fn, warmup: int, runs: int) -> list[float]:
+def _timed(fns: dict[str, object], warmup: int, runs: int) -> dict[str, list[float]]:
+    """Seconds per call of each function, the functions called in turn (interleaved) ``runs`` times."""
     for _ in range(warmup):
-        fn()
-    times = []
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {key: [] for key in fns}
     for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
+        for key, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[key].append(time.perf_counter() - t0)
     return times
 
 
-def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, warmup: int) -> list[dict]:
-    """Rows (``live`` and ``cached`` image path) of one model."""
+def _variants(compare_legacy: bool) -> dict[str, object]:
+    """Code variants to time: the current code, and the legacy paths with ``--compare-legacy``."""
+    variants: dict[str, object] = {"current": contextlib.nullcontext}
+    if compare_legacy:
+        variants["legacy"] = legacy_paths
+    return variants
+
+
+def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, warmup: int,
+                compare_legacy: bool = False) -> list[dict]:
+    """Rows (``live`` and ``cached`` image path; per code variant with ``compare_legacy``) of one model."""
     from hgac.losses import total_loss
     from hgac.models import create_model
 
@@ -67,6 +255,7 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
     tokens1 = model.image_encoder.encode(rgb1) if uses_image else None
     tokensb = model.image_encoder.encode(rgbb) if uses_image else None
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    variants = _variants(compare_legacy)
 
     rows = []
     for path in ("live", "cached") if uses_image else ("none",):
@@ -78,38 +267,55 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
             return {"image_tokens": tokens1 if batch == 1 else tokensb}
 
         model.eval()
+        outputs = {}
+        for code, ctx in variants.items():
+            with ctx(), torch.inference_mode():
+                outputs[code] = model(p1, **image_args(1))["completion"]
+        max_diff = max((outputs[c] - outputs["current"]).abs().max().item() for c in outputs)
 
-        def infer() -> None:
-            with torch.inference_mode():
-                model(p1, **image_args(1))
+        def infer(ctx, path: str = path) -> None:
+            with ctx(), torch.inference_mode():
+                model(p1, **image_args(1, path))
 
-        infer_s = _timed(infer, warmup, infer_runs)
+        infer_s = _timed({code: (lambda c=ctx: infer(c)) for code, ctx in variants.items()}, warmup, infer_runs)
         model.train()
 
-        def step() -> None:
-            optimizer.zero_grad(set_to_none=True)
-            loss = total_loss(model(pb, **image_args(train_batch)), gtb, config)["loss"]
-            loss.backward()
-            optimizer.step()
+        def step(ctx, path: str = path) -> None:
+            with ctx():
+                optimizer.zero_grad(set_to_none=True)
+                loss = total_loss(model(pb, **image_args(train_batch, path)), gtb, config)["loss"]
+                loss.backward()
+                optimizer.step()
 
-        train_s = _timed(step, warmup, train_steps)
-        rows.append({
-            "model": name, "image": path, "trainable_params": counts["trainable"], "frozen_params": counts["frozen"],
-            "infer_b1_ms_median": 1e3 * statistics.median(infer_s), "infer_b1_ms_all": [1e3 * t for t in infer_s],
-            "train_batch": train_batch, "train_step_s_median": statistics.median(train_s),
-            "train_samples_per_s": train_batch / statistics.median(train_s), "train_step_s_all": train_s,
-        })
+        train_s = _timed({code: (lambda c=ctx: step(c)) for code, ctx in variants.items()}, warmup, train_steps)
+        for code in variants:
+            rows.append({
+                "model": name, "image": path, "code": code, "max_abs_diff_vs_current": max_diff if code != "current"
+                else 0.0, "trainable_params": counts["trainable"], "frozen_params": counts["frozen"],
+                "infer_b1_ms_median": 1e3 * statistics.median(infer_s[code]),
+                "infer_b1_ms_all": [1e3 * t for t in infer_s[code]],
+                "train_batch": train_batch, "train_step_s_median": statistics.median(train_s[code]),
+                "train_samples_per_s": train_batch / statistics.median(train_s[code]),
+                "train_step_s_all": train_s[code],
+            })
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
     b = rows[0]["train_batch"] if rows else 8
-    lines = [f"| model | image | trainable / frozen params (M) | inference b1 (ms, median) | "
-             f"training b{b} (samples/s) | training step (s, median) |", "|---|---|---|---|---|---|"]
+    compare = any(r.get("code", "current") != "current" for r in rows)
+    code_head, code_sep = ("code | ", "---|") if compare else ("", "")
+    lines = [f"| model | image | {code_head}trainable / frozen params (M) | inference b1 (ms, median) | "
+             f"training b{b} (samples/s) | training step (s, median) |", f"|---|---|{code_sep}---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['model']} | {r['image']} | {r['trainable_params'] / 1e6:.2f} / "
+        code = f"{r['code']} | " if compare else ""
+        lines.append(f"| {r['model']} | {r['image']} | {code}{r['trainable_params'] / 1e6:.2f} / "
                      f"{r['frozen_params'] / 1e6:.1f} | {r['infer_b1_ms_median']:.0f} | "
                      f"{r['train_samples_per_s']:.2f} | {r['train_step_s_median']:.2f} |")
+    if compare:
+        diffs = ", ".join(f"{r['model']} {r['image']} {r['max_abs_diff_vs_current']:.1e}" for r in rows
+                          if r["code"] != "current")
+        lines.append(f"\nlargest |completion(legacy) - completion(current)| at batch 1: {diffs}")
     return "\n".join(lines)
 
 
@@ -123,6 +329,8 @@ def main(argv=None) -> int:
     p.add_argument("--train-batch", type=int, default=8, help="training batch size")
     p.add_argument("--warmup", type=int, default=1, help="untimed calls / steps before timing")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
+    p.add_argument("--compare-legacy", action="store_true",
+                   help="also time the pre-optimisation code paths, interleaved with the current ones")
     a = p.parse_args(argv)
     if a.threads is not None:
         torch.set_num_threads(a.threads)
@@ -130,7 +338,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rows = []
     for name in a.models:
-        rows.extend(bench_model(name, a.infer_runs, a.train_steps, a.train_batch, a.warmup))
+        rows.extend(bench_model(name, a.infer_runs, a.train_steps, a.train_batch, a.warmup, a.compare_legacy))
         print(f"  {name}: done ({time.perf_counter() - t0:.0f} s)", flush=True)
     load_after = os.getloadavg()
     info = {"threads": torch.get_num_threads(), "torch": torch.__version__, "cpu_count": os.cpu_count(),

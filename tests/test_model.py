@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 
@@ -11,6 +12,7 @@ import torch.nn.functional as F
 from tiny_config import N_OUT, TINY, TINY_SWIN
 from torch import nn
 
+from benchmarks.model_speed import legacy_paths
 from hgac.losses import completion_loss, contrastive_loss, total_loss
 from hgac.models import (
     MSCF,
@@ -30,8 +32,8 @@ from hgac.models import (
     list_models,
     resample_partial,
 )
-from hgac.models.hga_encoder import knn_graph, neighbour_max
-from hgac.models.mscf import AttentionLayer
+from hgac.models.hga_encoder import knn_graph, neighbour_max, neighbour_sum_max
+from hgac.models.mscf import AttentionLayer, CrossAttention, SelfAttention
 from hgac.ops import chamfer_distance, farthest_point_sample
 
 pytestmark = pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
@@ -108,6 +110,34 @@ def test_neighbour_max_brute_force_and_grad():
     assert torch.autograd.gradcheck(lambda t: neighbour_max(t, idx), (x,))
 
 
+@pytest.mark.parametrize("block", [None, 5])  # default block, and many small blocks (ragged last one)
+def test_neighbour_sum_max_brute_force_and_grad(monkeypatch, block):
+    import hgac.models.hga_encoder as hga
+
+    if block is not None:
+        monkeypatch.setattr(hga, "_GATHER_BLOCK_ELEMS", block * 3 * 4)  # 5 rows of k=3 neighbours per block
+    x = torch.randn(2, 9, 4, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, 9, (2, 23, 3))
+    nbrs = torch.stack([x[b][idx[b]] for b in range(2)])
+    total, top = neighbour_sum_max(x, idx)
+    torch.testing.assert_close(total, nbrs.sum(2), rtol=0, atol=1e-12)
+    assert torch.equal(top, nbrs.amax(2))
+    assert torch.autograd.gradcheck(lambda t: neighbour_sum_max(t, idx), (x,))
+    w1, w2 = torch.randn_like(total), torch.randn_like(top)  # the same gradient as autograd through the gather
+    g_fast = torch.autograd.grad((total * w1).sum() + (top * w2).sum(), x)[0]
+    g_ref = torch.autograd.grad((nbrs.sum(2) * w1).sum() + (nbrs.amax(2) * w2).sum(), x)[0]
+    torch.testing.assert_close(g_fast, g_ref, rtol=1e-12, atol=1e-12)
+
+
+def test_neighbour_max_splits_gradient_among_exact_ties():
+    x = torch.tensor([[[1.0], [3.0], [3.0], [0.0]]], requires_grad=True)  # rows 1 and 2 tie at the maximum
+    out = neighbour_max(x, torch.tensor([[[0, 1, 2], [3, 0, 3], [1, 3, 1]]]))
+    assert out.flatten().tolist() == [3.0, 1.0, 3.0]
+    (g,) = torch.autograd.grad(out.sum(), x)
+    # 1st set: split between rows 1 and 2; 2nd: all to row 0; 3rd: row 1 listed twice, both halves to it
+    assert g.flatten().tolist() == [1.0, 1.5, 0.5, 0.0]
+
+
 def test_gad_keeps_exactly_the_top_scoring_points():
     torch.manual_seed(0)
     gad = GraphAttentionDownsampling(16, n_keep=10)
@@ -182,6 +212,20 @@ def test_mscf_layouts(layout, use_mscf):
     assert out.image_latent.shape == (2, 58, 16)
     has_attention = any(isinstance(x, (AttentionLayer, nn.MultiheadAttention)) for x in m.modules())
     assert has_attention == use_mscf
+
+
+@pytest.mark.parametrize("cls", [SelfAttention, CrossAttention])
+def test_attention_layer_rows_and_attend(cls):
+    torch.manual_seed(0)
+    layer = cls(16, 2).eval()
+    x, ctx = torch.randn(2, 40, 16), torch.randn(2, 25, 16)
+    rows = torch.stack([torch.randperm(40)[:12] for _ in range(2)])
+    full = layer(x, ctx)
+    ref = torch.stack([full[b, rows[b]] for b in range(2)])
+    torch.testing.assert_close(layer(x, ctx, rows=rows), ref)  # the rows of the full output, attending to all
+    q, kv = layer.norm_q(x), layer.norm_context(ctx) if layer.cross else layer.norm_q(x)
+    for context in (kv, q):  # cross and self (q is kv) projections of attend = nn.MultiheadAttention's forward
+        torch.testing.assert_close(layer.attend(q, context), layer.attn(q, context, context, need_weights=False)[0])
 
 
 def test_mscf_paper_token_count():
@@ -293,6 +337,40 @@ def test_frozen_swin_stays_frozen_and_in_eval():
     assert not any(x.training for x in enc.backbone.modules())
     assert m.point_encoder.training and m.decoder.training
     assert m.parameter_counts()["frozen"] == sum(p.numel() for p in enc.parameters())
+
+
+@pytest.mark.parametrize("name, overrides", [
+    ("hgacnet", {}), ("hgacnet", {"fusion": "channels"}), ("hgacnet-cpu", {}), ("hgacnet-no-local-cpu", {}),
+    ("hgacnet-no-mscf-cpu", {}), ("hgacnet-no-image-cpu", {}), ("xmfnet-cpu", {}),
+])
+def test_outputs_and_gradients_equal_the_legacy_paths(name, overrides):
+    """The CPU-latency rewrites (one gather for sum + max, knn_indices, query-row subsets in the channel layout,
+    attention through scaled_dot_product_attention) change no output beyond float rounding: compared with the
+    verbatim pre-rewrite code kept in benchmarks.model_speed.legacy_paths, on the same weights and inputs."""
+    m = tiny(name, **overrides)
+    partial, gt, rgb = cloud(), cloud(seed=9), image()
+    m.eval()
+    with torch.no_grad():
+        new = m(partial, rgb)
+        with legacy_paths():
+            old = m(partial, rgb)
+    assert new.keys() == old.keys()
+    for key in new:
+        torch.testing.assert_close(new[key], old[key], rtol=1e-5, atol=1e-6)
+    m.train()
+    grads = []
+    for ctx in (contextlib.nullcontext, legacy_paths):
+        m.zero_grad(set_to_none=True)
+        with ctx():
+            total_loss(m(partial, rgb), gt, m.config)["loss"].backward()
+        grads.append({n: p.grad for n, p in m.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    scale = max(g.abs().max() for g in grads[1].values())
+    for n in grads[1]:
+        torch.testing.assert_close(grads[0][n], grads[1][n], rtol=0, atol=1e-5 * float(scale), msg=n)
+    with legacy_paths():  # the context restores the current code
+        pass
+    assert "forward" in GraphDescriptor.__dict__ and GraphDescriptor.forward.__module__ == "hgac.models.hga_encoder"
 
 
 def test_xmfnet_baseline():

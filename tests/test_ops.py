@@ -18,6 +18,7 @@ from hgac.ops import (
     fps_numpy,
     gather_points,
     knn,
+    knn_indices,
     nearest_neighbor,
 )
 
@@ -104,6 +105,39 @@ def test_knn_float32_values_and_self_neighbour(device):
         assert torch.equal(d2[..., 0], torch.zeros_like(d2[..., 0]))
         ref = np.sort(np.stack([ref_dist2(x[i].cpu().numpy(), x[i].cpu().numpy()) for i in range(2)]), -1)
         np.testing.assert_allclose(d2.cpu().numpy(), ref[..., :8], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", ["torch", "kdtree", "auto"])
+def test_knn_indices_same_neighbour_sets_as_knn(device, backend):
+    if backend == "kdtree" and device != "cpu":
+        pytest.skip("kdtree is CPU only")
+    q = rand_cloud(11, 2, 300, 3, device=device)
+    r = rand_cloud(12, 2, 200, 3, device=device)
+    for query in (q, r):  # a separate query set, and self-neighbourhoods (DGCNN graphs)
+        idx = knn_indices(query, r, 9, chunk_size=64, backend=backend)
+        _, ref = knn(query, r, 9, backend=backend)
+        assert idx.shape == ref.shape and idx.dtype == torch.long and idx.device == query.device
+        assert torch.equal(idx.sort(-1).values, ref.sort(-1).values)
+    assert torch.equal(knn_indices(r, r, 1, backend=backend)[..., 0], torch.arange(200, device=device).expand(2, 200))
+
+
+def test_knn_indices_checks():
+    x = rand_cloud(13, 1, 20, 3)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        knn_indices(torch.full((1, 20, 3), float("nan")), x, 3)
+    bad = x.clone()
+    bad[0, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match="NaN or inf"):
+        knn_indices(bad, x, 3, backend="torch")
+    # check_finite=False: no scan (the caller vouches for finite input), the search runs on whatever it gets
+    assert knn_indices(bad, x, 3, backend="torch", check_finite=False).shape == (1, 20, 3)
+    with pytest.raises(ValueError, match="larger than the number of reference points"):
+        knn_indices(x, x, 21, check_finite=False)
+    with pytest.raises(ValueError, match=r"shape \[B, N, D\]"):
+        knn_indices(x[0], x, 3, check_finite=False)
+    with pytest.raises(ValueError, match="same batch size"):
+        knn_indices(x.expand(2, 20, 3), x, 3, check_finite=False)
 
 
 def test_knn_chunking_is_identical():

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hgac.ops import gather_points, knn
+from hgac.ops import gather_points, knn_indices
 
 from .config import HGACNetConfig
 
@@ -38,6 +38,7 @@ __all__ = [
     "gather_neighbours",
     "knn_graph",
     "neighbour_max",
+    "neighbour_sum_max",
 ]
 
 
@@ -50,10 +51,12 @@ class GroupNormLast(nn.GroupNorm):
 
 def knn_graph(xyz: Tensor, k: int) -> Tensor:
     """Indices ``[B, N, k]`` of the ``k`` nearest neighbours of every point of ``xyz`` ``[B, N, 3]`` among the same
-    cloud; each point is its own first neighbour (``hgac.ops.knn`` convention). No gradient."""
+    cloud; each point is its own first neighbour (``hgac.ops.knn`` convention). No gradient.
+
+    Only the neighbour set matters to its users (sums and maxima over the neighbours), so the indices come from
+    :func:`hgac.ops.knn_indices`, without ``knn``'s exact-distance recomputation and re-sort."""
     with torch.no_grad():
-        _, idx = knn(xyz.detach(), xyz.detach(), k)
-    return idx
+        return knn_indices(xyz.detach(), xyz.detach(), k, check_finite=False)
 
 
 class SharedMLP(nn.Module):
@@ -87,29 +90,67 @@ def gather_neighbours(x: Tensor, idx: Tensor) -> Tensor:
     return x.reshape(b * n, c).index_select(0, _flat_rows(idx, n)).view(*idx.shape, c)
 
 
-class _NeighbourMax(torch.autograd.Function):
-    """``out[b, m, c] = max_j x[b, idx[b, m, j], c]``; saves only the arg-max rows ``[B, M, C]`` for backward."""
+_GATHER_BLOCK_ELEMS = 2**18  # elements of one gathered block of neighbour rows (1 MiB of float32)
+
+
+class _NeighbourSumMax(torch.autograd.Function):
+    """``(sum_j x[b, idx[b, m, j]], max_j x[b, idx[b, m, j]])``, both ``[B, M, C]``, from ONE gather.
+
+    Saves only ``x``, ``idx`` and the maxima for backward (not the ``[B, M, k, C]`` gathered tensor, which the
+    backward gathers again). ``amax`` rather than ``max(dim)``: the arg-max indices cost ~7x the reduction on CPU,
+    and the backward finds the maximal rows by comparison instead. The forward gathers blocks of rows into one
+    reused ~1 MiB buffer (cache-resident) instead of materialising all ``M k`` rows: ~2x faster at 2048 points.
+    """
 
     @staticmethod
-    def forward(ctx, x: Tensor, idx: Tensor) -> Tensor:  # type: ignore[override]
-        out, arg = gather_neighbours(x, idx).max(dim=2)
-        ctx.save_for_backward(idx.gather(2, arg))  # source row of each maximum
-        ctx.n = x.shape[1]
-        return out
+    def forward(ctx, x: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:  # type: ignore[override]
+        b, n, c = x.shape
+        k = idx.shape[-1]
+        rows = b * idx.shape[1]
+        flat = _flat_rows(idx, n).view(rows, k)
+        src = x.reshape(b * n, c)
+        total, top = x.new_empty(rows, c), x.new_empty(rows, c)
+        block = max(1, _GATHER_BLOCK_ELEMS // (k * c))
+        buf = x.new_empty(min(block, rows) * k, c)
+        for i in range(0, rows, block):
+            sel = flat[i : i + block].reshape(-1)
+            nbrs = torch.index_select(src, 0, sel, out=buf[: sel.numel()]).view(-1, k, c)
+            torch.sum(nbrs, dim=1, out=total[i : i + block])
+            torch.amax(nbrs, dim=1, out=top[i : i + block])
+        total, top = total.view(b, -1, c), top.view(b, -1, c)
+        ctx.save_for_backward(x, idx, top)
+        return total, top
 
     @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
-        (src,) = ctx.saved_tensors
-        b, _, c = grad.shape
-        return grad.new_zeros(b, ctx.n, c).scatter_add_(1, src, grad), None
+    def backward(ctx, grad_sum: Tensor | None, grad_max: Tensor | None) -> tuple[Tensor | None, None]:  # type: ignore[override]
+        x, idx, top = ctx.saved_tensors
+        b, n, c = x.shape
+        grad = None
+        if grad_max is not None:  # to the maximal neighbour, split evenly among exact ties (as torch.amax does)
+            hit = gather_neighbours(x, idx) == top.unsqueeze(2)
+            share = grad_max / hit.sum(dim=2)
+            grad = torch.where(hit, share.unsqueeze(2), 0.0)
+        if grad_sum is not None:
+            grad = grad_sum.unsqueeze(2).expand(*idx.shape, c) if grad is None else grad + grad_sum.unsqueeze(2)
+        if grad is None:
+            return None, None
+        out = x.new_zeros(b * n, c).index_add_(0, _flat_rows(idx, n), grad.reshape(-1, c))
+        return out.view(b, n, c), None
+
+
+def neighbour_sum_max(x: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
+    """Channel-wise sum and max of ``x`` ``[B, N, C]`` over the neighbours ``idx`` ``[B, M, k]`` -> two ``[B, M, C]``.
+
+    Differentiable w.r.t. ``x``: the sum's gradient goes to every neighbour row, the max's to the maximal row
+    (split evenly among rows tied exactly at the maximum). The ``[B, M, k, C]`` gathered tensor lives only inside
+    the forward (and again inside the backward)."""
+    return _NeighbourSumMax.apply(x, idx)
 
 
 def neighbour_max(x: Tensor, idx: Tensor) -> Tensor:
-    """Channel-wise max of ``x`` ``[B, N, C]`` over the neighbours ``idx`` ``[B, M, k]`` -> ``[B, M, C]``.
-
-    Differentiable w.r.t. ``x`` (the gradient goes to the arg-max row, one of them at exact ties); the
-    ``[B, M, k, C]`` gathered tensor lives only inside the forward."""
-    return _NeighbourMax.apply(x, idx)
+    """Channel-wise max of ``x`` ``[B, N, C]`` over the neighbours ``idx`` ``[B, M, k]`` -> ``[B, M, C]``
+    (the max half of :func:`neighbour_sum_max`)."""
+    return neighbour_sum_max(x, idx)[1]
 
 
 class GraphDescriptor(nn.Module):
@@ -127,7 +168,7 @@ class GraphDescriptor(nn.Module):
       ``S_i = sum_{j in N(i)} n_j``, the in-degrees of the points, and the matching second moments);
     * GroupNorm (per channel an affine map with scale ``gamma_c / sigma_g``) and LeakyReLU are monotone, so the
       max over ``j`` of the activated responses is the activation of ``a_i + max_j n_j`` (``min_j`` where
-      ``gamma_c < 0``), computed by :func:`neighbour_max`.
+      ``gamma_c < 0``); :func:`neighbour_sum_max` gives that extreme and ``S_i`` from one gather.
 
     ``tests/test_model.py`` checks values and gradients against the brute-force pipeline on explicit edges.
 
@@ -149,21 +190,21 @@ class GraphDescriptor(nn.Module):
         pos = xyz @ w_p.t()
         return pos + feats @ w_c.t() + self.edge_conv.bias, feats @ w_n.t() - pos
 
-    def _group_stats(self, a: Tensor, nb: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
-        """Mean and variance ``[B, G]`` of the edge responses ``a_i + n_j`` over all ``N k`` edges and the group."""
-        bsz, n, c = a.shape
+    def _group_stats(self, a0: Tensor, n0: Tensor, s: Tensor, idx: Tensor, shift: Tensor) -> tuple[Tensor, Tensor]:
+        """Mean and variance ``[B, G]`` of the edge responses ``a_i + n_j`` over all ``N k`` edges and the group.
+
+        ``a0 = a - shift_a`` and ``n0 = n - shift_n`` are the terms shifted by their (detached) means, for
+        precision; ``s`` ``[B, N, C]`` is ``S_i = sum_{j in N(i)} n0_j``; ``shift = shift_a + shift_n``."""
+        bsz, n, _ = a0.shape
         k = idx.shape[-1]
-        shift_a, shift_n = a.detach().mean(1, keepdim=True), nb.detach().mean(1, keepdim=True)  # for precision
-        a0, n0 = a - shift_a, nb - shift_n
-        deg = torch.zeros(bsz, n, dtype=a.dtype, device=a.device)
-        deg.scatter_add_(1, idx.reshape(bsz, -1), torch.ones(1, dtype=a.dtype, device=a.device).expand(bsz, n * k))
+        deg = torch.zeros(bsz, n, dtype=a0.dtype, device=a0.device)
+        deg.scatter_add_(1, idx.reshape(bsz, -1), torch.ones(1, dtype=a0.dtype, device=a0.device).expand(bsz, n * k))
         deg = deg.unsqueeze(-1)  # in-degree of every point in the kNN graph
-        s = gather_neighbours(n0, idx).sum(2)  # S_i
         count = n * k
         m1 = (k * a0.sum(1) + (deg * n0).sum(1)) / count  # [B, C] per-channel mean of the shifted responses
         m2 = (k * a0.square().sum(1) + 2.0 * (a0 * s).sum(1) + (deg * n0.square()).sum(1)) / count
         var_c = (m2 - m1.square()).clamp_min(0.0)
-        mean_c = m1 + (shift_a + shift_n).squeeze(1)
+        mean_c = m1 + shift.squeeze(1)
         g = self.norm.num_groups
         mean_c, var_c = mean_c.view(bsz, g, -1), var_c.view(bsz, g, -1)
         mu = mean_c.mean(-1)
@@ -178,14 +219,19 @@ class GraphDescriptor(nn.Module):
         if idx is None:
             idx = knn_graph(xyz, self.k)
         a, nb = self.edge_terms(xyz, feats)
-        mu, var = self._group_stats(a, nb, idx)
+        shift_a, shift_n = a.detach().mean(1, keepdim=True), nb.detach().mean(1, keepdim=True)  # for precision
+        a0, n0 = a - shift_a, nb - shift_n
+        # one gather gives both S_i = sum_j n0_j (statistics) and the extreme n_j (max where gamma >= 0, else min):
+        # on sign * n0 (sign = +-1 per channel, exact) the sum is sign * S and the max is sign * extreme(n0)
+        sign = torch.where(self.norm.weight.detach() < 0, -1.0, 1.0).to(a.dtype)
+        s_signed, top_signed = neighbour_sum_max(n0 * sign, idx)
+        mu, var = self._group_stats(a0, n0, s_signed * sign, idx, shift_a + shift_n)
         per_group = self.out_dim // self.norm.num_groups
         rstd = (var + self.norm.eps).rsqrt().repeat_interleave(per_group, dim=1)  # [B, C]
         mu = mu.repeat_interleave(per_group, dim=1)
         scale = self.norm.weight * rstd
         shift = self.norm.bias - mu * scale
-        sign = torch.where(self.norm.weight.detach() < 0, -1.0, 1.0).to(a.dtype)  # max where gamma >= 0, else min
-        extreme = sign * neighbour_max(nb * sign, idx)
+        extreme = top_signed * sign + shift_n  # max_j n_j (gamma >= 0) or min_j n_j (gamma < 0)
         out = F.leaky_relu(scale.unsqueeze(1) * (a + extreme) + shift.unsqueeze(1), self.slope)
         return out, idx
 
@@ -223,7 +269,7 @@ class GraphAttentionDownsampling(nn.Module):
         w_d, w_c = w[: self.in_dim], w[self.in_dim :]
         u = feats @ w_d  # [B, N]
         v = feats @ (w_c - w_d) + self.score_conv.bias
-        return v + gather_neighbours(u.unsqueeze(-1), idx).squeeze(-1).amax(dim=-1)
+        return v + u.gather(1, idx.reshape(idx.shape[0], -1)).view_as(idx).amax(dim=-1)
 
     def forward(self, xyz: Tensor, feats: Tensor, idx: Tensor) -> GADOutput:
         """Args: ``xyz`` ``[B, N, 3]``, ``feats`` ``[B, N, C]``, kNN graph ``idx`` ``[B, N, k]``."""

@@ -22,7 +22,8 @@ Output layouts (``config.fusion``):
   GAD keeps points rather than creating them, so the 128 global points are a subset of the 512 local points and
   the encoder's ``global_index`` says which. (Pooling the local neighbourhood would be the alternative; the
   gather keeps each global point's own local-scale feature and costs nothing.) The decoder then sees 128 tokens
-  instead of 1408, ~10x cheaper (platform notes).
+  instead of 1408, ~10x cheaper (platform notes). As only those rows are used, ``F_ll`` and ``F_Il`` are computed
+  for the 128 global points' queries only (attending to all 512 local points): the same values, ~4x cheaper.
 
 Ablations: ``use_mscf=False`` = the projected sets ``F'_g, F'_l, F'_I`` concatenated without any attention (same
 layout rules; in the channel layout the image tokens, which have no point to sit at, enter as their mean
@@ -36,6 +37,7 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import HGACNetConfig
@@ -67,8 +69,11 @@ class LatentProjection(nn.Module):
 class AttentionLayer(nn.Module):
     """One pre-norm transformer layer: ``x = q + MHA(LN(q), LN(c), LN(c)); x = x + FFN(LN(x))``.
 
-    ``MHA`` is ``nn.MultiheadAttention`` (``softmax(Q K^T / sqrt(d_head)) V`` per head). Self-attention when
-    ``cross=False`` (the context is the query set itself), cross-attention to ``context`` otherwise.
+    ``MHA`` is ``nn.MultiheadAttention`` (``softmax(Q K^T / sqrt(d_head)) V`` per head), its parameters used
+    directly with ``F.scaled_dot_product_attention`` (:meth:`attend`: the same computation as the module's forward
+    without its per-call argument handling, which costs as much as the attention itself at these sizes on CPU).
+    Self-attention when ``cross=False`` (the context is the query set itself), cross-attention to ``context``
+    otherwise.
 
     Args:
         dim: token width ``D``; num_heads: heads (``D % num_heads == 0``); ffn_ratio: FFN hidden = ``ratio * D``;
@@ -86,17 +91,44 @@ class AttentionLayer(nn.Module):
         self.norm_ffn = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
-    def forward(self, query: Tensor, context: Tensor | None = None) -> Tensor:
-        """``query`` ``[B, T_q, D]``, ``context`` ``[B, T_c, D]`` (cross only) -> ``[B, T_q, D]``."""
-        q = self.norm_q(query)
-        if self.cross:
-            if context is None:
-                raise ValueError("CrossAttention needs a context set")
-            kv = self.norm_context(context)
+    def forward(self, query: Tensor, context: Tensor | None = None, rows: Tensor | None = None) -> Tensor:
+        """``query`` ``[B, T_q, D]``, ``context`` ``[B, T_c, D]`` (cross only) -> ``[B, T_q, D]``.
+
+        ``rows`` ``[B, R]`` (optional): compute only these query rows -> ``[B, R, D]``, equal to the full output
+        gathered at ``rows`` (every row of a layer is a function of its own query row and the whole context; a
+        self-attention layer still attends to ALL of ``query``)."""
+        if self.cross and context is None:
+            raise ValueError("CrossAttention needs a context set")
+        if rows is None:
+            q = self.norm_q(query)
+            kv = self.norm_context(context) if self.cross else q
         else:
-            kv = q
-        x = query + self.attn(q, kv, kv, need_weights=False)[0]
+            index = rows.unsqueeze(-1).expand(-1, -1, query.shape[-1])
+            if self.cross:
+                kv = self.norm_context(context)
+                q = self.norm_q(query.gather(1, index))
+            else:
+                kv = self.norm_q(query)
+                q = kv.gather(1, index)
+            query = query.gather(1, index)
+        x = query + self.attend(q, kv)
         return x + self.ffn(self.norm_ffn(x))
+
+    def attend(self, q: Tensor, kv: Tensor) -> Tensor:
+        """``self.attn(q, kv, kv, need_weights=False)[0]``: ``[B, T_q, D]`` queries, ``[B, T_c, D]`` keys = values."""
+        mha = self.attn
+        d, h = mha.embed_dim, mha.num_heads
+        w, bias = mha.in_proj_weight, mha.in_proj_bias
+        b, t_q, _ = q.shape
+        t_c = kv.shape[1]
+        if q is kv:  # self-attention: one projection for q, k and v
+            q_h, k_h, v_h = F.linear(q, w, bias).view(b, t_q, 3, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
+        else:
+            b_q, b_kv = (None, None) if bias is None else (bias[:d], bias[d:])
+            q_h = F.linear(q, w[:d], b_q).view(b, t_q, h, d // h).transpose(1, 2)
+            k_h, v_h = F.linear(kv, w[d:], b_kv).view(b, t_c, 2, h, d // h).permute(2, 0, 3, 1, 4).unbind(0)
+        out = F.scaled_dot_product_attention(q_h, k_h, v_h, dropout_p=mha.dropout if self.training else 0.0)
+        return mha.out_proj(out.transpose(1, 2).reshape(b, t_q, d))
 
 
 class SelfAttention(AttentionLayer):
@@ -105,8 +137,8 @@ class SelfAttention(AttentionLayer):
     def __init__(self, dim: int, num_heads: int, ffn_ratio: float = 2.0, dropout: float = 0.0) -> None:
         super().__init__(dim, num_heads, ffn_ratio, dropout, cross=False)
 
-    def forward(self, query: Tensor, context: Tensor | None = None) -> Tensor:
-        return super().forward(query)
+    def forward(self, query: Tensor, context: Tensor | None = None, rows: Tensor | None = None) -> Tensor:
+        return super().forward(query, rows=rows)
 
 
 class CrossAttention(AttentionLayer):
@@ -186,14 +218,17 @@ class MSCF(nn.Module):
             img = torch.cat([psi(t) for psi, t in zip(self.psi_image, image_tokens, strict=True)], dim=1)
         sets: dict[str, tuple[Tensor, str]] = {}  # name -> (tensor, scale: g | l | I)
         if self.use_attention:
+            # channel layout: of the 512-point sets only the global points' rows are used, so only those query
+            # rows are computed (same values, ~4x less work in F_ll and F_Il)
+            rows, scale = (global_index, "g") if self.layout == "channels" else (None, "l")
             sets["gg"] = (self.attn_global_global(g), "g")
             if l is not None:
                 sets["gl"] = (self.attn_global_local(g, l), "g")
-                sets["ll"] = (self.attn_local_local(l), "l")
+                sets["ll"] = (self.attn_local_local(l, rows=rows), scale)
             if img is not None:
                 sets["Ig"] = (self.attn_image_global(g, img), "g")
                 if l is not None:
-                    sets["Il"] = (self.attn_image_local(l, img), "l")
+                    sets["Il"] = (self.attn_image_local(l, img, rows=rows), scale)
         else:
             sets["g"] = (g, "g")
             if l is not None:

@@ -1,7 +1,7 @@
 """Geometry ops on batched point clouds: FPS, gathering, k-NN, Chamfer distance and F-score."""
 
 from .chamfer import chamfer_distance, f_score
-from .knn import check_points, knn, nearest_neighbor
+from .knn import check_points, knn, knn_indices, nearest_neighbor
 from .sampling import farthest_point_sample, fps_numpy, gather_points
 
 __all__ = [
@@ -12,5 +12,6 @@ __all__ = [
     "fps_numpy",
     "gather_points",
     "knn",
+    "knn_indices",
     "nearest_neighbor",
 ]

@@ -18,6 +18,10 @@ Whatever the backend, the returned distances are recomputed exactly from the cho
 gradients (the index choice itself is piecewise constant and carries no gradient). The two backends
 therefore agree to float tolerance; they can only differ in *which* index is returned when two candidates
 are at (numerically) the same distance.
+
+:func:`knn_indices` returns the indices alone, ordered by the backend's own distances, without that gather
+and re-sort: for callers that use the neighbour SET only (graph descriptors, edge pooling), where it saves
+the recomputation (~20% of a ``knn`` call on 2048 points) at batch 1 on CPU.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ try:  # scipy is a hard dependency of the package, but keep the torch path usabl
 except ImportError:  # pragma: no cover - exercised only without scipy
     _cKDTree = None
 
-__all__ = ["knn", "nearest_neighbor", "check_points"]
+__all__ = ["knn", "knn_indices", "nearest_neighbor", "check_points"]
 
 _BACKENDS = ("auto", "torch", "kdtree")
 # Upper bound on the number of elements of one [B, chunk, N] distance block of the torch backend
@@ -75,6 +79,14 @@ def check_points(x: object, name: str, dim: int | None = 3) -> Tensor:
 def _check_pair(query: Tensor, ref: Tensor, dim: int | None) -> None:
     check_points(query, "query", dim)
     check_points(ref, "ref", dim)
+    _check_shapes(query, ref)
+
+
+def _check_shapes(query: Tensor, ref: Tensor) -> None:
+    for name, x in (("query", query), ("ref", ref)):
+        if not isinstance(x, Tensor) or x.ndim != 3 or 0 in x.shape or not x.is_floating_point():
+            what = f"shape {tuple(x.shape)} {x.dtype}" if isinstance(x, Tensor) else type(x).__name__
+            raise ValueError(f"{name} must be a floating-point tensor of shape [B, N, D], got {what}")
     if query.shape[0] != ref.shape[0]:
         raise ValueError(
             f"query and ref must have the same batch size, got {query.shape[0]} and {ref.shape[0]}"
@@ -192,7 +204,35 @@ def knn(
     Raises:
         ValueError: on bad shapes, empty or non-finite clouds, ``k < 1`` or ``k > N``, unknown backend.
     """
-    _check_pair(query, ref, None)
+    idx = knn_indices(query, ref, k, chunk_size=chunk_size, backend=backend)
+    dist2 = _gather_dist2(query, ref, idx)
+    if k > 1:  # the exact distances may reorder near-ties of the search; keep them ascending
+        dist2, order = dist2.sort(dim=-1, stable=True)
+        idx = idx.gather(-1, order)
+    return dist2, idx
+
+
+def knn_indices(
+    query: Tensor,
+    ref: Tensor,
+    k: int,
+    chunk_size: int = 1024,
+    backend: str = "auto",
+    check_finite: bool = True,
+) -> Tensor:
+    """Indices ``[B, M, k]`` (``int64``) of the ``k`` nearest neighbours in ``ref`` of every ``query`` point.
+
+    The search of :func:`knn` without its exact distance recomputation: no distances, no gradient, and the
+    neighbours come in the order of the backend's own distances (float64 cKDTree distances, or the torch
+    backend's matmul expansion), so near-ties may be ordered differently from :func:`knn`'s output while the
+    neighbour sets agree (up to which of several equidistant candidates is taken). Same arguments and errors
+    as :func:`knn`; ``check_finite=False`` skips the NaN/inf scan of both clouds (shapes are still checked),
+    for callers that validated them already.
+    """
+    if check_finite:
+        _check_pair(query, ref, None)
+    else:
+        _check_shapes(query, ref)
     n = ref.shape[1]
     if not isinstance(k, int) or isinstance(k, bool) or k < 1:
         raise ValueError(f"k must be a positive int, got {k!r}")
@@ -201,14 +241,8 @@ def knn(
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     if _resolve_backend(backend, query) == "kdtree":
-        idx = _indices_kdtree(query, ref, k)
-    else:
-        idx = _indices_torch(query, ref, k, chunk_size)
-    dist2 = _gather_dist2(query, ref, idx)
-    if k > 1:  # the exact distances may reorder near-ties of the search; keep them ascending
-        dist2, order = dist2.sort(dim=-1, stable=True)
-        idx = idx.gather(-1, order)
-    return dist2, idx
+        return _indices_kdtree(query, ref, k)
+    return _indices_torch(query, ref, k, chunk_size)
 
 
 def nearest_neighbor(
