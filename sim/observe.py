@@ -57,11 +57,13 @@ class Observation:
 
 
 def observe(scene: Scene, renderer: SceneRenderer, noise: DepthNoiseConfig | None = None,
-            rng: np.random.Generator | None = None, unoccluded_mask: np.ndarray | None = None) -> Observation:
+            rng: np.random.Generator | None = None, unoccluded_mask: np.ndarray | None = None,
+            depth_and_segmentation: tuple[np.ndarray, np.ndarray] | None = None) -> Observation:
     """Render the observer camera and back-project the target's pixels.
 
-    ``unoccluded_mask`` (target mask with occluders hidden) may be passed when the caller has
-    it already; otherwise it is rendered.
+    ``unoccluded_mask`` (target mask with occluders hidden) and ``depth_and_segmentation``
+    (noise-free, of :meth:`SceneRenderer.depth_and_segmentation`) may be passed when the caller
+    has them already for the scene's current state; otherwise they are rendered.
     """
     if noise is not None and rng is None:
         raise ValueError("a depth noise model needs an rng")
@@ -73,8 +75,7 @@ def observe(scene: Scene, renderer: SceneRenderer, noise: DepthNoiseConfig | Non
     T_wc = camera_to_world(scene.data.cam_xpos[scene.camera_id], scene.data.cam_xmat[scene.camera_id])
 
     rgb = renderer.rgb()
-    depth = renderer.depth()
-    seg = renderer.segmentation()
+    depth, seg = depth_and_segmentation if depth_and_segmentation is not None else renderer.depth_and_segmentation()
     if unoccluded_mask is None:
         has_occluder = bool((seg == LABEL_OCCLUDER).any())
         unoccluded_mask = renderer.segmentation(occluders=False) == LABEL_TARGET if has_occluder else None

@@ -3,11 +3,20 @@
 Headless machines need ``MUJOCO_GL=egl`` set before ``mujoco`` is first imported (the
 ``sim`` package sets it when it is unset). Observations are rendered without shadows: they
 cost ~90% of an RGB frame on a CPU renderer and carry no information the network needs.
+
+The renderer drives MuJoCo's low-level API (``mjv_updateScene``, ``mjr_render``,
+``mjr_readPixels``) itself, with two GL contexts: RGB in one with the model's multisampling
+(antialiased edges), depth and segmentation in one without it. MuJoCo draws depth and
+segmentation with multisampling off anyway, so the images are the same bytes as
+``mujoco.Renderer``'s, but not clearing and resolving a 4x buffer halves their cost on a CPU
+renderer; one pass also gives both (:meth:`SceneRenderer.depth_and_segmentation`), and a
+segmentation at a fraction of the resolution costs a fraction of a frame.
 """
 
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 import mujoco
@@ -57,21 +66,61 @@ class RenderConfig:
         return self.depth_size or self.rgb_size
 
 
+class _Context:
+    """One GL context and MuJoCo render context drawing into MuJoCo's offscreen buffer."""
+
+    def __init__(self, model: mujoco.MjModel, samples: int):
+        self.gl = mujoco.GLContext(model.vis.global_.offwidth, model.vis.global_.offheight)
+        self.gl.make_current()
+        saved = model.vis.quality.offsamples
+        model.vis.quality.offsamples = samples  # read once, when the context's buffers are made
+        try:
+            self.mjr = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        finally:
+            model.vis.quality.offsamples = saved
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.mjr)
+        self.mjr.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR  # as mujoco.Renderer: reversed z
+
+    def render(self, scene: mujoco.MjvScene, h: int, w: int, rgb: np.ndarray | None,
+               depth: np.ndarray | None) -> None:
+        """Draw ``scene`` in an (h, w) viewport and read it back (bottom row first, as GL stores it)."""
+        rect = mujoco.MjrRect(0, 0, w, h)
+        self.gl.make_current()
+        mujoco.mjr_render(rect, scene, self.mjr)
+        mujoco.mjr_readPixels(rgb, depth, rect, self.mjr)
+
+    def close(self) -> None:
+        self.gl.make_current()
+        self.mjr.free()
+        self.gl.free()
+
+
 class SceneRenderer:
-    """Renders a scene's observer camera. Holds one GL context per image size; ``close()`` frees them."""
+    """Renders a scene's observer camera. Holds two GL contexts; ``close()`` frees them."""
 
     def __init__(self, scene: Scene, config: RenderConfig = RenderConfig()):
         self.scene, self.config = scene, config
+        self._contexts: list[_Context] = []
         limit = scene.config.max_image_size
         for h, w in (config.rgb_size, config.depth_hw):
             if max(h, w) > limit:
                 raise ValueError(f"image size {(h, w)} exceeds the scene's framebuffer {limit}; "
                                  "raise SceneConfig.max_image_size")
         load_triton_before_gl()
-        self._rgb = mujoco.Renderer(scene.model, *config.rgb_size)
-        self._depth = (self._rgb if config.depth_hw == config.rgb_size
-                       else mujoco.Renderer(scene.model, *config.depth_hw))
         m = scene.model
+        try:
+            self._color = _Context(m, int(m.vis.quality.offsamples))
+            self._contexts.append(self._color)
+            self._ids = _Context(m, 0)
+            self._contexts.append(self._ids)
+        except Exception:
+            self.close()
+            raise
+        self._vscene = mujoco.MjvScene(m, maxgeom=10000)
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = m.camera(CAMERA_NAME).id
+        self._options = {occluders: self._option(occluders) for occluders in (True, False)}
         self._geom_label = np.full(m.ngeom, LABEL_BACKGROUND, dtype=np.int32)
         self._geom_label[m.geom("table").id] = LABEL_TABLE
         self._geom_label[list(scene.target_geoms)] = LABEL_TARGET
@@ -79,13 +128,26 @@ class SceneRenderer:
             self._geom_label[list(occ.geom_ids)] = LABEL_OCCLUDER
         if scene.gripper is not None:
             self._geom_label[list(scene.gripper.geoms)] = LABEL_GRIPPER
+        # depth buffer (reversed z, float32) to metres, with mujoco.Renderer's arithmetic
+        znear = np.float32(m.vis.map.znear * m.stat.extent)
+        zfar = np.float32(m.vis.map.zfar * m.stat.extent)
+        self._depth_c = np.float32(-0.5) * (-(zfar + znear) / (zfar - znear)) - np.float32(0.5)
+        self._depth_d = np.float32(-0.5) * (-(np.float32(2) * zfar * znear) / (zfar - znear))
+        self._znear, self._zfar = znear, zfar
         self.seconds = 0.0
         """Wall time spent rendering so far (for timing breakdowns; reset it freely)."""
+        self.passes: Counter[str] = Counter()
+        """Render passes so far by kind: ``rgb``, ``ids`` (depth and/or segmentation), ``ids/n`` (at 1/n)."""
 
     def close(self) -> None:
-        self._rgb.close()
-        if self._depth is not self._rgb:
-            self._depth.close()
+        while self._contexts:
+            self._contexts.pop().close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # at interpreter exit the GL library may be gone already
+            pass
 
     def __enter__(self):
         return self
@@ -101,46 +163,81 @@ class SceneRenderer:
         opt.geomgroup[OCCLUDER_GROUP] = int(occluders)
         return opt
 
-    def _update(self, r: mujoco.Renderer, occluders: bool) -> None:
-        r.update_scene(self.scene.data, camera=CAMERA_NAME, scene_option=self._option(occluders))
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.config.shadows)
+    def _update(self, occluders: bool, ids: bool) -> mujoco.MjvScene:
+        if not self._contexts:
+            raise RuntimeError("the renderer is closed")
+        s = self._vscene
+        mujoco.mjv_updateScene(self.scene.model, self.scene.data, self._options[occluders], None, self._camera,
+                               mujoco.mjtCatBit.mjCAT_ALL, s)
+        s.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.config.shadows)
+        s.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = int(ids)
+        s.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = int(ids)
+        return s
+
+    def _depth_size(self, downscale: int) -> tuple[int, int]:
+        h, w = self.config.depth_hw
+        if downscale < 1:
+            raise ValueError(f"downscale must be >= 1, got {downscale}")
+        return max(1, round(h / downscale)), max(1, round(w / downscale))
 
     def rgb(self, occluders: bool = True) -> np.ndarray:
         """(H, W, 3) uint8."""
         t0 = time.perf_counter()
-        self._update(self._rgb, occluders)
-        out = self._rgb.render().copy()
+        scene = self._update(occluders, ids=False)
+        h, w = self.config.rgb_size
+        buf = np.empty((h, w, 3), dtype=np.uint8)
+        self._color.render(scene, h, w, buf, None)
+        self.passes["rgb"] += 1
         self.seconds += time.perf_counter() - t0
-        return out
+        return buf[::-1].copy()
+
+    def _render_ids(self, occluders: bool, downscale: int, want_depth: bool):
+        t0 = time.perf_counter()
+        scene = self._update(occluders, ids=True)
+        h, w = self._depth_size(downscale)
+        ids = np.empty((h, w, 3), dtype=np.uint8)
+        zbuf = np.empty((h, w), dtype=np.float32) if want_depth else None
+        self._ids.render(scene, h, w, ids, zbuf)
+        self.passes["ids" if downscale == 1 else f"ids/{downscale}"] += 1
+        labels = self._labels(scene, ids[::-1])
+        depth = self._metric_depth(scene, zbuf[::-1]) if want_depth else None
+        self.seconds += time.perf_counter() - t0
+        return depth, labels
+
+    def _labels(self, scene: mujoco.MjvScene, ids: np.ndarray) -> np.ndarray:
+        """Body-level labels of an ID-colour image: colour ``segid + 1`` is geom ``segid`` of the scene."""
+        n = scene.ngeom
+        lut = np.full(n + 1, LABEL_BACKGROUND, dtype=np.int32)
+        for i in range(n):
+            g = scene.geoms[i]
+            if g.segid >= 0 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM and g.objid >= 0:
+                lut[g.segid + 1] = self._geom_label[g.objid]
+        if n + 1 <= 256:  # every colour has its green and blue bytes at 0
+            return lut[ids[..., 0]]
+        code = ids[..., 0].astype(np.int32) | (ids[..., 1].astype(np.int32) << 8) | (ids[..., 2].astype(np.int32) << 16)
+        return lut[code]
+
+    def _metric_depth(self, scene: mujoco.MjvScene, zbuf: np.ndarray) -> np.ndarray:
+        z = zbuf.astype(np.float64)  # float64 as mujoco.Renderer, then back to float32
+        if scene.camera[0].orthographic:
+            return (self._zfar - z * (self._zfar - self._znear)).astype(np.float32)
+        return (self._depth_d / (z + self._depth_c)).astype(np.float32)
 
     def depth(self, occluders: bool = True) -> np.ndarray:
         """(H, W) float32 distance along the optical axis, metres; background at the far plane."""
-        r = self._depth
-        t0 = time.perf_counter()
-        r.enable_depth_rendering()
-        try:
-            self._update(r, occluders)
-            return r.render().astype(np.float32)
-        finally:
-            r.disable_depth_rendering()
-            self.seconds += time.perf_counter() - t0
+        return self._render_ids(occluders, 1, want_depth=True)[0]
 
-    def segmentation(self, occluders: bool = True) -> np.ndarray:
-        """(H, W) int32 body-level labels: 0 background, 1 table, 2 target, 3 occluder, 4 gripper."""
-        r = self._depth
-        t0 = time.perf_counter()
-        r.enable_segmentation_rendering()
-        try:
-            self._update(r, occluders)
-            seg = r.render()
-        finally:
-            r.disable_segmentation_rendering()
-            self.seconds += time.perf_counter() - t0
-        ids, types = seg[..., 0], seg[..., 1]
-        is_geom = (types == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
-        labels = np.full(ids.shape, LABEL_BACKGROUND, dtype=np.int32)
-        labels[is_geom] = self._geom_label[ids[is_geom]]
-        return labels
+    def segmentation(self, occluders: bool = True, downscale: int = 1) -> np.ndarray:
+        """(H, W) int32 body-level labels: 0 background, 1 table, 2 target, 3 occluder, 4 gripper.
+
+        ``downscale`` n > 1 renders the same view at 1/n of the depth resolution (rounded), for
+        cheap estimates of what is visible: about n^2 times fewer pixels, a few ms a frame.
+        """
+        return self._render_ids(occluders, downscale, want_depth=False)[1]
+
+    def depth_and_segmentation(self, occluders: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`depth` and :meth:`segmentation` of one render pass (the cost of either alone)."""
+        return self._render_ids(occluders, 1, want_depth=True)
 
     def far_plane(self) -> float:
         m = self.scene.model
