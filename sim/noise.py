@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import maximum_filter, minimum_filter
 
 
 @dataclass(frozen=True)
@@ -36,22 +35,48 @@ class DepthNoiseConfig:
         return self.subpixel_px * np.square(z) / (self.focal_px * self.baseline_m)
 
 
+def _span3x3(a: np.ndarray) -> np.ndarray:
+    """Max minus min over each pixel's 3x3 neighbourhood, border pixels over the part inside the
+    image (``scipy.ndimage``'s 3x3 maximum/minimum filters, reflect mode, ~5x faster), as float64."""
+    hi, lo = (_filter3x3(a, op) for op in (np.maximum, np.minimum))
+    span = hi.astype(np.float64)
+    span -= lo  # in float64, as the difference of scipy's float64 filters
+    return span
+
+
+def _filter3x3(a: np.ndarray, op) -> np.ndarray:
+    rows = a.copy()
+    op(rows[1:], a[:-1], out=rows[1:])
+    op(rows[:-1], a[1:], out=rows[:-1])
+    out = rows.copy()
+    op(out[:, 1:], rows[:, :-1], out=out[:, 1:])
+    op(out[:, :-1], rows[:, 1:], out=out[:, :-1])
+    return out
+
+
 def apply_depth_noise(depth: np.ndarray, config: DepthNoiseConfig, rng: np.random.Generator,
                       far: float | None = None) -> np.ndarray:
     """Noisy copy of ``depth`` (H, W) metres; invalid pixels are 0. Pixels at ``far`` stay background."""
-    depth = np.asarray(depth, dtype=np.float64)
-    valid = depth > 0
+    depth = np.asarray(depth)
+    # the neighbourhood span needs no arithmetic before the subtraction: float32 input is filtered as is
+    span = _span3x3(depth if depth.dtype == np.float32 else depth.astype(np.float64))
+    z = depth.astype(np.float64)
+    valid = z > 0
     if far is not None:
-        valid &= depth < far * 0.999
-    noisy = depth + rng.standard_normal(depth.shape) * config.sigma(depth)
-    span = maximum_filter(depth, size=3) - minimum_filter(depth, size=3)
+        valid &= z < far * 0.999
+    noisy = rng.standard_normal(z.shape)
+    noisy *= config.sigma(z)
+    noisy += z
     edges = span > config.edge_threshold_m
-    drop = (edges & (rng.random(depth.shape) < config.edge_dropout_prob)) | (
-        rng.random(depth.shape) < config.random_dropout_prob
+    drop = (edges & (rng.random(z.shape) < config.edge_dropout_prob)) | (
+        rng.random(z.shape) < config.random_dropout_prob
     )
     if config.depth_unit_m > 0:
-        noisy = np.round(noisy / config.depth_unit_m) * config.depth_unit_m
-    out = np.where(valid & ~drop, noisy, 0.0)
-    if far is not None:
-        out = np.where(valid | (depth <= 0), out, depth)  # background stays at the far plane
-    return out.astype(np.float32)
+        noisy /= config.depth_unit_m
+        np.rint(noisy, out=noisy)
+        noisy *= config.depth_unit_m
+    out = noisy.astype(np.float32)
+    np.copyto(out, 0.0, where=~(valid & ~drop))
+    if far is not None:  # background stays at the far plane
+        np.copyto(out, z.astype(np.float32), where=~valid & ~(z <= 0))
+    return out

@@ -63,6 +63,46 @@ def test_depth_noise_quantises_and_keeps_background():
     assert out[0, 0] == 5.0
 
 
+def _reference_depth_noise(depth, config, rng, far=None):
+    """The noise model written out directly, with scipy's filters (what apply_depth_noise computes faster)."""
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    depth = np.asarray(depth, dtype=np.float64)
+    valid = depth > 0
+    if far is not None:
+        valid &= depth < far * 0.999
+    noisy = depth + rng.standard_normal(depth.shape) * config.sigma(depth)
+    edges = maximum_filter(depth, size=3) - minimum_filter(depth, size=3) > config.edge_threshold_m
+    drop = (edges & (rng.random(depth.shape) < config.edge_dropout_prob)) | (
+        rng.random(depth.shape) < config.random_dropout_prob)
+    if config.depth_unit_m > 0:
+        noisy = np.round(noisy / config.depth_unit_m) * config.depth_unit_m
+    out = np.where(valid & ~drop, noisy, 0.0)
+    if far is not None:
+        out = np.where(valid | (depth <= 0), out, depth)
+    return out.astype(np.float32)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_depth_noise_is_the_reference_model_bit_for_bit(dtype):
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.3, 1.2, size=(37, 53))
+    depth[rng.random(depth.shape) < 0.1] = 0.0  # no reading
+    depth[:5] = 5.0  # background at the far plane
+    depth[20:30, 10:25] = 0.4  # an object in front: edges on every side, some on the image border
+    depth[0, 0], depth[-1, -1] = 0.9, 0.1
+    for config in (DepthNoiseConfig(), DepthNoiseConfig(depth_unit_m=0.0, edge_threshold_m=0.05)):
+        for far in (None, 5.0):
+            for seed in range(3):
+                ref = _reference_depth_noise(depth.astype(dtype), config, np.random.default_rng(seed), far)
+                out = apply_depth_noise(depth.astype(dtype), config, np.random.default_rng(seed), far)
+                assert out.dtype == np.float32 and np.array_equal(out, ref), (config, far, seed)
+    for shape in ((1, 1), (1, 7), (6, 1), (2, 2)):  # degenerate images
+        d = rng.uniform(0.3, 1.0, size=shape).astype(dtype)
+        assert np.array_equal(apply_depth_noise(d, DepthNoiseConfig(), np.random.default_rng(0)),
+                              _reference_depth_noise(d, DepthNoiseConfig(), np.random.default_rng(0)))
+
+
 def test_object_crop_centres_the_mask_and_its_intrinsics_are_exact():
     K = intrinsics_from_fovy(45.0, 640, 480)
     image = np.zeros((480, 640, 3), dtype=np.uint8)
