@@ -374,6 +374,24 @@ def test_chamfer_bad_reduction():
         chamfer_distance(x, x, reduction="avg")
 
 
+def test_all_finite():
+    from hgac.ops import all_finite
+
+    x = torch.randn(3, 50, 3)
+    assert all_finite(x) and all_finite(torch.zeros(0, 3)) and all_finite(torch.arange(5))
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        y = x.clone()
+        y[1, 7, 2] = bad
+        assert not all_finite(y)
+    y = x.clone()
+    y[0, :2, 0] = torch.tensor([float("inf"), -float("inf")])  # the sum is NaN
+    assert not all_finite(y)
+    big = torch.full((4, 3), 3e38)  # finite values whose float32 sum overflows: still finite
+    assert all_finite(big)
+    assert all_finite(torch.full((10,), 60000.0, dtype=torch.float16))  # the float16 sum overflows, values do not
+    assert not all_finite(torch.tensor([1.0, float("nan")], dtype=torch.bfloat16))
+
+
 def test_check_points_returns_input():
     x = rand_cloud(52, 1, 4, 3)
     assert check_points(x, "x") is x

@@ -124,17 +124,31 @@ class _NeighbourSumMax(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_sum: Tensor | None, grad_max: Tensor | None) -> tuple[Tensor | None, None]:  # type: ignore[override]
         x, idx, top = ctx.saved_tensors
-        b, n, c = x.shape
-        grad = None
-        if grad_max is not None:  # to the maximal neighbour, split evenly among exact ties (as torch.amax does)
-            hit = gather_neighbours(x, idx) == top.unsqueeze(2)
-            share = grad_max / hit.sum(dim=2)
-            grad = torch.where(hit, share.unsqueeze(2), 0.0)
-        if grad_sum is not None:
-            grad = grad_sum.unsqueeze(2).expand(*idx.shape, c) if grad is None else grad + grad_sum.unsqueeze(2)
-        if grad is None:
+        if grad_sum is None and grad_max is None:
             return None, None
-        out = x.new_zeros(b * n, c).index_add_(0, _flat_rows(idx, n), grad.reshape(-1, c))
+        b, n, c = x.shape
+        k = idx.shape[-1]
+        rows = b * idx.shape[1]
+        flat = _flat_rows(idx, n).view(rows, k)
+        src = x.reshape(b * n, c)
+        top = top.reshape(rows, c)
+        g_sum = grad_sum.reshape(rows, c) if grad_sum is not None else None
+        g_max = grad_max.reshape(rows, c) if grad_max is not None else None
+        out = x.new_zeros(b * n, c)
+        block = max(1, _GATHER_BLOCK_ELEMS // (k * c))
+        buf = x.new_empty(min(block, rows) * k, c)
+        for i in range(0, rows, block):  # same blocks as the forward: the gathered rows stay cache-resident
+            sel = flat[i : i + block].reshape(-1)
+            if g_max is not None:  # to the maximal neighbour, split evenly among exact ties (as torch.amax does)
+                nbrs = torch.index_select(src, 0, sel, out=buf[: sel.numel()]).view(-1, k, c)
+                hit = nbrs == top[i : i + block].unsqueeze(1)
+                share = g_max[i : i + block] / hit.sum(dim=1)
+                grad = torch.mul(hit, share.unsqueeze(1), out=nbrs)  # reuses the block buffer
+                if g_sum is not None:
+                    grad += g_sum[i : i + block].unsqueeze(1)
+            else:
+                grad = g_sum[i : i + block].unsqueeze(1).expand(-1, k, c)
+            out.index_add_(0, sel, grad.reshape(-1, c))
         return out.view(b, n, c), None
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from hgac.ops import farthest_point_sample
+from hgac.ops import all_finite, farthest_point_sample
 
 from .config import HGACNetConfig
 from .decoder import AttentionDecoder
@@ -47,7 +47,7 @@ def resample_partial(points: Tensor | np.ndarray, n: int = 2048, generator: torc
         raise ValueError("points is empty (N = 0): a partial cloud needs at least one point to be resampled")
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")
-    if not bool(torch.isfinite(pts).all()):
+    if not all_finite(pts):
         raise ValueError("points contains NaN or inf values; expected finite coordinates")
     if n_in > n:
         return pts[farthest_point_sample(pts.unsqueeze(0), n)[0]]
@@ -92,7 +92,7 @@ class CompletionModel(nn.Module):
                 f"cloud to {n} points first with hgac.models.resample_partial (FPS if more, duplicates if fewer)")
         if not partial.dtype.is_floating_point:
             raise ValueError(f"expected {want}, got dtype {partial.dtype}")
-        if not bool(torch.isfinite(partial).all()):
+        if not all_finite(partial):
             raise ValueError(f"expected {want} with finite values, got NaN or inf")
         return partial.to(self._dtype())
 
@@ -107,7 +107,7 @@ class CompletionModel(nn.Module):
             raise ValueError(f"expected {want}, got dtype {rgb.dtype}{hint}")
         if tuple(rgb.shape) != (batch, 3, s, s):
             raise ValueError(f"expected {want}, got shape {tuple(rgb.shape)}")
-        if not bool(torch.isfinite(rgb).all()):
+        if not all_finite(rgb):
             raise ValueError(f"expected {want} with finite values, got NaN or inf")
         lo, hi = float(rgb.min()), float(rgb.max())
         if lo < -_RGB_TOLERANCE or hi > 1.0 + _RGB_TOLERANCE:
@@ -129,7 +129,7 @@ class CompletionModel(nn.Module):
         for t, (n, c) in zip(seq, shapes, strict=True):
             if tuple(t.shape) != (batch, n, c) or not t.dtype.is_floating_point:
                 raise ValueError(f"expected {want}, got {given}")
-            if not bool(torch.isfinite(t).all()):
+            if not all_finite(t):
                 raise ValueError(f"expected {want} with finite values, got NaN or inf")
         return tuple(t.to(self._dtype()) for t in seq)
 
