@@ -8,7 +8,8 @@ For every model and both image paths (``live``: the frozen Swin runs on the RGB 
 image tokens are passed instead, as a feature cache would):
 
 * **inference**: batch 1, eval mode, ``torch.inference_mode``; ``--warmup`` untimed calls, then the median of
-  ``--infer-runs`` timed calls (milliseconds);
+  ``--infer-runs`` timed calls (milliseconds of wall time, and of process CPU time, which sums the threads and
+  is less disturbed by other jobs on a shared machine);
 * **training**: batch ``--train-batch`` (8), train mode, forward + ``hgac.losses.total_loss`` (Chamfer + C-Loss
   where active) + backward + Adam step on the trainable parameters; ``--warmup`` untimed steps (they allocate the
   optimizer state), then ``--train-steps`` timed steps: samples/s = batch / median step time.
@@ -213,17 +214,19 @@ def _clouds(b: int, n: int, g: torch.Generator) -> torch.Tensor:
     return x / x.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
 
 
-def _timed(fns: dict[str, object], warmup: int, runs: int) -> dict[str, list[float]]:
-    """Seconds per call of each function, the functions called in turn (interleaved) ``runs`` times."""
+def _timed(fns: dict[str, object], warmup: int, runs: int) -> dict[str, tuple[list[float], list[float]]]:
+    """``(wall seconds, process CPU seconds)`` per call of each function, the functions called in turn
+    (interleaved) ``runs`` times. CPU time sums all threads; on a shared machine it is the steadier number."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
-    times: dict[str, list[float]] = {key: [] for key in fns}
+    times: dict[str, tuple[list[float], list[float]]] = {key: ([], []) for key in fns}
     for _ in range(runs):
         for key, fn in fns.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
-            times[key].append(time.perf_counter() - t0)
+            times[key][0].append(time.perf_counter() - t0)
+            times[key][1].append(time.process_time() - c0)
     return times
 
 
@@ -292,11 +295,12 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
             rows.append({
                 "model": name, "image": path, "code": code, "max_abs_diff_vs_current": max_diff if code != "current"
                 else 0.0, "trainable_params": counts["trainable"], "frozen_params": counts["frozen"],
-                "infer_b1_ms_median": 1e3 * statistics.median(infer_s[code]),
-                "infer_b1_ms_all": [1e3 * t for t in infer_s[code]],
-                "train_batch": train_batch, "train_step_s_median": statistics.median(train_s[code]),
-                "train_samples_per_s": train_batch / statistics.median(train_s[code]),
-                "train_step_s_all": train_s[code],
+                "infer_b1_ms_median": 1e3 * statistics.median(infer_s[code][0]),
+                "infer_b1_ms_all": [1e3 * t for t in infer_s[code][0]],
+                "infer_b1_cpu_ms_median": 1e3 * statistics.median(infer_s[code][1]),
+                "train_batch": train_batch, "train_step_s_median": statistics.median(train_s[code][0]),
+                "train_samples_per_s": train_batch / statistics.median(train_s[code][0]),
+                "train_step_s_all": train_s[code][0], "train_step_cpu_s_median": statistics.median(train_s[code][1]),
             })
     return rows
 
@@ -306,12 +310,14 @@ def format_table(rows: list[dict]) -> str:
     compare = any(r.get("code", "current") != "current" for r in rows)
     code_head, code_sep = ("code | ", "---|") if compare else ("", "")
     lines = [f"| model | image | {code_head}trainable / frozen params (M) | inference b1 (ms, median) | "
-             f"training b{b} (samples/s) | training step (s, median) |", f"|---|---|{code_sep}---|---|---|---|"]
+             f"inference b1 CPU time (ms, median) | training b{b} (samples/s) | training step (s, median) |",
+             f"|---|---|{code_sep}---|---|---|---|---|"]
     for r in rows:
         code = f"{r['code']} | " if compare else ""
         lines.append(f"| {r['model']} | {r['image']} | {code}{r['trainable_params'] / 1e6:.2f} / "
                      f"{r['frozen_params'] / 1e6:.1f} | {r['infer_b1_ms_median']:.0f} | "
-                     f"{r['train_samples_per_s']:.2f} | {r['train_step_s_median']:.2f} |")
+                     f"{r['infer_b1_cpu_ms_median']:.0f} | {r['train_samples_per_s']:.2f} | "
+                     f"{r['train_step_s_median']:.2f} |")
     if compare:
         diffs = ", ".join(f"{r['model']} {r['image']} {r['max_abs_diff_vs_current']:.1e}" for r in rows
                           if r["code"] != "current")
