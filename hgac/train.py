@@ -17,6 +17,11 @@ field, ``--lr-milestones`` for ``lr_milestones`` and so on). See ``docs/training
   with the optimizer, scheduler, RNG states and the position in the epoch, so ``--resume`` continues exactly;
   ``OUT/best.pt`` (lowest validation CD, weights only). The frozen image encoder is left out of both when it can
   be rebuilt (from the seed or the weights file).
+* Several processes: ``torchrun --nproc-per-node N -m hgac.train ...`` trains with DistributedDataParallel
+  (gloo on CPU, nccl on CUDA, one GPU per process); ``--batch-size`` stays the GLOBAL batch and the run gives
+  the single-process loss curve, validations and checkpoints up to float rounding (:mod:`hgac.distributed`).
+* ``--precision bf16``: the forward passes (training and validation) under bfloat16 autocast; weights, Adam
+  state, losses and the network-frame maps stay float32 (:mod:`hgac.precision`).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import random
 import sys
 import types
@@ -50,12 +56,14 @@ from hgac.checkpoint import (
     save_checkpoint,
 )
 from hgac.data.ycb_complete import OBJECT_SPLITS, YCBCompleteDataset
+from hgac.distributed import DistContext, global_batch_losses, init_distributed, shard, shard_sizes, wrap_model
 from hgac.features import CachedImageFeatures
 from hgac.io import atomic_write
 from hgac.losses import total_loss
 from hgac.models import HGACNetConfig, create_model, resample_partial, resolve_config
 from hgac.normalize import partial_frame
 from hgac.ops import chamfer_distance
+from hgac.precision import PRECISIONS, autocast, outputs_to_float32
 
 __all__ = [
     "LR_SCHEDULES",
@@ -119,7 +127,10 @@ class TrainConfig:
     checkpoint_every: int = _opt(0, "also write last.pt every N optimizer steps (0: only at epoch ends)")
     image_features: Path | None = _opt(None, "feature cache of `python -m hgac.features` (the Swin never runs)")
     image_weights: Path | None = _opt(None, "image-encoder weights file (sets the config's image_weights_path)")
-    device: str = _opt("cpu", "torch device", choices=("cpu", "cuda"))
+    device: str = _opt("cpu", "torch device (under torchrun: cuda:LOCAL_RANK for each process)",
+                       choices=("cpu", "cuda"))
+    precision: str = _opt("fp32", "forward-pass precision: 'fp32', or 'bf16' (bfloat16 autocast; weights, optimizer "
+                                  "and losses stay float32)", choices=PRECISIONS)
     num_threads: int | None = _opt(None, "torch.set_num_threads (1 is fastest on a busy 2-core machine)")
     num_workers: int = _opt(0, "DataLoader worker processes")
     max_steps: int | None = _opt(None, "stop after this many optimizer steps in all (checkpoint kept; the lr "
@@ -154,6 +165,7 @@ class TrainConfig:
         need(self.num_threads is None or self.num_threads >= 1, f"num_threads must be >= 1, got {self.num_threads}")
         need(self.object_split in (None, *OBJECT_SPLITS), f"object_split must be one of {OBJECT_SPLITS} or None")
         need(self.frame in ("world", "camera"), f"frame must be 'world' or 'camera', got {self.frame!r}")
+        need(self.precision in PRECISIONS, f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict (paths as strings, tuples as lists)."""
@@ -165,8 +177,11 @@ class TrainConfig:
 
 
 # settings that determine the optimisation trajectory: a resumed run must have the same ones
+# (not the number of processes: N processes follow the single-process trajectory, so a resume may change it)
 TRAJECTORY_FIELDS = ("frame", "epochs", "batch_size", "lr", "lr_schedule", "lr_milestones", "lr_gamma", "weight_decay",
-                     "seed")
+                     "seed", "precision")
+# what a checkpoint written before a field existed ran with
+_TRAJECTORY_DEFAULTS = {"precision": "fp32"}
 
 
 @dataclass
@@ -265,10 +280,11 @@ def _worker_init(worker_id: int) -> None:  # DataLoader seeds torch per worker f
     random.seed(s)
 
 
-def _loader(dataset: Dataset, batches: list[list[int]], seed_tag: tuple[int, ...], num_workers: int) -> DataLoader:
-    g = torch.Generator().manual_seed(_derive_seed(*seed_tag))
+def _loader(dataset: Dataset, batches: list[list[int]], seed_tag: tuple[int, ...], num_workers: int,
+            pin_memory: bool = False) -> DataLoader:
+    g = torch.Generator().manual_seed(_derive_seed(*seed_tag))  # a CPU generator: the sampler runs on the CPU
     return DataLoader(dataset, batch_sampler=batches, num_workers=num_workers, worker_init_fn=_worker_init,
-                      generator=g, persistent_workers=False)
+                      generator=g, persistent_workers=False, pin_memory=pin_memory)
 
 
 def _fit_points(partial: Tensor, n: int) -> Tensor:
@@ -278,39 +294,57 @@ def _fit_points(partial: Tensor, n: int) -> Tensor:
     return torch.stack([resample_partial(p, n) for p in partial])
 
 
-def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool) -> tuple[dict, Tensor, Any]:
-    """Model outputs, the ground truth in the network frame, and the frame (similarity) of the batch."""
-    partial = _fit_points(batch["partial"].to(device), model.config.num_points)
+def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool, net: nn.Module | None = None,
+             precision: str = "fp32") -> tuple[dict, Tensor, Any]:
+    """Model outputs (float32), the ground truth in the network frame, and the frame (similarity) of the batch.
+
+    ``net``: what to call for the forward pass (the DDP wrapper of ``model`` in training; ``model`` when None).
+    ``precision``: ``bf16`` runs only the network under autocast; the frame and its application stay float32.
+    """
+    net = model if net is None else net
+    partial = _fit_points(batch["partial"].to(device, non_blocking=True), model.config.num_points)
     # the dataset pads sparse views with duplicates after the distinct points: keep them out of the frame
-    n_valid = batch["partial_unique"].to(device).clamp(max=partial.shape[1])
+    n_valid = batch["partial_unique"].to(device, non_blocking=True).clamp(max=partial.shape[1])
     frame = partial_frame(partial, n_valid)
-    p, gt = frame.apply(partial), frame.apply(batch["complete"].to(device))
-    if model.image_encoder is None:
-        out = model(p)
-    elif cached:
-        out = model(p, image_tokens=tuple(t.to(device) for t in batch["image_tokens"]))
-    else:
-        out = model(p, rgb=batch["rgb"].to(device))
-    return out, gt, frame
+    p, gt = frame.apply(partial), frame.apply(batch["complete"].to(device, non_blocking=True))
+    with autocast(device, precision):
+        if model.image_encoder is None:
+            out = net(p)
+        elif cached:
+            out = net(p, image_tokens=tuple(t.to(device, non_blocking=True) for t in batch["image_tokens"]))
+        else:
+            out = net(p, rgb=batch["rgb"].to(device, non_blocking=True))
+    return (out if precision == "fp32" else outputs_to_float32(out)), gt, frame
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, dataset: Dataset, batch_size: int = 32, device: str | torch.device = "cpu",
-             cached: bool = False) -> dict[str, float]:
-    """Mean ``L_CD2`` over a dataset, in the network frame (``cd``) and in mm^2 after mapping back (``cd_mm2``)."""
-    device = torch.device(device)
+def _evaluate_sums(model: nn.Module, dataset: Dataset, batch_size: int, device: torch.device, cached: bool,
+                   indices: Sequence[int], precision: str) -> tuple[float, float, int]:
+    """(sum of ``L_CD2`` in the network frame, sum in mm^2, number of samples) over ``indices`` of ``dataset``."""
     was_training = model.training
     model.eval()
     total, total_mm2, n = 0.0, 0.0, 0
-    loader = _loader(dataset, [list(range(i, min(i + batch_size, len(dataset))))
-                               for i in range(0, len(dataset), batch_size)], (0, 2), 0)
+    indices = list(indices)
+    loader = _loader(dataset, [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)], (0, 2), 0,
+                     pin_memory=device.type == "cuda")
     for batch in loader:
-        out, gt, frame = _forward(model, batch, device, cached)
+        out, gt, frame = _forward(model, batch, device, cached, precision=precision)
         cd = chamfer_distance(out["completion"], gt, reduction="none")
         total += float(cd.sum())
         total_mm2 += float((cd * frame.scale.reshape(-1) ** 2).sum()) * 1e6
         n += cd.shape[0]
     model.train(was_training)
+    return total, total_mm2, n
+
+
+@torch.no_grad()
+def evaluate(model: nn.Module, dataset: Dataset, batch_size: int = 32, device: str | torch.device = "cpu",
+             cached: bool = False, *, indices: Sequence[int] | None = None,
+             precision: str = "fp32") -> dict[str, float]:
+    """Mean ``L_CD2`` over a dataset (or its samples ``indices``), in the network frame (``cd``, unitless: the
+    partial cloud's unit ball) and in mm^2 after mapping back to metres (``cd_mm2``); ``n`` samples."""
+    idx = range(len(dataset)) if indices is None else indices
+    total, total_mm2, n = _evaluate_sums(model, dataset, batch_size, torch.device(device), cached, idx, precision)
     return {"cd": total / max(n, 1), "cd_mm2": total_mm2 / max(n, 1), "n": n}
 
 
@@ -340,14 +374,20 @@ def _diff(a: dict[str, Any], b: dict[str, Any], keys: Sequence[str] | None = Non
 
 # ---------------------------------------------------------------------------------------------- one run
 class _Run:
-    """One model's training: state, checkpoints, metrics."""
+    """One model's training: state, checkpoints, metrics (in one process, or as one rank of a torchrun job:
+    ``ctx``, see :mod:`hgac.distributed`)."""
 
     def __init__(self, cfg: TrainConfig, objects: Sequence[str] | None, out: Path, name: str,
-                 on_checkpoint: Callable[[Path, dict[str, Any]], None] | None):
-        self.cfg, self.out, self.name, self.on_checkpoint = cfg, out, name, on_checkpoint
-        self.device = torch.device(cfg.device)
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError("--device cuda: CUDA is not available here")
+                 on_checkpoint: Callable[[Path, dict[str, Any]], None] | None, ctx: DistContext | None = None):
+        self.cfg, self.out, self.name, self.on_checkpoint, self.ctx = cfg, out, name, on_checkpoint, ctx
+        self.rank, self.world_size = (ctx.rank, ctx.world_size) if ctx is not None else (0, 1)
+        self.is_main = self.rank == 0
+        if ctx is not None:
+            self.device = ctx.device  # cuda:LOCAL_RANK or cpu
+        else:
+            self.device = torch.device(cfg.device)
+            if self.device.type == "cuda" and not torch.cuda.is_available():
+                raise ValueError("--device cuda: CUDA is not available here")
         self.model_config = model_config_for(cfg.config, cfg.model_overrides, cfg.image_weights)
         self.train_set = YCBCompleteDataset(cfg.data, split="train", objects=objects, object_split=cfg.object_split,
                                             frame=cfg.frame)
@@ -391,6 +431,7 @@ class _Run:
         self.last_loss: float | None = None
         self.trajectory = {k: cfg.to_dict()[k] for k in TRAJECTORY_FIELDS}
         self.trajectory["cached_image_features"] = self.cached
+        self.net: nn.Module = self.model  # what the training forward pass calls: the DDP wrapper under torchrun
 
     # ------------------------------------------------------------------ checkpoints
     def _training_state(self, full: bool) -> dict[str, Any]:
@@ -398,18 +439,37 @@ class _Run:
                  "steps_per_epoch": self.steps_per_epoch, "total_steps": self.total_steps,
                  "data_fingerprint": self.data_fingerprint, "objects": list(self.train_set.objects),
                  "train_config": self.cfg.to_dict(), "trajectory": self.trajectory, "val_cd": self.val_cd,
-                 "best_val_cd": self.best_val_cd, "best_epoch": self.best_epoch, "model_seed": self.cfg.seed}
+                 "best_val_cd": self.best_val_cd, "best_epoch": self.best_epoch, "model_seed": self.cfg.seed,
+                 "world_size": self.world_size}
         if full:
             state.update(optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
                          rng=capture_rng_state(), last_loss=self.last_loss)
         return state
 
     def _save(self, name: str, full: bool = True) -> Path:
-        path = save_checkpoint(self.out / name, self.model, self.model_config.to_dict(), self.cfg.config,
-                               training=self._training_state(full), model_seed=self.cfg.seed)
-        if name == LAST and self.on_checkpoint is not None:
+        """Write ``OUT/name``. Under torchrun every rank calls this at the same point: rank 0 writes the file (the
+        unwrapped module's weights, every rank's RNG states) and the others wait for it at a barrier."""
+        path = self.out / name
+        rng_ranks = self.ctx.gather_objects(capture_rng_state()) if full and self.ctx is not None else None
+        if self.is_main:
+            training = self._training_state(full)
+            if rng_ranks is not None:
+                training["rng_ranks"] = rng_ranks
+            save_checkpoint(path, self.model, self.model_config.to_dict(), self.cfg.config, training=training,
+                            model_seed=self.cfg.seed)
+        if self.ctx is not None:
+            self.ctx.barrier()
+        if self.is_main and name == LAST and self.on_checkpoint is not None:
             self.on_checkpoint(path, {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch})
         return path
+
+    def _seed(self, *extra: int) -> None:
+        """Seed the global RNGs: one process (and rank 0) from ``seed`` alone, rank ``r > 0`` from
+        ``(seed, r, *extra)`` so that the ranks draw different numbers."""
+        s = self.cfg.seed if self.rank == 0 and not extra else _derive_seed(self.cfg.seed, 5, self.rank, *extra)
+        random.seed(s)
+        np.random.seed(s % 2**32)  # noqa: NPY002 - the global RNG, saved in checkpoints
+        torch.manual_seed(s)
 
     def resume(self) -> bool:
         """Restore OUT/last.pt; False when there is none (the run starts from scratch)."""
@@ -430,7 +490,8 @@ class _Run:
                                   f"{str(training.get('data_fingerprint'))[:16]}... vs {self.data_fingerprint[:16]}... "
                                   f"for {self.cfg.data}, objects {list(self.train_set.objects)}; checkpoint objects "
                                   f"{training.get('objects')})")
-        diffs = _diff(training.get("trajectory") or {}, self.trajectory, list(self.trajectory))
+        diffs = _diff({**_TRAJECTORY_DEFAULTS, **(training.get("trajectory") or {})}, self.trajectory,
+                      list(self.trajectory))
         if diffs:
             raise CheckpointError(f"--resume: {path} was trained with other settings, so it cannot continue exactly: "
                                   + "; ".join(diffs) + " (use another --out to start a new run)")
@@ -439,19 +500,28 @@ class _Run:
         restore_model_state(self.model, payload, path)
         self.optimizer.load_state_dict(training["optimizer"])
         self.scheduler.load_state_dict(training["scheduler"])
-        restore_rng_state(training["rng"])
         self.epoch, self.batch_in_epoch, self.step = training["epoch"], training["batch_in_epoch"], training["step"]
+        rng_ranks = training.get("rng_ranks")
+        if rng_ranks is not None and len(rng_ranks) == self.world_size:
+            restore_rng_state(rng_ranks[self.rank])
+        elif self.rank == 0:  # a single-process checkpoint, or one of another number of processes
+            restore_rng_state(training["rng"])
+        else:
+            self._seed(self.step)
         self.best_val_cd, self.best_epoch = training.get("best_val_cd"), training.get("best_epoch")
         self.val_cd, self.last_loss = training.get("val_cd"), training.get("last_loss")
         # metrics written after the checkpoint (by the run that was killed) are dropped: they will be redone
-        records = read_metrics(self.out / METRICS)
-        kept = [r for r in records if (r.get("kind") == "train" and r.get("step", 0) <= self.step)
-                or (r.get("kind") == "val" and r.get("epoch", 0) < self.epoch)]
-        _write_metrics(self.out / METRICS, kept)
+        if self.is_main:
+            records = read_metrics(self.out / METRICS)
+            kept = [r for r in records if (r.get("kind") == "train" and r.get("step", 0) <= self.step)
+                    or (r.get("kind") == "val" and r.get("epoch", 0) < self.epoch)]
+            _write_metrics(self.out / METRICS, kept)
         return True
 
     # ------------------------------------------------------------------ loop
     def _log(self, record: dict[str, Any]) -> None:
+        if not self.is_main:
+            return
         with open(self.out / METRICS, "a") as fh:
             fh.write(json.dumps(record) + "\n")
 
@@ -459,7 +529,17 @@ class _Run:
         if len(self.val_set) == 0:
             self.val_cd = None
             return
-        m = evaluate(self.model, self.val_data, self.cfg.batch_size, self.device, self.cached)
+        if self.ctx is None:
+            m = evaluate(self.model, self.val_data, self.cfg.batch_size, self.device, self.cached,
+                         precision=self.cfg.precision)
+        else:  # each rank a contiguous slice of the test split; the sums are reduced: the single-process means
+            sizes = shard_sizes(len(self.val_data), self.world_size)
+            start = sum(sizes[:self.rank])
+            sums = _evaluate_sums(self.model, self.val_data, self.cfg.batch_size, self.device, self.cached,
+                                  range(start, start + sizes[self.rank]), self.cfg.precision)
+            total, total_mm2, count = self.ctx.all_reduce_sum(sums)
+            n = round(count)
+            m = {"cd": total / max(n, 1), "cd_mm2": total_mm2 / max(n, 1), "n": n}
         self.val_cd = m["cd"]
         self._log({"kind": "val", "epoch": self.epoch, "step": self.step, **m})
         if self.best_val_cd is None or m["cd"] < self.best_val_cd:
@@ -481,36 +561,48 @@ class _Run:
             if (self.out / LAST).exists():
                 raise CheckpointError(f"{self.out} already holds a run ({LAST}): pass --resume to continue it, or "
                                       "choose another --out")
-            random.seed(cfg.seed)
-            np.random.seed(cfg.seed % 2**32)  # noqa: NPY002 - the global RNG, saved in checkpoints
-            torch.manual_seed(cfg.seed)
-            _write_metrics(self.out / METRICS, [])
-        (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
-        self.model.train()
+            self._seed()
+            if self.is_main:
+                _write_metrics(self.out / METRICS, [])
+        if self.is_main:
+            (self.out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
+        if self.ctx is not None:  # after the resume: every rank holds the same weights already
+            self.net = wrap_model(self.model, self.ctx)
+        self.net.train()
+        pin = self.device.type == "cuda"
         stop = cfg.max_steps is not None and self.step >= cfg.max_steps
         while self.epoch < cfg.epochs and not stop:
             batches = epoch_batches(len(self.train_set), cfg.batch_size, cfg.seed, self.epoch, self.min_last)
-            loader = _loader(self.train_data, batches[self.batch_in_epoch:], (cfg.seed, 3, self.epoch,
-                                                                                self.batch_in_epoch), cfg.num_workers)
-            bar = tqdm(total=len(batches), initial=self.batch_in_epoch, disable=not cfg.progress, leave=False,
-                       desc=f"{self.name} epoch {self.epoch + 1}/{cfg.epochs}", dynamic_ncols=True)
-            for batch in loader:
+            todo = batches[self.batch_in_epoch:]
+            tag = (cfg.seed, 3, self.epoch, self.batch_in_epoch) + ((self.rank,) if self.rank else ())
+            if self.ctx is None:
+                local, sizes = todo, [None] * len(todo)
+            else:  # this rank's contiguous slice of every global batch
+                local = [shard(b, self.rank, self.world_size)[0] for b in todo]
+                sizes = [shard_sizes(len(b), self.world_size) for b in todo]
+            loader = _loader(self.train_data, local, tag, cfg.num_workers, pin_memory=pin)
+            bar = tqdm(total=len(batches), initial=self.batch_in_epoch, disable=not (cfg.progress and self.is_main),
+                       leave=False, desc=f"{self.name} epoch {self.epoch + 1}/{cfg.epochs}", dynamic_ncols=True)
+            for batch, batch_sizes in zip(loader, sizes, strict=True):
                 lr = self.optimizer.param_groups[0]["lr"]
-                out, gt, _ = _forward(self.model, batch, self.device, self.cached)
-                losses = total_loss(out, gt, self.model_config)
-                loss = losses["loss"]
-                if not bool(torch.isfinite(loss)):
-                    raise FloatingPointError(f"{self.name}: loss is {float(loss)} at step {self.step + 1} (lr {lr:g}): "
-                                             "training diverged; lower --lr")
+                out, gt, _ = _forward(self.model, batch, self.device, self.cached, self.net, cfg.precision)
+                if self.ctx is None:
+                    losses = total_loss(out, gt, self.model_config)
+                    loss = losses["loss"]
+                    values = {k: float(v.detach()) for k, v in losses.items()}
+                else:  # the global batch's loss; every rank gets the same values
+                    loss, values = global_batch_losses(out, gt, self.model_config, self.ctx, batch_sizes)
+                if not math.isfinite(values["loss"]):
+                    raise FloatingPointError(f"{self.name}: loss is {values['loss']} at step {self.step + 1} "
+                                             f"(lr {lr:g}): training diverged; lower --lr")
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
                 self.scheduler.step()
                 self.step += 1
                 self.batch_in_epoch += 1
-                self.last_loss = float(loss.detach())
-                record = {"kind": "train", "epoch": self.epoch, "step": self.step, "lr": lr,
-                          **{k: float(v.detach()) for k, v in losses.items()}}
+                self.last_loss = values["loss"]
+                record = {"kind": "train", "epoch": self.epoch, "step": self.step, "lr": lr, **values}
                 self._log(record)
                 bar.update(1)
                 bar.set_postfix(loss=f"{record['loss']:.4g}", cd=f"{record['cd']:.4g}")
@@ -531,21 +623,28 @@ def train(cfg: TrainConfig, *, on_checkpoint: Callable[[Path, dict[str, Any]], N
           ) -> list[RunSummary]:
     """Run the training ``cfg`` describes: one model on the selected objects, or one per object (``per_object``).
 
-    ``on_checkpoint(path, {"step", "epoch", "batch_in_epoch"})`` is called after every ``last.pt`` write.
+    Under torchrun (``WORLD_SIZE > 1``) this process is one rank of a data-parallel run (:mod:`hgac.distributed`):
+    it joins the process group on the first call (or uses the default group when one is initialised already) and
+    stays in it until it exits; every rank returns the same summaries.
+    ``on_checkpoint(path, {"step", "epoch", "batch_in_epoch"})`` is called after every ``last.pt`` write (on
+    rank 0 only).
     Returns one :class:`RunSummary` per model.
     """
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
+    ctx = init_distributed(cfg.device)  # None unless started by torchrun with several processes
     if cfg.per_object:
         keys = YCBCompleteDataset(cfg.data, split="all", objects=cfg.objects or None,
                                   object_split=cfg.object_split).objects
-        return [_Run(cfg, [k], cfg.out / k, k, on_checkpoint).run() for k in keys]
-    return [_Run(cfg, list(cfg.objects) or None, cfg.out, "all", on_checkpoint).run()]
+        return [_Run(cfg, [k], cfg.out / k, k, on_checkpoint, ctx).run() for k in keys]
+    return [_Run(cfg, list(cfg.objects) or None, cfg.out, "all", on_checkpoint, ctx).run()]
 
 
 def main(argv: Sequence[str] | None = None) -> list[RunSummary]:
     cfg = config_from_args(argv)
     summaries = train(cfg)
+    if os.environ.get("RANK", "0") != "0":  # a torchrun rank other than 0: rank 0 reports
+        return summaries
     for s in summaries:
         val = f"{s.val_cd:.6g}" if s.val_cd is not None else "n/a"
         best = f"{s.best_val_cd:.6g} (epoch {s.best_epoch})" if s.best_val_cd is not None else "n/a"
