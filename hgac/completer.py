@@ -19,9 +19,10 @@ What one call does (:meth:`Completer.complete_batch`, per cloud):
    (a non-square image is stretched: crop it square around the object first, as ``object_crop`` does).
 4. **Network frame** (:func:`hgac.normalize.partial_frame`, the rule training uses): the resampled cloud is
    centred on its centroid and divided by its largest distance from it (computed in float64).
-5. **Model** (``torch.inference_mode``, on ``device``), then the **inverse map** back to the input's frame and
-   units: the returned ``[num_output_points, 3]`` (2048) cloud is in the SAME frame and units as
-   ``partial_xyz`` (world or camera, metres), ``float64`` for a ``float64`` input, ``float32`` otherwise.
+5. **Model** (``torch.inference_mode``, on ``device``; with ``precision="bf16"`` under bfloat16 autocast, see
+   :mod:`hgac.precision`), then the **inverse map** back to the input's frame and units, in float64 on the CPU
+   whatever the precision: the returned ``[num_output_points, 3]`` (2048) cloud is in the SAME frame and units
+   as ``partial_xyz`` (world or camera, metres), ``float64`` for a ``float64`` input, ``float32`` otherwise.
 
 Because of step 4 a completion is translation- and scale-equivariant (complete ``x + t`` = complete ``x`` + ``t``)
 but not rotation-equivariant: give the cloud in a frame ORIENTED like the training data's (the dataset's world
@@ -42,6 +43,7 @@ import torch
 from torch import Tensor, nn
 
 from hgac.normalize import partial_frame
+from hgac.precision import autocast, check_precision
 
 __all__ = ["Completer", "complete"]
 
@@ -72,13 +74,17 @@ class Completer:
         seed: seed of the duplicate draw when a cloud has fewer than ``num_points`` points (and of the weights
             when ``model`` is a name).
         batch_size: clouds per forward pass in :meth:`complete_batch`.
+        precision: ``"fp32"`` or ``"bf16"``: the network's forward pass under bfloat16 autocast (on CPU or CUDA;
+            the weights stay float32, the normalisation and its inverse float64). Measured cost and speed:
+            ``python -m benchmarks.precision``.
 
     Attributes: ``model``, ``config`` (its :class:`~hgac.models.HGACNetConfig`), ``device``, ``num_points``,
-    ``num_output_points``, ``image_size``, ``uses_image``, ``checkpoint`` (path or None), ``model_name``.
+    ``num_output_points``, ``image_size``, ``uses_image``, ``checkpoint`` (path or None), ``model_name``,
+    ``precision``.
     """
 
     def __init__(self, model: nn.Module | str, device: str | torch.device = "cpu", seed: int = 0,
-                 batch_size: int = 16) -> None:
+                 batch_size: int = 16, precision: str = "fp32") -> None:
         if isinstance(model, str):
             from hgac.models import create_model
 
@@ -87,6 +93,7 @@ class Completer:
             raise ValueError(f"model must be an hgac completion model or a model name, got {type(model).__name__}")
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+        self.precision = check_precision(precision)
         self.device = _resolve_device(device)
         self.model = model.to(self.device).eval()
         self.config = model.config
@@ -119,7 +126,9 @@ class Completer:
 
     def __repr__(self) -> str:
         src = f"checkpoint={str(self.checkpoint)!r}" if self.checkpoint else f"model={self.model_name!r}"
-        return f"Completer({src}, device={str(self.device)!r}, points={self.num_points}->{self.num_output_points})"
+        prec = f", precision={self.precision!r}" if self.precision != "fp32" else ""
+        return (f"Completer({src}, device={str(self.device)!r}{prec}, "
+                f"points={self.num_points}->{self.num_output_points})")
 
     # ------------------------------------------------------------------ input preparation
     def prepare_partial(self, partial_xyz: ArrayLike) -> Tensor:
@@ -182,13 +191,16 @@ class Completer:
         with torch.inference_mode():
             p64 = partial.detach().to("cpu", torch.float64)
             frame = partial_frame(p64, n_valid)
-            x = frame.apply(p64).to(self.device, self._dtype)
+            # host -> device copies may overlap (the stream orders them before the model's kernels); the copy
+            # back below is a blocking one
+            x = frame.apply(p64).to(self._dtype).to(self.device, non_blocking=True)
             image = None
             if self.uses_image:
                 if rgb is None:
                     raise ValueError("this model uses the image: pass rgb [B, 3, 224, 224] float in [0, 1]")
-                image = rgb.to(self.device, self._dtype)
-            out = self.model(x, rgb=image)["completion"]
+                image = rgb.to(self.device, self._dtype, non_blocking=True)
+            with autocast(self.device, self.precision):
+                out = self.model(x, rgb=image)["completion"]
             return frame.invert(out.to("cpu", torch.float64))
 
     def complete_batch(self, partials: Sequence[ArrayLike], rgbs: Sequence[ArrayLike | None] | None = None,
@@ -231,24 +243,26 @@ _CACHE: dict[tuple, Completer] = {}
 
 def complete(partial_xyz: ArrayLike, rgb: ArrayLike | None = None, *, checkpoint: str | Path | None = None,
              model: nn.Module | Completer | None = None, device: str | torch.device = "cpu",
-             seed: int = 0) -> np.ndarray:
+             seed: int = 0, precision: str = "fp32") -> np.ndarray:
     """One-call completion: ``hgac.complete(partial_xyz, rgb, checkpoint=PATH)`` -> ``[2048, 3]`` (same frame).
 
-    Give exactly one of ``checkpoint`` (loaded once and kept while the file, device and seed stay the same: the
-    last one is cached) or ``model`` (a model, put in eval mode, or a :class:`Completer`). See :class:`Completer`.
+    Give exactly one of ``checkpoint`` (loaded once and kept while the file, device, seed and precision stay the
+    same: the last one is cached) or ``model`` (a model, put in eval mode, or a :class:`Completer`, whose own
+    precision is used). See :class:`Completer`.
     """
     if (checkpoint is None) == (model is None):
         raise ValueError("pass exactly one of checkpoint=PATH or model=(a model or a Completer)")
     if isinstance(model, Completer):
         return model(partial_xyz, rgb)
     if model is not None:
-        return Completer(model, device=device, seed=seed)(partial_xyz, rgb)
+        return Completer(model, device=device, seed=seed, precision=precision)(partial_xyz, rgb)
     path = Path(checkpoint)
     stat = path.stat() if path.is_file() else None
-    key = (str(path.resolve()), stat and stat.st_mtime_ns, stat and stat.st_size, str(device), int(seed))
+    key = (str(path.resolve()), stat and stat.st_mtime_ns, stat and stat.st_size, str(device), int(seed),
+           check_precision(precision))
     completer = _CACHE.get(key)
     if completer is None:
-        completer = Completer.from_checkpoint(path, device=device, seed=seed)
+        completer = Completer.from_checkpoint(path, device=device, seed=seed, precision=precision)
         _CACHE.clear()
         _CACHE[key] = completer
     return completer(partial_xyz, rgb)

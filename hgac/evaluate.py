@@ -2,6 +2,7 @@
 
     python -m hgac.evaluate --checkpoint RUN/best.pt --data DATA [--split test] [--objects KEY ...]
                             [--out DIR] [--device cpu|cuda] [--batch-size 8] [--frame auto|world|camera]
+                            [--precision fp32|bf16]
     python -m hgac.evaluate --model partial|oracle --data DATA ...
 
 Every sample of the split is completed the way :class:`hgac.completer.Completer` completes a cloud: the partial
@@ -38,6 +39,7 @@ import torch
 
 import hgac
 from hgac.metrics import METRICS, completion_metrics, mean_metrics
+from hgac.precision import PRECISIONS
 
 __all__ = ["BASELINES", "EvaluateConfig", "evaluate", "format_table", "main", "write_outputs"]
 
@@ -62,6 +64,8 @@ class EvaluateConfig:
     The metrics do not depend on it (rigid-motion invariant); the model's input does.
     ``limit``: evaluate only the first ``limit`` samples in dataset order (quick checks).
     ``seed``: duplicate draw when a partial cloud has fewer points than the model takes.
+    ``precision``: the model's forward pass in ``fp32`` or under ``bf16`` autocast (:class:`hgac.completer.Completer`);
+    the metrics are computed in float64 either way.
     """
 
     data: Path
@@ -77,6 +81,7 @@ class EvaluateConfig:
     seed: int = 0
     num_workers: int = 0
     progress: bool = True
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         for name in ("data", "checkpoint", "out"):
@@ -101,6 +106,8 @@ class EvaluateConfig:
             raise ValueError(f"limit must be >= 1, got {self.limit}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -171,7 +178,8 @@ def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], 
     from hgac.completer import Completer
 
     model, payload = load_model(config.checkpoint, device=config.device)
-    completer = Completer(model, device=config.device, seed=config.seed, batch_size=config.batch_size)
+    completer = Completer(model, device=config.device, seed=config.seed, batch_size=config.batch_size,
+                          precision=config.precision)
     training = payload.get("training") if isinstance(payload.get("training"), dict) else {}
     info = {
         "checkpoint": str(config.checkpoint.resolve()),
@@ -344,7 +352,9 @@ def _describe(result: dict[str, Any]) -> str:
     m = result["model"]
     what = f"baseline `{m['baseline']}`" if "baseline" in m else f"checkpoint `{m['checkpoint']}` ({m['model_label']})"
     d = result["data"]
-    return (f"Evaluation of {what} on `{d['root']}`, split `{d['split']}`, frame `{d['frame']}`, "
+    precision = (result.get("run") or {}).get("config", {}).get("precision", "fp32")
+    prec = f", precision `{precision}`" if "baseline" not in m and precision != "fp32" else ""
+    return (f"Evaluation of {what} on `{d['root']}`, split `{d['split']}`, frame `{d['frame']}`{prec}, "
             f"{d['n_samples']} samples.")
 
 
@@ -376,6 +386,7 @@ _HELP = {
     "seed": "seed of the duplicate draw for partial clouds with fewer points than the model takes",
     "num_workers": "DataLoader worker processes",
     "progress": "progress bar on stderr",
+    "precision": "the model's forward pass: fp32, or bf16 (bfloat16 autocast; metrics stay float64)",
 }
 
 
@@ -398,6 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
             kwargs.update(choices=("train", "test", "all"), default=f.default)
         elif f.name == "frame":
             kwargs.update(choices=FRAMES, default=f.default)
+        elif f.name == "precision":
+            kwargs.update(choices=PRECISIONS, default=f.default)
         elif f.name == "progress":
             kwargs.update(action=argparse.BooleanOptionalAction, default=f.default)
         elif f.name in ("batch_size", "limit", "seed", "num_workers"):
