@@ -118,10 +118,10 @@ def object_crop(image: np.ndarray, mask: np.ndarray, K: np.ndarray, out_size: in
     """
     from PIL import Image
 
-    rows, cols = np.nonzero(mask)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     if len(rows) == 0:
         raise ValueError("cannot crop around an empty mask")
-    top, bottom, left, right = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    top, bottom, left, right = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
     side = max(min_side, int(np.ceil(max(bottom - top, right - left) * (1 + 2 * margin))))
     x0 = int(round((left + right) / 2 - side / 2))
     y0 = int(round((top + bottom) / 2 - side / 2))
