@@ -1,12 +1,22 @@
-"""Data-generation throughput against the pure render time of the same views.
+"""Data-generation throughput against the pure render time of the same views, old and new view sampler.
 
-    python -m benchmarks.datagen [--objects KEY ...] [--samples N] [--json FILE]
+    python -m benchmarks.datagen [--objects KEY ...] [--samples N] [--search-downscale N] [--json FILE]
 
-For each sample the generator's full cost (settling, occluder search, rendering, noise,
-back-projection, resampling, ground-truth sampling, compressed write) is timed, then the scene,
-still in that sample's state, is rendered again (RGB + depth + segmentation, the images a sample
-needs): the render-only floor of the same view. Both are measured in this one run, side by
-side. Scene compilation, paid once per object, is reported apart.
+Every sample is drawn twice, by two generators that differ only in the view sampler, in turns
+(which one goes first alternates: the machine is noisy):
+
+* *old*: ``ViewDistribution()`` as before ``search_downscale`` existed: every occluder placement
+  judged on full-resolution segmentation (the views of sampler version 1);
+* *new*: ``search_downscale=N``: placements judged at 1/N of the resolution, the one kept checked
+  at full resolution with the images the observation then reuses.
+
+Each is timed for the generator's full cost (settling, occluder search, rendering, noise,
+back-projection, resampling, ground-truth sampling, compressed write). Then the new sample's scene,
+still in its state, is rendered again: RGB, then depth and segmentation in one pass, the images a
+sample needs: the render-only floor of the same view (``floor 3-pass``: depth and segmentation
+rendered apart, as this benchmark measured before the renderer could do both in one pass). Scene
+compilation, paid once per object and generator, is reported apart. Both samplers' occlusion
+statistics are printed too: the new one must draw the same distribution.
 """
 
 from __future__ import annotations
@@ -15,44 +25,93 @@ import argparse
 import io
 import json
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
+PATHS = ("old", "new")
 
-def run(objects: list[str], samples: int) -> dict:
+
+def _timed_sample(writer, task) -> tuple[float, dict, Counter]:
+    _, renderer = writer.scene_for(task)
+    before = Counter(renderer.passes)
+    t0 = time.perf_counter()
+    sample = writer.make_sample(task)
+    np.savez_compressed(io.BytesIO(), **sample)  # the write, minus the disk
+    return time.perf_counter() - t0, sample, renderer.passes - before
+
+
+def _floor(renderer) -> tuple[float, float]:
+    """Seconds to render the current state's images: (RGB + depth-and-segmentation, the 3 apart)."""
+    t0 = time.perf_counter()
+    renderer.rgb(), renderer.depth_and_segmentation()
+    t1 = time.perf_counter()
+    renderer.rgb(), renderer.depth(), renderer.segmentation()
+    return t1 - t0, time.perf_counter() - t1
+
+
+def run(objects: list[str], samples: int, search_downscale: int = 4) -> dict:
     from sim.assets import load_catalog
     from sim.generate import GenerateConfig, SampleTask, SampleWriter, occluder_pool
+    from sim.views import ViewDistribution
 
     catalog = load_catalog()
-    config = GenerateConfig(out=Path("unused"), objects=tuple(objects), samples_per_object=samples)
-    writer = SampleWriter(config)
-    rows = []
+    views = {"old": ViewDistribution(), "new": ViewDistribution(search_downscale=search_downscale)}
+    configs = {p: GenerateConfig(out=Path("unused"), objects=tuple(objects), samples_per_object=samples, view=v)
+               for p, v in views.items()}
+    writers = {p: SampleWriter(c) for p, c in configs.items()}
+    rows, stats = [], {p: {"occlusion_ratio": [], "occluder": [], "passes": Counter()} for p in PATHS}
     for key in objects:
         ci = catalog.index(key)
-        pool = occluder_pool(config, ci, catalog.keys)
-        t0 = time.perf_counter()
-        scene, renderer = writer.scene_for(SampleTask(key, ci, 0, pool))
-        renderer.rgb(), renderer.depth(), renderer.segmentation()  # GL warm-up (texture upload)
-        compile_s = time.perf_counter() - t0
-        gen, floor = [], []
+        pool = occluder_pool(configs["new"], ci, catalog.keys)
+        compile_s = {}
+        for p in PATHS:
+            t0 = time.perf_counter()
+            _, renderer = writers[p].scene_for(SampleTask(key, ci, 0, pool))
+            renderer.rgb(), renderer.depth_and_segmentation()  # GL warm-up (texture upload)
+            compile_s[p] = time.perf_counter() - t0
+        gen = {p: [] for p in PATHS}
+        floor, floor3 = [], []
         for i in range(samples):
-            t0 = time.perf_counter()
-            sample = writer.make_sample(SampleTask(key, ci, i, pool))
-            np.savez_compressed(io.BytesIO(), **sample)  # the write, minus the disk
-            gen.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            renderer.rgb(), renderer.depth(), renderer.segmentation()
-            floor.append(time.perf_counter() - t0)
-        rows.append({"object": key, "compile_s": compile_s, "generate_s": float(np.median(gen)),
-                     "render_floor_s": float(np.median(floor)), "generate_mean_s": float(np.mean(gen)),
-                     "render_floor_mean_s": float(np.mean(floor))})
-    writer.close()
-    total_gen = sum(r["generate_mean_s"] for r in rows) * samples
-    total_floor = sum(r["render_floor_mean_s"] for r in rows) * samples
-    return {"rows": rows, "samples_per_s": len(objects) * samples / total_gen,
-            "render_floor_samples_per_s": len(objects) * samples / total_floor,
-            "ratio_generate_over_render": total_gen / total_floor}
+            task = SampleTask(key, ci, i, pool)
+            for p in (PATHS if i % 2 == 0 else PATHS[::-1]):
+                seconds, sample, passes = _timed_sample(writers[p], task)
+                gen[p].append(seconds)
+                stats[p]["occlusion_ratio"].append(float(sample["occlusion_ratio"]))
+                stats[p]["occluder"].append(str(sample["occluder"]))
+                stats[p]["passes"] += passes
+            f1, f3 = _floor(writers["new"].scene_for(task)[1])
+            floor.append(f1)
+            floor3.append(f3)
+        row = {"object": key, "compile_s": float(np.mean(list(compile_s.values()))),
+               "render_floor_s": float(np.median(floor)), "render_floor_mean_s": float(np.mean(floor)),
+               "render_floor_3pass_mean_s": float(np.mean(floor3))}
+        for p in PATHS:
+            row[f"{p}_s"], row[f"{p}_mean_s"] = float(np.median(gen[p])), float(np.mean(gen[p]))
+        rows.append(row)
+    for w in writers.values():
+        w.close()
+    n = len(objects) * samples
+    total = {k: sum(r[f"{k}_mean_s"] for r in rows) * samples
+             for k in ("old", "new", "render_floor", "render_floor_3pass")}
+    out = {"rows": rows, "samples": n, "search_downscale": search_downscale,
+           "samples_per_s": {k: n / v for k, v in total.items()},
+           "ratio_over_render_floor": {p: total[p] / total["render_floor"] for p in PATHS},
+           "ratio_over_render_floor_3pass": {p: total[p] / total["render_floor_3pass"] for p in PATHS},
+           "speedup_new_over_old": total["old"] / total["new"]}
+    for p in PATHS:
+        ratios = np.array(stats[p]["occlusion_ratio"])
+        occluded = np.array([bool(o) for o in stats[p]["occluder"]])
+        out[f"{p}_views"] = {
+            "occluded_fraction": float(occluded.mean()),
+            "occlusion_ratio_mean": float(ratios[occluded].mean()) if occluded.any() else None,
+            "occlusion_ratio_quartiles": np.percentile(ratios[occluded], [25, 50, 75]).tolist() if occluded.any()
+            else None,
+            "occluders": dict(Counter(o or "none" for o in stats[p]["occluder"])),
+            "render_passes_per_sample": {k: v / n for k, v in sorted(stats[p]["passes"].items())},
+        }
+    return out
 
 
 def main(argv=None) -> int:
@@ -61,15 +120,30 @@ def main(argv=None) -> int:
     p.add_argument("--objects", nargs="*", default=["003_cracker_box", "006_mustard_bottle", "025_mug",
                                                      "035_power_drill", "011_banana"])
     p.add_argument("--samples", type=int, default=10)
+    p.add_argument("--search-downscale", type=int, default=4, help="the new sampler's occluder-search resolution")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     a = p.parse_args(argv)
-    res = run(a.objects, a.samples)
-    print(f"{'object':<24}{'compile s':>10}{'generate ms':>13}{'render ms':>11}{'ratio':>8}")
+    res = run(a.objects, a.samples, a.search_downscale)
+    print(f"{'object':<22}{'compile s':>10}{'old ms':>9}{'new ms':>9}{'floor ms':>10}"
+          f"{'old/floor':>11}{'new/floor':>11}")
     for r in res["rows"]:
-        print(f"{r['object']:<24}{r['compile_s']:>10.2f}{r['generate_s'] * 1e3:>13.1f}"
-              f"{r['render_floor_s'] * 1e3:>11.1f}{r['generate_s'] / r['render_floor_s']:>8.1f}")
-    print(f"generation: {res['samples_per_s']:.2f} samples/s; render-only floor of the same views: "
-          f"{res['render_floor_samples_per_s']:.2f} samples/s; ratio {res['ratio_generate_over_render']:.1f}x")
+        print(f"{r['object']:<22}{r['compile_s']:>10.2f}{r['old_s'] * 1e3:>9.1f}{r['new_s'] * 1e3:>9.1f}"
+              f"{r['render_floor_s'] * 1e3:>10.1f}{r['old_s'] / r['render_floor_s']:>11.2f}"
+              f"{r['new_s'] / r['render_floor_s']:>11.2f}")
+    sps, ratio, ratio3 = res["samples_per_s"], res["ratio_over_render_floor"], res["ratio_over_render_floor_3pass"]
+    print("(per object: medians; totals: means)")
+    for path in PATHS:
+        print(f"{path} sampler: {sps[path]:.2f} samples/s, {ratio[path]:.2f}x the render floor "
+              f"({ratio3[path]:.2f}x the 3-pass floor)")
+    print(f"render floor: {sps['render_floor']:.2f} samples/s (3-pass: {sps['render_floor_3pass']:.2f}); "
+          f"new over old: {res['speedup_new_over_old']:.2f}x faster")
+    for path in PATHS:
+        v = res[f"{path}_views"]
+        q = v["occlusion_ratio_quartiles"]
+        passes = ", ".join(f"{k} {x:.2f}" for k, x in v["render_passes_per_sample"].items())
+        print(f"{path} views: {v['occluded_fraction']:.0%} occluded, occlusion ratio mean "
+              f"{v['occlusion_ratio_mean'] or 0:.3f}, quartiles {', '.join(f'{x:.3f}' for x in q or [])}; "
+              f"render passes per sample: {passes}")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
     return 0

@@ -37,6 +37,23 @@ class ViewDistribution:
     min_partial_points: int = 256
     """Views whose partial cloud has fewer points are redrawn (a new pose and camera)."""
     view_attempts: int = 8
+    search_downscale: int = 1
+    """Occluder placements are first estimated on segmentation rendered at 1/n of the camera's resolution
+    (a few ms each instead of a full frame); those in or near ``occlusion_range`` (:data:`SEARCH_MARGIN`)
+    are then judged at full resolution, with images the observation reuses. 1: every placement judged
+    at full resolution (the sampler of :data:`SAMPLER_VERSION` 1; the default, so recorded
+    configurations replay as they were drawn)."""
+
+
+SAMPLER_VERSION = 2
+"""Revision of :func:`sample_view`'s algorithm: bumped when the same seed and :class:`ViewDistribution`
+give other views. 2 added ``search_downscale`` (its default, 1, draws the views of version 1)."""
+
+SEARCH_MARGIN = 0.04
+"""With ``search_downscale`` > 1, a placement whose low-resolution occlusion estimate is within this of
+``occlusion_range`` is judged at full resolution, as with ``search_downscale`` 1. At 1/4 resolution the
+estimate was off by 0.006 (sd), at most 0.028, over 250 placements of all 21 objects: the placements kept
+are those full-resolution judgement keeps, but for a rare estimate off by more than the margin."""
 
 
 @dataclass
@@ -128,12 +145,25 @@ def _place_occluder(scene: Scene, occ: Occluder, line: _SightLine, rng: np.rando
         scene.place_primitive_occluder(occ, xy, yaw, half_extent, height / 2)
 
 
+@dataclass
+class _Kept:
+    """An occluder placement that passed, and what the observation can reuse of its checks."""
+
+    occluder: Occluder
+    depth_and_segmentation: tuple[np.ndarray, np.ndarray] | None = None
+    unoccluded_mask: np.ndarray | None = None
+
+
+def _target_pixels(renderer: SceneRenderer, occluders: bool, downscale: int) -> int:
+    return int((renderer.segmentation(occluders=occluders, downscale=downscale) == LABEL_TARGET).sum())
+
+
 def _add_occluder(scene: Scene, renderer: SceneRenderer, camera: CameraPose, dist: ViewDistribution,
-                  rng: np.random.Generator) -> tuple[Occluder | None, float]:
+                  rng: np.random.Generator) -> tuple[_Kept | None, float]:
     """Try to place an occluder hiding a fraction in ``dist.occlusion_range`` of the target.
 
-    Returns the occluder kept (None if every attempt failed; it is then parked) and the
-    simulated settling time spent.
+    Returns the placement kept (None if every attempt failed; the occluder is then parked) and
+    the simulated settling time spent.
     """
     line = _SightLine.of(scene, camera)
     ycb = [o for o in scene.occluders if o.kind == "ycb"]
@@ -142,22 +172,32 @@ def _add_occluder(scene: Scene, renderer: SceneRenderer, camera: CameraPose, dis
     occ = (ycb if use_ycb else prim)[int(rng.integers(len(ycb if use_ycb else prim)))]
     if occ.kind == "ycb" and prim and not _ycb_can_occlude(occ, line):
         occ = prim[int(rng.integers(len(prim)))]  # too short for this view: a primitive can be sized to fit
+    n = dist.search_downscale
     clear_state = scene.get_state()  # includes the mocap (primitive) poses
-    clear_full = int((renderer.segmentation(occluders=False) == LABEL_TARGET).sum())
+    clear_full = _target_pixels(renderer, False, n)
     full, settle = clear_full, 0.0
+    lo, hi = dist.occlusion_range
     for _ in range(dist.occluder_attempts):
         _place_occluder(scene, occ, line, rng)
         if occ.kind == "ycb":
             pos0 = scene.target_com()
             settle += scene.settle()
             if np.linalg.norm(scene.target_com() - pos0) > 1e-3:  # pushed: the clear view changed
-                full = int((renderer.segmentation(occluders=False) == LABEL_TARGET).sum())
+                full = _target_pixels(renderer, False, n)
         else:
             scene.forward()
-        seen = int((renderer.segmentation() == LABEL_TARGET).sum())
+        seen = _target_pixels(renderer, True, n)
         ratio = 1.0 - seen / full if full else 1.0
-        if dist.occlusion_range[0] <= ratio <= dist.occlusion_range[1]:
-            return occ, settle
+        if n == 1 and lo <= ratio <= hi:
+            return _Kept(occ), settle
+        if n > 1 and lo - SEARCH_MARGIN <= ratio <= hi + SEARCH_MARGIN:
+            # the estimate is in or near the range: judge the full-resolution images the observation will use
+            depth, seg = renderer.depth_and_segmentation()
+            unoccluded = renderer.segmentation(occluders=False) == LABEL_TARGET
+            total = int(unoccluded.sum())
+            ratio = 1.0 - int((seg == LABEL_TARGET).sum()) / total if total else 1.0
+            if lo <= ratio <= hi:
+                return _Kept(occ, (depth, seg), unoccluded), settle
         scene.set_state(clear_state)  # undo the attempt: a YCB occluder may have pushed the target
         full = clear_full
     return None, settle
@@ -200,14 +240,17 @@ def sample_view(scene: Scene, renderer: SceneRenderer, dist: ViewDistribution, r
             target=tuple(float(x) for x in look_at),
         )
         scene.set_camera(camera)
-        occluder = None
+        kept = None
         if scene.occluders and rng.random() < dist.occluder_probability:
             try:
-                occluder, extra = _add_occluder(scene, renderer, camera, dist, rng)
+                kept, extra = _add_occluder(scene, renderer, camera, dist, rng)
             except SimulationError:
                 continue  # e.g. a YCB occluder that rolls away: draw a new view
             settle += extra
-        obs = observe(scene, renderer, noise=noise, rng=rng)
+        occluder = kept.occluder if kept is not None else None
+        reused = (kept.depth_and_segmentation, kept.unoccluded_mask) if kept is not None else (None, None)
+        obs = observe(scene, renderer, noise=noise, rng=rng, depth_and_segmentation=reused[0],
+                      unoccluded_mask=reused[1])
         if len(obs.partial_world) >= dist.min_partial_points:
             key = None
             if occluder is not None:

@@ -132,3 +132,66 @@ def test_reader_splits_filters_and_changes_frame(reference):
         YCBCompleteDataset(reference, objects=["025_mug"])
     with pytest.raises(FileNotFoundError, match="sim.generate"):
         YCBCompleteDataset(reference / "samples")
+
+
+@pytest.fixture(scope="module")
+def brick_scene(ycb_all):
+    from sim.render import RenderConfig, SceneRenderer
+    from sim.scene import Scene, SceneConfig
+
+    scene = Scene(SceneConfig("061_foam_brick", occluder_objects=("005_tomato_soup_can",)))
+    with SceneRenderer(scene, RenderConfig(rgb_size=(240, 320))) as renderer:
+        yield scene, renderer
+
+
+def test_one_render_pass_gives_depth_and_segmentation_and_low_resolution_agrees(brick_scene):
+    from sim.render import LABEL_TARGET
+    from sim.views import ViewDistribution, sample_view
+
+    scene, r = brick_scene
+    dist = ViewDistribution(occluder_probability=1.0, search_downscale=4, camera_distance=(0.45, 0.5))
+    assert sample_view(scene, r, dist, np.random.default_rng(0)).occluder is not None
+    for occluders in (True, False):
+        depth, seg = r.depth_and_segmentation(occluders)
+        assert depth.dtype == np.float32 and seg.dtype == np.int32 and depth.shape == seg.shape == (240, 320)
+        assert np.array_equal(depth, r.depth(occluders)) and np.array_equal(seg, r.segmentation(occluders))
+        low = r.segmentation(occluders, downscale=4)
+        assert low.shape == (60, 80)
+        full, small = (seg == LABEL_TARGET).mean(), (low == LABEL_TARGET).mean()
+        assert full > 0.01 and abs(small - full) < 0.2 * full
+    before = r.passes.copy()
+    r.segmentation(downscale=4), r.rgb()
+    assert r.passes - before == {"ids/4": 1, "rgb": 1}
+    with pytest.raises(ValueError, match="downscale"):
+        r.segmentation(downscale=0)
+
+
+def test_low_resolution_occluder_search_keeps_the_promised_fraction_with_reused_images(brick_scene):
+    from sim.render import LABEL_TARGET
+    from sim.views import ViewDistribution, sample_view
+
+    scene, r = brick_scene
+    dist = ViewDistribution(occluder_probability=1.0, search_downscale=4)
+    kept = 0
+    for seed in range(4):
+        view = sample_view(scene, r, dist, np.random.default_rng(seed))
+        obs = view.observation
+        if view.occluder is None:
+            assert obs.occlusion_ratio == 0.0
+            continue
+        kept += 1
+        assert dist.occlusion_range[0] <= obs.occlusion_ratio <= dist.occlusion_range[1]
+        # the images kept from the search are those of the final state
+        assert np.array_equal(obs.segmentation, r.segmentation())
+        assert obs.unoccluded_pixels == int((r.segmentation(occluders=False) == LABEL_TARGET).sum())
+        again = sample_view(scene, r, dist, np.random.default_rng(seed)).observation
+        assert np.array_equal(again.partial_world, obs.partial_world) and np.array_equal(again.rgb, obs.rgb)
+    assert kept >= 2, f"only {kept} of 4 views kept an occluder"
+
+
+def test_the_view_sampler_settings_are_part_of_the_dataset_identity(tmp_path):
+    from sim.views import ViewDistribution
+
+    old = config(tmp_path).identity()
+    new = config(tmp_path, view=ViewDistribution(search_downscale=4)).identity()
+    assert old["view"]["search_downscale"] == 1 and new["view"]["search_downscale"] == 4 and old != new
