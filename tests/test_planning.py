@@ -582,4 +582,18 @@ def test_corridor_check_matches_the_reference_per_pair(antipodal):
         i, j, u = i[ok], j[ok], u[ok]
         expected = _corridors_free(antipodal, pts, pts[i], pts[j], u)
         assert 0 < expected.sum() < len(expected)
-        assert np.array_equal(antipodal._corridors_free(pts, nrm, i, j, u), expected)
+        assert np.array_equal(antipodal._corridors_free(pts, nrm, i, j, u)[0], expected)
+
+
+def test_best_per_run_selects_what_best_per_group_selects():
+    """The antipodal planner's pre-corridor selection: the same set as the general lexsort form, ties included."""
+    from sim.planning.antipodal import _best_per_group, _best_per_run
+
+    rng = np.random.default_rng(0)
+    sizes = rng.integers(1, 30, 300)
+    group = np.repeat(rng.permutation(1000)[:300], sizes)  # contiguous runs, not sorted by value
+    tie = np.concatenate([np.sort(rng.choice(5000, s, replace=False)) for s in sizes])
+    key = rng.integers(0, 6, len(group)) * 0.25  # many ties
+    for k in (1, 4, 8):
+        assert sorted(_best_per_run(group, key, k)) == sorted(_best_per_group(group, key, tie, k))
+    assert len(_best_per_run(group[:0], key[:0], 3)) == 0

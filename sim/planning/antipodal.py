@@ -96,6 +96,22 @@ def _best_per_group(group: np.ndarray, key: np.ndarray, tie: np.ndarray, k: int)
     return order[rank < k]
 
 
+def _best_per_run(group: np.ndarray, key: np.ndarray, k: int) -> np.ndarray:
+    """The set that ``_best_per_group(group, key, tie, k)`` selects, in another order, when equal ``group``
+    values are contiguous and ``tie`` increases within each run (the pairs of one seed, partners in index
+    order): a stable sort by key, then a stable (radix) sort by run."""
+    if len(group) == 0:
+        return np.zeros(0, dtype=int)
+    change = np.r_[False, group[1:] != group[:-1]]
+    run = np.cumsum(change)
+    run = run.astype(np.int16 if run[-1] < np.iinfo(np.int16).max else np.int64)
+    order = np.argsort(key, kind="stable")
+    order = order[np.argsort(run[order], kind="stable")]
+    starts = np.r_[0, np.nonzero(change)[0]]
+    rank = np.arange(len(order)) - starts[run[order]]
+    return order[rank < k]
+
+
 class AntipodalPlanner(PlannerBase):
     """Antipodal grasps on a cloud that shows the object's opposite sides (complete or completed)."""
 
@@ -146,26 +162,60 @@ class AntipodalPlanner(PlannerBase):
         i, j, u, cos1, cos2 = i[keep], j[keep], u[keep], cos1[keep], cos2[keep]
         # the pads' corridors are tested on each seed's best few pairs only (by the cosines' sum, i.e. the
         # antipodality order): testing every pair costs 10x more on a cylinder, where most pairs pass the cones
-        top = _best_per_group(i, -(cos1 + cos2), j, 2 * cfg.partners_per_seed)
+        top = _best_per_run(i, -(cos1 + cos2), 2 * cfg.partners_per_seed)
         i, j, u, cos1, cos2 = i[top], j[top], u[top], cos1[top], cos2[top]
-        keep = self._corridors_free(pts, nrm, i, j, u)
-        i, j = i[keep], j[keep]
-        ang = np.arccos(np.clip(cos1[keep], -1, 1)) + np.arccos(np.clip(cos2[keep], -1, 1))
+        ang = np.arccos(np.clip(cos1, -1, 1)) + np.arccos(np.clip(cos2, -1, 1))
         antipodality = 1.0 - ang / (2 * math.radians(cfg.friction_cone_deg))
-        if len(i) == 0:
-            return i, j, antipodality
-        # the best partners_per_seed partners of each seed (ties: the lower index), then one copy of each pair
-        sel = _best_per_group(i, -antipodality, j, cfg.partners_per_seed)
+        # the best partners_per_seed partners of each seed (ties: the lower index) whose corridors are free
+        sel = self._best_free(pts, nrm, i, j, u, antipodality, prepared.kdtree() if len(i) else None)
+        if len(sel) == 0:
+            return i[sel], j[sel], antipodality[sel]
         i, j, antipodality = i[sel], j[sel], antipodality[sel]
+        # then one copy of each pair
         lo, hi = np.minimum(i, j), np.maximum(i, j)
         _, once = np.unique(lo * n + hi, return_index=True)
         once = np.sort(once)
         return i[once], j[once], antipodality[once]
 
-    def _corridors_free(self, pts: np.ndarray, nrm: np.ndarray, i: np.ndarray, j: np.ndarray, u: np.ndarray
-                        ) -> np.ndarray:
+    def _best_free(self, pts: np.ndarray, nrm: np.ndarray, i: np.ndarray, j: np.ndarray, u: np.ndarray,
+                   antipodality: np.ndarray, tree=None) -> np.ndarray:
+        """Indices of each seed's ``partners_per_seed`` best pairs (by antipodality, ties: the lower partner
+        index) among those whose pad corridors are free, in (seed, -antipodality, partner) order.
+
+        The corridors are tested lazily, in two rounds: first each seed's best ``partners_per_seed`` pairs, then,
+        for the seeds that lost some of them to a blocked corridor, all their others (~5 % of the seeds on a
+        box; more rounds of fewer pairs each cost more than they save). The selection equals testing every pair
+        first (the reference).
+        """
+        want = self.config.partners_per_seed
+        if len(i) == 0:
+            return np.zeros(0, dtype=np.int64)
+        order = np.lexsort((j, -antipodality, i))
+        group = i[order]
+        first = np.r_[0, np.nonzero(group[1:] != group[:-1])[0] + 1]
+        size = np.diff(np.r_[first, len(group)])
+        gid = np.repeat(np.arange(len(first)), size)
+        rank = np.arange(len(group)) - first[gid]
+        free = np.zeros(len(group), dtype=bool)
+        test = np.nonzero(rank < want)[0]
+        ok, tree = self._corridors_free(pts, nrm, i[order[test]], j[order[test]], u[order[test]], tree)
+        free[test[ok]] = True
+        short = np.bincount(gid[free], minlength=len(first)) < np.minimum(size, want)
+        test = np.nonzero((rank >= want) & short[gid])[0]
+        if len(test):
+            ok, _ = self._corridors_free(pts, nrm, i[order[test]], j[order[test]], u[order[test]], tree)
+            free[test[ok]] = True
+            # each seed's best `want` free pairs
+            kept = np.nonzero(free)[0]
+            nth = np.arange(len(kept)) - np.r_[0, np.cumsum(np.bincount(gid[kept], minlength=len(first)))][gid[kept]]
+            free[kept[nth >= want]] = False
+        return order[free]
+
+    def _corridors_free(self, pts: np.ndarray, nrm: np.ndarray, i: np.ndarray, j: np.ndarray, u: np.ndarray,
+                        tree=None) -> tuple[np.ndarray, object]:
         """(P,) whether the pads can reach both contacts ``pts[i]``, ``pts[j]``: no point in the square corridor
-        (pad side, along u) from ``clearance`` outside each contact to ``collision_margin`` outside it.
+        (pad side, along u) from ``clearance`` outside each contact to ``collision_margin`` outside it; and the
+        KD-tree of ``pts`` (``tree``, or built here) for the next call.
 
         Approach-independent, so it prunes a pair before it is expanded into candidate poses: a pair across
         a mug's opening (inner wall to inner wall, the outer wall 5 mm behind the far contact) would put a
@@ -192,13 +242,13 @@ class AntipodalPlanner(PlannerBase):
         n_pairs = len(i)
         ok = np.ones(n_pairs, dtype=bool)
         if n_pairs == 0:
-            return ok
+            return ok, tree
         slack = 1e-9
         reach = math.hypot(hi, half * math.sqrt(2))
         k = min(len(pts), 128)  # ~ the points of 3 mm voxels within reach on a flat surface
         radius = math.hypot(hi, half) * (1 + slack)  # blocked: lateral < half and s < hi
         contacts, inverse = np.unique(np.r_[i, j], return_inverse=True)
-        tree = cKDTree(pts)
+        tree = cKDTree(pts) if tree is None else tree
         near = cKDTree(pts[contacts]).sparse_distance_matrix(tree, radius, output_type="ndarray")
         owner, nbr = near["i"], near["j"]
         count = np.bincount(owner, minlength=len(contacts))
@@ -232,7 +282,7 @@ class AntipodalPlanner(PlannerBase):
             lateral2 = np.repeat(rel2, length) - s * s
             blocked = (s > lo) & (s < hi) & (lateral2 < half * half)
             ok[pair[blocked]] = False
-        return ok
+        return ok, tree
 
     def _candidates(self, prepared: PreparedCloud, rng: np.random.Generator) -> Candidates:
         cfg = self.config
@@ -253,6 +303,6 @@ class AntipodalPlanner(PlannerBase):
         cands.terms = {
             "antipodality": antipodality[s_idx],
             "centering": prepared.centering(centre)[s_idx],
-            "top_down": np.maximum(0.0, -cands.world_z[:, 2]),
+            "top_down": np.maximum(0.0, -cands.approach_z),
         }
         return cands

@@ -191,6 +191,16 @@ class PreparedCloud:
     radius: float
     """Centering-weighted distance of the farthest point from the centroid (> 0)."""
     vertical_weight: float
+    tree: object = None
+    """scipy ``cKDTree`` of ``points`` (built by the normal estimation, else on first use of :meth:`kdtree`)."""
+
+    def kdtree(self):
+        """The KD-tree of ``points``, built once."""
+        if self.tree is None:
+            from scipy.spatial import cKDTree
+
+            self.tree = cKDTree(self.points)
+        return self.tree
 
     def centering(self, centre: np.ndarray) -> np.ndarray:
         """Term in [0, 1] for grasp centres (M, 3): 1 at the centroid, 0 as far out as the farthest point."""
@@ -218,14 +228,18 @@ def prepare_cloud(cloud: np.ndarray, normals: np.ndarray | None, viewpoint: np.n
     points = points[keep]
     if len(points) < config.min_points:
         return None
+    tree = None
     if given is not None:
         nrm = given[keep]
     else:
-        nrm, _, nn = pca_normals(points, config.normal_k)
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(points)
+        nrm, _, nn = pca_normals(points, config.normal_k, tree=tree)
         nrm = orient_towards(points, nrm, view) if view is not None else orient_outward(points, nrm, nn)
     centroid = points.mean(axis=0)
     radius = float(weighted_distance(points - centroid, config.vertical_weight).max())
-    return PreparedCloud(points, obstacles, nrm, centroid, max(radius, 1e-6), config.vertical_weight)
+    return PreparedCloud(points, obstacles, nrm, centroid, max(radius, 1e-6), config.vertical_weight, tree)
 
 
 _BLOCK_ELEMENTS = 1 << 15
@@ -293,12 +307,16 @@ class ApproachFrames:
         """(S, K) world-z component of each approach direction."""
         return self.cos[None] * self.u[:, None, 2] + self.sin[None] * self.v[:, None, 2]
 
+    def approach_z_of(self, s: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """(M,) world z of the approach of each (seed ``s``, approach ``k``) pair: ``rotations(s, k)[:, 2, 2]``."""
+        return self.cos[k] * self.u[s, 2] + self.sin[k] * self.v[s, 2]
+
     def world_z(self, s: np.ndarray, k: np.ndarray) -> np.ndarray:
         """(M, 3): the last row of :meth:`rotations` ``(s, k)`` (world z of the hand's x, y and approach axes),
         computed alone, with the same arithmetic (so the values are identical)."""
         c, sn = self.cos[k], self.sin[k]
         uz, vz = self.u[s, 2], self.v[s, 2]
-        return np.stack([self.x[s, 2], sn * uz - c * vz, c * uz + sn * vz], axis=-1)
+        return np.stack([self.x[s, 2], sn * uz - c * vz, self.approach_z_of(s, k)], axis=-1)
 
     def rotations(self, s: np.ndarray, k: np.ndarray) -> np.ndarray:
         """Rotations (M, 3, 3) (columns: x, y, approach) of the (seed ``s``, approach ``k``) pairs."""
@@ -314,9 +332,10 @@ class Candidates:
     """M candidate grasps (world frame, metres) and their pre-check score terms.
 
     A candidate is a (closing axis ``axis``, approach ``approach``) pair of ``frames``, a grasp centre and a
-    TCP depth past it. Rotations and TCPs are built only for the candidates that get collision-checked
-    (:meth:`rotation`, :meth:`tcp`): a call proposes ~20 000 and checks a few hundred. What the table test
-    and the ranking need of all of them is kept: ``world_z`` (the rotations' last rows) and ``tcp_z``.
+    TCP depth past it. Rotations and TCPs are built only for the candidates that get checked
+    (:meth:`rotation`, :meth:`tcp`, and for the table test :meth:`world_z`, :meth:`tcp_z`): a call proposes
+    ~20 000 and checks a few hundred. Every value is computed with the same arithmetic as for the whole
+    set at once, so it does not depend on which candidates are asked for.
     """
 
     frames: ApproachFrames | None
@@ -335,19 +354,13 @@ class Candidates:
     """(M,) TCP offset past the grasp centre."""
     terms: dict[str, np.ndarray]
     """Score terms in [0, 1] known before the collision check, each (M,)."""
-    world_z: np.ndarray = None  # type: ignore[assignment]
-    """(M, 3) world z of the hand's x, y and approach axes (set from ``frames``)."""
-    tcp_z: np.ndarray = None  # type: ignore[assignment]
-    """(M,) world z of the TCP."""
+    approach_z: np.ndarray = None  # type: ignore[assignment]
+    """(M,) world z of the approach direction (set from ``frames``)."""
 
     def __post_init__(self) -> None:
-        if self.world_z is None:
-            if self.frames is None:
-                self.world_z = np.zeros((0, 3))
-            else:
-                self.world_z = self.frames.world_z(self.axis, self.approach)
-        if self.tcp_z is None:
-            self.tcp_z = self.centre[:, 2] + self.depth * self.world_z[:, 2]
+        if self.approach_z is None:
+            self.approach_z = (np.zeros(0) if self.frames is None
+                               else self.frames.approach_z_of(self.axis, self.approach))
 
     @staticmethod
     def empty() -> Candidates:
@@ -366,53 +379,74 @@ class Candidates:
         """(len(c), 3) TCPs of candidates ``c``, given their ``rotation(c)``."""
         return self.centre[c] + self.depth[c][:, None] * rotation[:, :, 2]
 
+    def world_z(self, c: np.ndarray) -> np.ndarray:
+        """(len(c), 3) the last rows of ``rotation(c)``: world z of the hand's x, y and approach axes."""
+        return self.frames.world_z(self.axis[c], self.approach[c])
+
+    def tcp_z(self, c: np.ndarray) -> np.ndarray:
+        """(len(c),) world z of the TCPs of candidates ``c`` (the last column of ``tcp(c, rotation(c))``)."""
+        return self.centre[c, 2] + self.depth[c] * self.approach_z[c]
+
 
 def rank_candidates(cands: Candidates, prepared: PreparedCloud, hand: HandModel, weights: dict[str, float],
                     w_support: float, table_height: float, config: PlannerConfig, planner: str) -> list[Grasp]:
     """Check and rank candidates (see the module docstring); best first, at most ``max_grasps``."""
     if len(cands) == 0:
         return []
-    ok = cands.world_z[:, 2] <= config.max_approach_z + 1e-12
-    ok &= hand.table_clear_z(cands.world_z, cands.tcp_z, cands.opening, table_height)
-    idx = np.nonzero(ok)[0]
-    if len(idx) == 0:
-        return []
-    pre = np.zeros(len(idx))
+    # the table test runs lazily, on the candidates in descending order of the score bound, as far as the
+    # collision check gets: ranking the table-clear ones alone (a stable sort) gives the same order
+    pre = np.zeros(len(cands))
     for name, w in weights.items():
-        pre += w * cands.terms[name][idx]
+        pre += w * cands.terms[name]
     bound = pre + w_support
-    order = np.argsort(-bound, kind="stable")[: config.max_candidates]
-    kept_pos: list[np.ndarray] = []
+    upward = np.nonzero(cands.approach_z <= config.max_approach_z + 1e-12)[0]
+    order = upward[np.argsort(-bound[upward], kind="stable")]
+    clear = np.zeros(0, dtype=np.int64)  # table-clear candidates found so far, in order
+    scanned = 0
+    scan = 4 * config.chunk_size
+
+    def find_clear(n: int) -> np.ndarray:
+        nonlocal clear, scanned
+        while len(clear) < n and scanned < len(order):
+            c = order[scanned:scanned + scan]
+            scanned += len(c)
+            ok = hand.table_clear_z(cands.world_z(c), cands.tcp_z(c), cands.opening[c], table_height)
+            clear = np.concatenate([clear, c[ok]])
+        return clear[:n]
+
+    kept_c: list[np.ndarray] = []
     kept_score: list[np.ndarray] = []
     kept_support: list[np.ndarray] = []
     kept_cover: list[np.ndarray] = []
     best: np.ndarray = np.zeros(0)
     k = config.max_grasps
-    for s in range(0, len(order), config.chunk_size):
-        if len(best) >= k and best[k - 1] >= bound[order[s]]:
+    for s in range(0, config.max_candidates, config.chunk_size):
+        queue = find_clear(min(s + config.chunk_size, config.max_candidates))
+        if s >= len(queue):
+            break
+        if len(best) >= k and best[k - 1] >= bound[queue[s]]:
             break  # no unchecked candidate can enter the best k
-        pos = order[s:s + config.chunk_size]
-        c = idx[pos]
+        c = queue[s:]
         rot = cands.rotation(c)
         free, support, cover = hand.check_cloud(prepared.obstacles, rot, cands.tcp(c, rot), cands.opening[c],
                                                 chunk=config.chunk_size)
         good = free & (support >= config.min_support)
         if not good.any():
             continue
-        score = pre[pos[good]] + w_support * cover[good]
-        kept_pos.append(pos[good])
+        score = pre[c[good]] + w_support * cover[good]
+        kept_c.append(c[good])
         kept_score.append(score)
         kept_support.append(support[good])
         kept_cover.append(cover[good])
         best = np.sort(np.concatenate([best, score]))[::-1][:k]
-    if not kept_pos:
+    if not kept_c:
         return []
-    pos = np.concatenate(kept_pos)
+    kept = np.concatenate(kept_c)
     score = np.concatenate(kept_score)
     support = np.concatenate(kept_support)
     cover = np.concatenate(kept_cover)
-    rank = np.lexsort((pos, -score))[:k]  # score descending, ties in checking order
-    chosen = idx[pos[rank]]
+    rank = np.lexsort((kept, -score))[:k]  # score descending, ties in checking order (= candidate order)
+    chosen = kept[rank]
     rotation = cands.rotation(chosen)
     tcp = cands.tcp(chosen, rotation)
     grasps = []

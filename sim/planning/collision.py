@@ -81,6 +81,8 @@ class HandModel:
         self._swept = swept
         self._rate = rate
         self._tests = self._compile_tests()
+        # |x| >= a negative lower bound that does not move with the opening holds for every point: skipped
+        self._no_lower = tuple(t.mirrored and t.x_base[0] < 0 and t.x_rate[0] == 0 for t in self._tests)
 
     def _compile_tests(self) -> tuple[_BoxTest, ...]:
         """Point-in-box tests of the margin-grown swept boxes; mirror-image pairs share one |x| test."""
@@ -188,30 +190,49 @@ class HandModel:
             count = np.zeros(e - s, dtype=np.int64)
             occupied = np.zeros((e - s, cells * cells), dtype=bool)
             block = max(16, _BLOCK_ELEMENTS // (e - s))
+            changed = True
             for b in range(0, len(pts), block):
                 if len(alive) == 0:
                     break
+                if changed:  # the alive candidates' parameters, gathered again only when some died
+                    sh = shift[alive]
+                    a0, a1, a2 = (axes[a][:, alive] for a in range(3))
+                    lo_a = [lo[s + alive] for lo in x_lo]
+                    hi_a = [hi[s + alive] for hi in x_hi]
+                    hw_a = half_w[s + alive]
                 p = pts[b:b + block]
-                sh = shift[alive]
-                x = p @ axes[0][:, alive] - sh[:, 0]  # (block, alive), hand frame
-                y = p @ axes[1][:, alive] - sh[:, 1]
-                z = p @ axes[2][:, alive] - sh[:, 2]
+                x = p @ a0 - sh[:, 0]  # (block, alive), hand frame
+                y = p @ a1 - sh[:, 1]
+                z = p @ a2 - sh[:, 2]
                 ax, ay = np.abs(x), np.abs(y)
-                hit = np.zeros(x.shape, dtype=bool)
-                for t, lo, hi in zip(self._tests, x_lo, x_hi, strict=True):
+                hit = None
+                for t, lo, hi, trivial in zip(self._tests, lo_a, hi_a, self._no_lower, strict=True):
                     xs = ax if t.mirrored else x
-                    inside = (xs >= lo[s + alive]) & (xs <= hi[s + alive]) & (ay <= t.y_half)
-                    inside &= (z >= t.z_lo) & (z <= t.z_hi)
-                    hit |= inside
+                    inside = xs <= hi
+                    if not trivial:
+                        inside &= xs >= lo
+                    inside &= ay <= t.y_half
+                    inside &= z >= t.z_lo
+                    inside &= z <= t.z_hi
+                    if hit is None:
+                        hit = inside
+                    else:
+                        hit |= inside
                 zc = z - np.float32(self.tcp_offset)
-                between = (ax < half_w[s + alive]) & (ay <= half_pad) & (np.abs(zc) <= half_pad)
-                rows, cols = np.nonzero(between)
-                if len(cols):
+                between = ax < hw_a
+                between &= ay <= half_pad
+                between &= np.abs(zc) <= half_pad
+                flat = np.flatnonzero(between)  # (point, candidate) pairs, row-major
+                if len(flat):
+                    cols = flat % len(alive)
                     count[alive] += np.bincount(cols, minlength=len(alive))
-                    iy = np.clip(((y[rows, cols] + half_pad) * to_cell).astype(np.int64), 0, cells - 1)
-                    iz = np.clip(((zc[rows, cols] + half_pad) * to_cell).astype(np.int64), 0, cells - 1)
-                    occupied[alive[cols], iy * cells + iz] = True
-                alive = alive[~hit.any(axis=0)]
+                    iy = np.clip(((y.ravel()[flat] + half_pad) * to_cell).astype(np.int64), 0, cells - 1)
+                    iz = np.clip(((zc.ravel()[flat] + half_pad) * to_cell).astype(np.int64), 0, cells - 1)
+                    occupied.ravel()[alive[cols] * (cells * cells) + iy * cells + iz] = True
+                dead = hit.any(axis=0)
+                changed = bool(dead.any())
+                if changed:
+                    alive = alive[~dead]
             free[s + alive] = True
             support[s + alive] = count[alive]
             coverage[s + alive] = occupied[alive].sum(axis=1) / (cells * cells)

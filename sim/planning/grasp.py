@@ -8,9 +8,18 @@ import numpy as np
 
 from sim.camera import rotation_to_quat_wxyz
 
-_EYE = np.eye(3)
-_ORTHONORMAL_TOL = 1e-5 + 1e-5 * _EYE
-"""np.allclose's bound for ``r.T @ r`` against the identity: atol 1e-5 plus rtol 1e-5 times |identity|."""
+
+def _proper_rotation(r: list[list[float]]) -> bool:
+    """``np.allclose(r.T @ r, I, atol=1e-5)`` and ``det(r) >= 0`` for a finite 3 x 3 nested list, in plain
+    Python (numpy's per-call overhead made this a tenth of a planner call: it builds 20 grasps)."""
+    for a in range(3):
+        for b in range(a, 3):
+            dot = r[0][a] * r[0][b] + r[1][a] * r[1][b] + r[2][a] * r[2][b]
+            if abs(dot - (a == b)) > (2e-5 if a == b else 1e-5):  # atol 1e-5 + rtol 1e-5 * |I|
+                return False
+    det = (r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+           + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]))
+    return det >= 0
 
 
 @dataclass(frozen=True)
@@ -41,10 +50,7 @@ class Grasp:
         r = np.asarray(self.rotation, dtype=np.float64).reshape(3, 3)
         if not (np.isfinite(p).all() and np.isfinite(r).all()):
             raise ValueError("grasp pose has non-finite values")
-        # np.allclose(r.T @ r, I, atol=1e-5) and det(r) >= 0, without their overhead (a planner builds 20 per call)
-        gram = r.T @ r - _EYE
-        det = float(np.dot(r[0], np.cross(r[1], r[2])))
-        if not (np.abs(gram) <= _ORTHONORMAL_TOL).all() or det < 0:
+        if not _proper_rotation(r.tolist()):
             raise ValueError("grasp rotation must be a proper rotation matrix (orthonormal, det +1)")
         if not self.width > 0:
             raise ValueError(f"grasp width must be > 0 m, got {self.width}")

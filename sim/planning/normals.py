@@ -35,17 +35,19 @@ DEFAULT_K = 16
 """Neighbours (the point itself included) of the PCA fit."""
 
 
-def pca_normals(points: np.ndarray, k: int = DEFAULT_K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pca_normals(points: np.ndarray, k: int = DEFAULT_K, tree: cKDTree | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unoriented unit normals (N, 3), surface variation (N,) and the kNN indices (N, k).
 
     The normal is the covariance eigenvector of least eigenvalue over each point's ``k`` nearest
     neighbours (itself included); the surface variation ``l0 / (l0 + l1 + l2)`` is 0 on a plane
     and at most 1/3. ``points`` must be (N, 3) with N >= 3; duplicates should be removed first
-    (a neighbourhood of identical points has no defined normal).
+    (a neighbourhood of identical points has no defined normal). ``tree``: a ``cKDTree`` of ``points``
+    already built (it is built here otherwise).
     """
     n = len(points)
     k = int(min(k, n))
-    _, nn = cKDTree(points).query(points, k=k)
+    _, nn = (cKDTree(points) if tree is None else tree).query(points, k=k)
     nn = np.asarray(nn, dtype=np.int64).reshape(n, k)
     q = points[nn]
     q = q - q.mean(axis=1, keepdims=True)
@@ -68,16 +70,23 @@ def orient_outward(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarr
     ``neighbours`` (N, k) are kNN indices (a point's own index may be among them). See the module
     docstring for the method.
     """
-    n = len(points)
-    rows = np.repeat(np.arange(n), neighbours.shape[1])
-    cols = neighbours.reshape(-1)
-    keep = rows != cols
-    rows, cols = rows[keep], cols[keep]
+    n, k = neighbours.shape
+    if k > 1 and (neighbours[:, 0] == np.arange(n)).all():  # each point first among its own neighbours
+        # (always so for distinct points): the same edges as below, the rows' gathers as repeats
+        rows = np.repeat(np.arange(n), k - 1)
+        cols = np.ascontiguousarray(neighbours[:, 1:]).reshape(-1)
+        p_rows, n_rows = np.repeat(points, k - 1, axis=0), np.repeat(normals, k - 1, axis=0)
+    else:
+        rows = np.repeat(np.arange(n), k)
+        cols = neighbours.reshape(-1)
+        keep = rows != cols
+        rows, cols = rows[keep], cols[keep]
+        p_rows, n_rows = points[rows], normals[rows]
     # Riemannian-graph weight 1 - |n_i . n_j| (Hoppe et al.), plus a cost for edges that run along
     # the normals rather than along the surface (from one side of a thin wall to the other); the
     # small constant keeps exactly parallel pairs as edges (a sparse graph drops explicit zeros)
-    n_rows, n_cols = normals[rows], normals[cols]  # gathered once (each is used twice)
-    offset = points[cols] - points[rows]
+    n_cols = normals[cols]
+    offset = points[cols] - p_rows
     offset /= np.maximum(np.linalg.norm(offset, axis=1), 1e-12)[:, None]
     across = np.maximum(np.abs(np.einsum("ij,ij->i", n_rows, offset)),
                         np.abs(np.einsum("ij,ij->i", n_cols, offset)))
