@@ -184,14 +184,30 @@ def _legacy_gad_score(self, feats: Tensor, idx: Tensor) -> Tensor:
     return v + gather_neighbours(u.unsqueeze(-1), idx).squeeze(-1).amax(dim=-1)
 
 
+def _legacy_window_attention(forward):
+    """timm's Swin window attention on its default (unfused) path, whatever ``fused_attn`` the encoder set."""
+
+    def legacy_forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        fused, self.fused_attn = self.fused_attn, False
+        try:
+            return forward(self, x, mask)
+        finally:
+            self.fused_attn = fused
+
+    return legacy_forward
+
+
 def _legacy_patches() -> list[tuple[object, str, object]]:
+    from timm.models.swin_transformer import WindowAttention
+
     from hgac.models.hga_encoder import GraphAttentionDownsampling, GraphDescriptor
     from hgac.models.mscf import MSCF, AttentionLayer, SelfAttention
 
     return [(GraphDescriptor, "forward", _legacy_gd_forward), (MSCF, "forward", _legacy_mscf_forward),
             (AttentionLayer, "forward", _legacy_attention_forward),
             (SelfAttention, "forward", _legacy_self_attention_forward),
-            (GraphAttentionDownsampling, "score", _legacy_gad_score)]
+            (GraphAttentionDownsampling, "score", _legacy_gad_score),
+            (WindowAttention, "forward", _legacy_window_attention(WindowAttention.forward))]
 
 
 @contextlib.contextmanager

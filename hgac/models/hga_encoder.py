@@ -56,7 +56,8 @@ def knn_graph(xyz: Tensor, k: int) -> Tensor:
     Only the neighbour set matters to its users (sums and maxima over the neighbours), so the indices come from
     :func:`hgac.ops.knn_indices`, without ``knn``'s exact-distance recomputation and re-sort."""
     with torch.no_grad():
-        return knn_indices(xyz.detach(), xyz.detach(), k, check_finite=False)
+        pts = xyz.detach()
+        return knn_indices(pts, pts, k, check_finite=False)
 
 
 class SharedMLP(nn.Module):

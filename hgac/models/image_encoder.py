@@ -18,6 +18,11 @@ Weights, in order of precedence:
 
   Which fallback completes better is to be measured on data; until then the default stays ``frozen-random``.
 
+The window attention runs through ``F.scaled_dot_product_attention`` (timm's ``fused_attn`` path, which timm
+leaves off for Swin): the same tokens to float rounding (~1e-6 on tokens of magnitude ~4) as timm's default path,
+~20% faster on CPU at batch 1; the fingerprint does not change with it (tokens cached either way agree to that
+rounding).
+
 Tokens: the feature map of each selected stage (``stages``, Swin-T: stage 2 = 14 x 14 x 384, stage 3 =
 7 x 7 x 768, the last one after the backbone's final LayerNorm) flattened to ``[B, H * W, C_s]``; a tuple with
 one tensor per stage. Projection to the latent size happens later (MSCF ``Psi_I``), so these tokens are what a
@@ -158,6 +163,9 @@ class SwinImageEncoder(nn.Module):
             raise ValueError(f"{model_name!r} has {len(backbone.feature_info)} stages, asked for {self.stages}")
         info = [backbone.feature_info[s] for s in self.stages]
         backbone.prune_intermediate_layers(list(self.stages), prune_norm=False, prune_head=True)
+        for module in backbone.modules():  # timm's SDPA attention path (off by default for Swin): same tokens to
+            if hasattr(module, "fused_attn"):  # float rounding (~1e-6), ~20% faster on CPU at batch 1
+                module.fused_attn = True
         self.backbone = backbone
         self.token_shapes = tuple(((img_size // i["reduction"]) ** 2, int(i["num_chs"])) for i in info)
         cfg = getattr(backbone, "pretrained_cfg", None) or {}

@@ -165,8 +165,8 @@ def _indices_torch(query: Tensor, ref: Tensor, k: int, chunk_size: int) -> Tenso
 @torch.no_grad()
 def _indices_kdtree(query: Tensor, ref: Tensor, k: int) -> Tensor:
     """k-NN indices ``[B, M, k]`` from one cKDTree per batch element (CPU)."""
-    q_np = query.detach().to(torch.float64).numpy()
     r_np = ref.detach().to(torch.float64).numpy()
+    q_np = r_np if query is ref else query.detach().to(torch.float64).numpy()  # self-neighbourhoods: one copy
     b, m, _ = q_np.shape
     out = torch.empty(b, m, k, dtype=torch.long)
     workers = -1 if m >= _KDTREE_PARALLEL_MIN_QUERIES else 1  # thread start-up dominates small queries
