@@ -18,18 +18,39 @@ The protocol (every duration in simulated seconds, every distance in metres, wor
 Physics is watched throughout: a non-finite state, a body moving faster than
 ``max_speed``, a penetration deeper than ``max_penetration`` or a MuJoCo warning ends the trial
 as ``physics_unstable``; it is never counted as a success.
+
+Two ways to make an execution cheaper without changing its outcome (``tests/test_grasp_execution.py``
+pins both against the plain path, ``python -m benchmarks.trial_speed`` measures them):
+
+* *Batched* (the default): the hand's targets of a phase are computed for all its steps at once, with the
+  same floating-point operations as step by step, and MuJoCo steps on its own between two watch points of
+  a phase whose targets do not move: the same states bit for bit, less Python per step
+  (``ExecutionConfig(batched=False)`` steps as before).
+* *Early exit* (opt-in, ``ExecutionConfig(early_exit=True)``): from the lift on, the run stops once the
+  object lies on the table, nearly at rest, beyond any pose the hand will still take (the rest of the lift
+  and hold, every tug and twist, fingers anywhere in their range). No contact with the hand can happen
+  again, so the next contact test fails: ``slip_during_lift`` when it stops before the end of the hold,
+  ``dropped_during_shake`` after it, as the full run says. ``lift``, ``finger_contacts``, ``detail``,
+  ``sim_time``, ``steps`` and ``phase_times`` then describe the moment it stopped, not the end. Off by
+  default: only grasps lost that way stop early, which saves about 1% of the steps of the full protocol's
+  oracle and partial conditions and none of the default protocol's, while the test costs about 1% on every
+  execution that runs to the end (successes, the median trial, must), and results files would differ from
+  full runs in those fields.
 """
 
 from __future__ import annotations
 
+import itertools
+import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import InitVar, asdict, dataclass, field
 from enum import Enum
 
 import mujoco
 import numpy as np
 
+from sim.gripper import GripperConfig
 from sim.planning.grasp import Grasp
 from sim.scene import Scene
 
@@ -72,8 +93,17 @@ class ExecutionConfig:
     max_penetration: float = 0.015
     watch_every: int = 10
     """Steps between stability checks."""
+    early_exit: InitVar[bool] = False
+    """Stop once the outcome is decided (see the module notes): the same success and failure mode as the full
+    run, fewer steps. This and ``batched`` are init-only flags, not fields: they change how long a run takes and
+    never its outcome, so they stay out of ``dataclasses.fields``/``asdict`` (and a benchmark's identity, which is
+    built from them) and out of ``==``; both survive ``dataclasses.replace`` and pickling."""
+    batched: InitVar[bool] = True
+    """Compute each phase's hand targets for all its steps at once (bitwise the same states as step by step)."""
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, early_exit: bool, batched: bool) -> None:
+        object.__setattr__(self, "early_exit", bool(early_exit))  # read back as plain attributes
+        object.__setattr__(self, "batched", bool(batched))
         if self.success_height > self.lift_height:
             raise ValueError(f"success_height {self.success_height} m exceeds lift_height {self.lift_height} m")
         for name in ("approach_time", "close_time", "lift_time", "tug_time"):
@@ -120,8 +150,19 @@ class _Unstable(Exception):
     pass
 
 
+class _Decided(Exception):
+    """No later step can change the outcome (raised by the early-exit test, see :class:`_OutOfReach`)."""
+
+
 StepCallback = Callable[[float, str], None]
 """Called as ``callback(sim_time_seconds, phase)`` every ``ExecutionConfig.watch_every`` steps."""
+
+REACH_SLACK = 0.01
+"""Metres the early-exit test keeps between the lowest point the hand may reach and the highest the object may:
+room for the hand's lag behind its target (well under a millimetre while it tugs), the object's creep on the
+table and the give of MuJoCo's soft contacts."""
+REST_RISE = 0.002
+"""The object is nearly at rest when its kinetic energy could raise its centre of mass by at most this (metres)."""
 
 
 class _Runner:
@@ -132,39 +173,89 @@ class _Runner:
         self.m, self.d = scene.model, scene.data
         self.steps = 0
         self.t0 = float(self.d.time)
-        for i in range(int(mujoco.mjtWarning.mjNWARNING)):  # counts survive set_state: a blow-up of an
-            self.d.warning[i].number = 0                     # earlier grasp must not hide this one's
-        self.warnings0 = self._warning_counts()
+        d = self.d
+        # views into MjData, looked up once: its buffers never move, and a lookup costs as much as a check
+        self._qpos, self._qvel, self._cvel = d.qpos, d.qvel, d.cvel
+        self._linear = d.cvel[:, 3:]
+        self._warnings = d.warning.number
+        self._warnings[:] = 0  # counts survive set_state: a blow-up of an earlier grasp must not hide this one's
+        self.warnings0 = self._warnings.copy()
+        mocap = scene.gripper.mocap_id
+        self._mocap_pos, self._mocap_quat = d.mocap_pos[mocap], d.mocap_quat[mocap]
+        self.decided: Callable[[], bool] | None = None
+        """Early-exit test, asked at every watch point while set."""
 
-    def _warning_counts(self) -> np.ndarray:
-        return np.array([self.d.warning[i].number for i in range(int(mujoco.mjtWarning.mjNWARNING))])
+    def n_steps(self, seconds: float) -> int:
+        return max(1, int(round(seconds / self.m.opt.timestep)))
 
-    def run(self, seconds: float, phase: str, profile: Callable[[float], None] | None = None) -> None:
-        n = max(1, int(round(seconds / self.m.opt.timestep)))
+    def run(self, seconds: float, phase: str, profile: Callable[[float], None] | None = None,
+            targets: tuple[np.ndarray, np.ndarray | None] | None = None) -> None:
+        """Step ``seconds``. The hand's target moves either by ``profile((k + 1) / n)`` before step ``k`` of ``n``
+        (``ExecutionConfig(batched=False)``) or, batched, by ``targets = (pos (n, 3), quat (n, 4) or (4,) or None)``
+        holding what the profile would set (a (4,) quat is set once, None leaves it)."""
+        n = self.n_steps(seconds)
         every = self.config.watch_every
+        if not self.config.batched:
+            for k in range(n):
+                if profile is not None:
+                    profile((k + 1) / n)
+                mujoco.mj_step(self.m, self.d)
+                self.steps += 1
+                if self.steps % every == 0 or k == n - 1:
+                    self._checkpoint(phase)
+            return
+        m, d = self.m, self.d
+        if profile is None:  # the target stays: MuJoCo steps on its own from one watch point to the next
+            k = 0
+            while k < n:
+                chunk = min(every - self.steps % every, n - k)
+                mujoco.mj_step(m, d, chunk)
+                k += chunk
+                self.steps += chunk
+                if self.steps % every == 0 or k == n:
+                    self._checkpoint(phase)
+            return
+        pos, quat = targets
+        if len(pos) != n:
+            raise ValueError(f"{len(pos)} targets for {n} steps of {phase}")
+        mp, mq = self._mocap_pos, self._mocap_quat
+        if quat is not None and quat.ndim == 1:
+            mq[:] = quat
+            quat = None
+        step = mujoco.mj_step
         for k in range(n):
-            if profile is not None:
-                profile((k + 1) / n)
-            mujoco.mj_step(self.m, self.d)
+            mp[:] = pos[k]
+            if quat is not None:
+                mq[:] = quat[k]
+            step(m, d)
             self.steps += 1
             if self.steps % every == 0 or k == n - 1:
-                self.watch()
-                if self.callback is not None:
-                    self.callback(float(self.d.time), phase)
+                self._checkpoint(phase)
+
+    def _checkpoint(self, phase: str) -> None:
+        self.watch()
+        if self.callback is not None:
+            self.callback(float(self.d.time), phase)
+        if self.decided is not None and self.decided():
+            raise _Decided
 
     def watch(self) -> None:
         d, c = self.d, self.config
-        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+        if not (np.isfinite(self._qpos).all() and np.isfinite(self._qvel).all()):
             raise _Unstable("non-finite state")
-        new = np.nonzero(self._warning_counts() > self.warnings0)[0]
-        if len(new):  # MuJoCo resets a diverged state itself and only leaves a warning behind
+        if (self._warnings > self.warnings0).any():  # MuJoCo resets a diverged state itself, leaving a warning
+            new = np.nonzero(self._warnings > self.warnings0)[0]
             names = ", ".join(mujoco.mjtWarning(int(i)).name for i in new)
             raise _Unstable(f"MuJoCo warning {names} (non-finite or huge state, or contact overflow)")
-        speed = np.linalg.norm(d.cvel[:, 3:], axis=1).max() if self.m.nbody > 1 else 0.0
-        if speed > c.max_speed:
-            raise _Unstable(f"a body moves at {speed:.1f} m/s")
-        if d.ncon and d.contact.dist[: d.ncon].min() < -c.max_penetration:
-            raise _Unstable(f"penetration of {-d.contact.dist[: d.ncon].min() * 1000:.1f} mm")
+        if self.m.nbody > 1:  # sqrt is monotonic and correctly rounded: sqrt of the max = the max of the norms
+            speed = math.sqrt((self._linear * self._linear).sum(axis=1).max())
+            if speed > c.max_speed:
+                raise _Unstable(f"a body moves at {speed:.1f} m/s")
+        ncon = d.ncon
+        if ncon:
+            dist = d.contact.dist[:ncon].min()
+            if dist < -c.max_penetration:
+                raise _Unstable(f"penetration of {-dist * 1000:.1f} mm")
 
     @property
     def sim_time(self) -> float:
@@ -187,7 +278,7 @@ def _tug_profiles(config: ExecutionConfig, closing_axis: np.ndarray):
 
 def _rotvec_to_quat(v: np.ndarray) -> np.ndarray:
     q = np.zeros(4)
-    angle = float(np.linalg.norm(v))
+    angle = math.sqrt(v.dot(v))  # what np.linalg.norm computes for a vector, without its Python layers
     if angle < 1e-12:
         return np.array([1.0, 0, 0, 0])
     mujoco.mju_axisAngle2Quat(q, v / angle, angle)
@@ -198,6 +289,109 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     q = np.zeros(4)
     mujoco.mju_mulQuat(q, a, b)
     return q
+
+
+# Batched hand targets: each holds, for all n steps of a phase, what the phase's profile in _execute sets before step
+# k at s = (k + 1) / n, through the same floating-point operations in the same order (sines and cosines through the
+# same scalar calls), so that the states are the same bit for bit (tests/test_grasp_execution.py checks it).
+def _fractions(n: int) -> np.ndarray:
+    return np.arange(1, n + 1) / n  # == (k + 1) / n: both correctly rounded divisions of exact integers
+
+
+def _approach_targets(pre: np.ndarray, origin: np.ndarray, n: int) -> np.ndarray:
+    return pre + _fractions(n)[:, None] * (origin - pre)
+
+
+def _lift_targets(start: np.ndarray, height: float, n: int) -> np.ndarray:
+    cos = np.array([np.cos(np.pi * ((k + 1) / n)) for k in range(n)])
+    offset = np.zeros((n, 3))
+    offset[:, 2] = height * 0.5 * (1 - cos)
+    return start + offset
+
+
+def _tug_targets(top: np.ndarray, q_top: np.ndarray, tcp_arm: np.ndarray, shift: np.ndarray, rotvec: np.ndarray,
+                 n: int) -> tuple[np.ndarray, np.ndarray]:
+    a = np.array([np.sin(np.pi * ((k + 1) / n)) ** 2 for k in range(n)])
+    arm, back = top + tcp_arm, -tcp_arm
+    turned, quat = np.zeros((n, 3)), np.zeros((n, 4))
+    if not rotvec.any():  # a translation: the same (null) turn at every step
+        q = _rotvec_to_quat(a[0] * rotvec)
+        mujoco.mju_rotVecQuat(turned[0], back, q)
+        turned[:], quat[:] = turned[0], _quat_mul(q, q_top)
+    else:
+        for k in range(n):
+            q = _rotvec_to_quat(a[k] * rotvec)
+            mujoco.mju_rotVecQuat(turned[k], back, q)
+            quat[k] = _quat_mul(q, q_top)
+    return arm + turned + a[:, None] * shift, quat
+
+
+def _hand_corners(config: GripperConfig) -> np.ndarray:
+    """(48, 3) hand-frame corners of boxes that hold every gripper geom with the fingers at any opening."""
+    boxes = np.concatenate([config.collision_boxes(0.0), config.collision_boxes(config.max_opening)])
+    pick = np.array(list(itertools.product((0, 1), repeat=3)))  # min or max corner along x, y, z
+    return boxes[:, pick, np.arange(3)].reshape(-1, 3)
+
+
+def _lowest_z(pos: np.ndarray, quat: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """(P,) lowest world z of ``corners`` (C, 3, hand frame) with the hand at each pose (P, 3), (P, 4) wxyz."""
+    w, x, y, z = quat.T
+    row_z = np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1)
+    return pos[:, 2] + (row_z @ corners.T).min(axis=1)
+
+
+class _OutOfReach:
+    """The early-exit test, from the start of the lift to the end of the shake.
+
+    True once the object touches the table and nothing of the hand, is nearly at rest (its kinetic energy could
+    raise its centre of mass by at most ``REST_RISE``), and the highest it can then ever reach (centre of mass +
+    that rise + the object's radius about it) lies ``2 * REACH_SLACK`` below the lowest point of the hand over
+    every target it will still follow (``pos``, ``quat``: one per remaining step). Nothing but the hand could lift
+    the object, and the hand can no longer touch it: every later finger-contact test reads (0, 0), so the next
+    check fails the way the full run's would.
+    """
+
+    ask_every = 5
+    """Watch points between two tests (the test is true from some step on: asking less often only stops later)."""
+
+    def __init__(self, scene: Scene, runner: _Runner, pos: np.ndarray, quat: np.ndarray):
+        m, d, gripper = scene.model, scene.data, scene.gripper
+        self.runner, self.d, self.m = runner, d, m
+        self.start, self.calls = runner.steps, 0
+        low = _lowest_z(pos, quat, _hand_corners(gripper.config))
+        self.reach = np.minimum.accumulate(low[::-1])[::-1] - REACH_SLACK  # from step j to the end
+        asset = scene.target_asset
+        verts = np.concatenate([v for v, _ in asset.hulls])
+        self.radius = float(np.linalg.norm(verts - asset.com, axis=1).max()) + REACH_SLACK
+        self.body = scene.target_body
+        self.velocity, self.com = d.cvel[self.body], d.xipos[self.body]  # views: (angular, linear), (3,)
+        mass, g = float(m.body_mass[self.body]), float(-m.opt.gravity[2])
+        # rise = kinetic energy / (m g), with the largest principal moment for the rotation's share
+        self.k_lin = 1 / (2 * g) if g > 0 else np.inf
+        self.k_ang = float(m.body_inertia[self.body].max()) / (2 * mass * g) if g > 0 else np.inf
+        self.table = m.geom("table").id
+        self.hand_bodies = np.array([gripper.hand_body, *gripper.finger_bodies])
+
+    def __call__(self) -> bool:
+        self.calls += 1
+        if self.calls % self.ask_every:
+            return False
+        j = min(self.runner.steps - self.start, len(self.reach)) - 1
+        v = self.velocity
+        lin, ang = v[3:], v[:3]
+        rise = self.k_lin * lin.dot(lin) + self.k_ang * ang.dot(ang)
+        if j < 0 or not rise <= REST_RISE or self.com[2] + rise + self.radius >= self.reach[j]:
+            return False
+        d = self.d
+        ncon = d.ncon
+        if not ncon:
+            return False
+        geom = d.contact.geom[:ncon]
+        body = self.m.geom_bodyid[geom]
+        mine = body == self.body
+        on_table = (mine & (geom[:, ::-1] == self.table)).any()
+        touched = (mine & np.isin(body[:, ::-1], self.hand_bodies)).any()
+        return bool(on_table and not touched)
 
 
 def execute_grasp(scene: Scene, grasp: Grasp, config: ExecutionConfig = ExecutionConfig(),
@@ -246,7 +440,8 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, ou
     def approach_profile(s: float) -> None:
         gripper.move_target(pre + s * (origin - pre), quat)
 
-    runner.run(c.approach_time, "approach", approach_profile)
+    n = runner.n_steps(c.approach_time)
+    runner.run(c.approach_time, "approach", approach_profile, (_approach_targets(pre, origin, n), quat))
     runner.run(0.05, "approach")  # let the weld catch up with the last target
     outcome.phase_times["approach"] = runner.sim_time
     outcome.approach_push = float(np.linalg.norm(scene.target_com() - com0))
@@ -274,7 +469,49 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, ou
     def lift_profile(s: float) -> None:
         gripper.move_target(start + [0.0, 0.0, c.lift_height * 0.5 * (1 - np.cos(np.pi * s))])
 
-    runner.run(c.lift_time, "lift", lift_profile)
+    n_lift = runner.n_steps(c.lift_time)
+    lift = _lift_targets(start, c.lift_height, n_lift) if c.batched or c.early_exit else None
+    tugs = _tug_profiles(c, grasp.closing_axis) if c.shake else []
+    tug_targets = None
+    if c.early_exit:  # the test needs every target the hand will still follow: all of them, before the lift
+        q_top = d.mocap_quat[gripper.mocap_id].copy()  # the approach's turn, held to the end
+        arm = _tcp_arm(gripper.config.tcp_offset, q_top)
+        n_tug, n_hold, n_tail = (runner.n_steps(t) for t in (c.tug_time, c.hold_time, 0.1))
+        tug_targets = [_tug_targets(lift[-1], q_top, arm, shift, rotvec, n_tug) for _, shift, rotvec in tugs]
+        pos, rot = [lift, np.repeat(lift[-1:], n_hold, axis=0)], [np.repeat(q_top[None], n_lift + n_hold, axis=0)]
+        if tug_targets:
+            pos += [p for p, _ in tug_targets] + [np.repeat(tug_targets[-1][0][-1:], n_tail, axis=0)]
+            rot += [q for _, q in tug_targets] + [np.repeat(tug_targets[-1][1][-1:], n_tail, axis=0)]
+        runner.decided = _OutOfReach(scene, runner, np.concatenate(pos), np.concatenate(rot))
+    try:
+        _lift_and_shake(scene, c, runner, outcome, z0, lift_profile, lift, tugs, tug_targets)
+    except _Decided:
+        outcome.lift = float(scene.target_com()[2] - z0)
+        outcome.finger_contacts = gripper.finger_contacts(target)
+        stop = (f"; stopped at {runner.sim_time:.2f} s: the object rests on the table out of the hand's reach, "
+                "its contacts cannot come back")
+        if "hold" not in outcome.phase_times:
+            outcome.lift_before_shake = outcome.lift
+            return _fail(outcome, FailureMode.SLIP_DURING_LIFT,
+                         f"lifted {outcome.lift * 100:.1f} cm, finger contacts {outcome.finger_contacts}{stop}")
+        return _fail(outcome, FailureMode.DROPPED_DURING_SHAKE,
+                     f"after the shake: lifted {outcome.lift * 100:.1f} cm, finger contacts "
+                     f"{outcome.finger_contacts}{stop}")
+    finally:
+        runner.decided = None
+
+
+def _tcp_arm(tcp_offset: float, quat_wxyz: np.ndarray) -> np.ndarray:
+    """Hand origin -> TCP in the world, the hand turned by ``quat_wxyz``."""
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, quat_wxyz)
+    return tcp_offset * rot.reshape(3, 3)[:, 2]
+
+
+def _lift_and_shake(scene: Scene, c: ExecutionConfig, runner: _Runner, outcome: GraspOutcome, z0: float,
+                    lift_profile, lift: np.ndarray | None, tugs: list, tug_targets: list | None) -> None:
+    gripper, d, target = scene.gripper, scene.data, scene.target_body
+    runner.run(c.lift_time, "lift", lift_profile, (lift, None))
     runner.run(c.hold_time, "hold")
     outcome.phase_times["hold"] = runner.sim_time
     outcome.lift_before_shake = outcome.lift = float(scene.target_com()[2] - z0)
@@ -286,10 +523,11 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, ou
     if c.shake:
         top = d.mocap_pos[gripper.mocap_id].copy()
         q_top = d.mocap_quat[gripper.mocap_id].copy()
-        rot_top = np.zeros(9)
-        mujoco.mju_quat2Mat(rot_top, q_top)
-        tcp_arm = gripper.config.tcp_offset * rot_top.reshape(3, 3)[:, 2]  # hand origin -> TCP, world
-        for name, shift, rotvec in _tug_profiles(c, grasp.closing_axis):
+        tcp_arm = _tcp_arm(gripper.config.tcp_offset, q_top)  # hand origin -> TCP, world
+        if c.batched and tug_targets is None:
+            n = runner.n_steps(c.tug_time)
+            tug_targets = [_tug_targets(top, q_top, tcp_arm, shift, rotvec, n) for _, shift, rotvec in tugs]
+        for i, (name, shift, rotvec) in enumerate(tugs):
             def tug(s: float, shift=shift, rotvec=rotvec) -> None:
                 a = np.sin(np.pi * s) ** 2
                 q = _rotvec_to_quat(a * rotvec)
@@ -298,7 +536,7 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, ou
                 # twists turn about the closing axis through the TCP (between the pads), not the palm
                 gripper.move_target(top + tcp_arm + turned + a * shift, _quat_mul(q, q_top))
 
-            runner.run(c.tug_time, name, tug)
+            runner.run(c.tug_time, name, tug, tug_targets[i] if tug_targets else None)
         runner.run(0.1, "shake")
         outcome.phase_times["shake"] = runner.sim_time
         outcome.lift = float(scene.target_com()[2] - z0)

@@ -203,3 +203,81 @@ def test_physics_settings_are_what_makes_grasps_hold(ycb):
     assert ours >= 5, ours
     assert defaults <= 2, defaults
     assert weak <= 2, weak
+
+
+def _recorder(scene, trace: list):
+    """A step callback appending the state (positions, velocities, hand targets, time) to ``trace``."""
+    d = scene.data
+    return lambda t, phase: trace.append(np.concatenate([d.qpos, d.qvel, d.mocap_pos.ravel(),
+                                                         d.mocap_quat.ravel(), [t]]))
+
+
+def test_early_exit_gives_the_full_runs_outcomes(can):
+    """Early exit stops only once the outcome is decided: the same success and failure mode as running every
+    phase to its end, on successes and on each failure mode; the states it went through are the full run's."""
+    state = can.get_state()
+    com = can.target_com()
+    cases = {  # name: (grasp, grip force per finger or None for the compiled 30 N)
+        "success": (_top_down(can, 0.03), None),
+        "empty_close": (Grasp(com + [0.15, 0, 0], TOP_DOWN, 0.08), None),
+        "collision_on_approach": (_top_down(can, 0.03, width=0.04), None),
+        "slip_during_lift": (_top_down(can, 0.02), 0.3),  # falls back on the table as the hand rises: stops early
+        "slip_during_lift, no early stop": (_top_down(can, 0.02), 0.6),
+        "dropped_during_shake": (_top_down(can, 0.03), 0.6),  # shaken out of the hand: stops early
+    }
+    act = can.gripper.actuator  # a weaker grip is a narrower force range of its actuator (all grip_force sets)
+    compiled = can.model.actuator_forcerange[act].copy()
+    stopped = set()
+    try:
+        for name, (grasp, force) in cases.items():
+            can.model.actuator_forcerange[act] = compiled if force is None else [-2 * force, 2 * force]
+            traces, outcomes = {}, {}
+            for early in (True, False):
+                can.set_state(state)
+                outcomes[early] = execute_grasp(can, grasp, ExecutionConfig(early_exit=early),
+                                                callback=_recorder(can, traces.setdefault(early, [])))
+            fast, full = outcomes[True], outcomes[False]
+            assert full.failure_mode.value == name.split(",")[0], (name, full.detail)
+            assert (fast.success, fast.failure_mode) == (full.success, full.failure_mode), (name, fast.detail)
+            assert fast.steps <= full.steps
+            assert all(np.array_equal(a, b) for a, b in zip(traces[True], traces[False], strict=False))
+            if fast.steps < full.steps:
+                stopped.add(fast.failure_mode)
+                assert "stopped at" in fast.detail and fast.finger_contacts == (0, 0)
+            else:
+                assert fast.to_dict(wall_time=False) == full.to_dict(wall_time=False)
+    finally:
+        can.model.actuator_forcerange[act] = compiled
+        can.set_state(state)
+    assert stopped == {FailureMode.SLIP_DURING_LIFT, FailureMode.DROPPED_DURING_SHAKE}, stopped
+
+
+def test_batched_targets_step_through_the_same_states(can):
+    """Per-phase hand targets (the default) and targets computed step by step give the same states bit for bit."""
+    state = can.get_state()
+    grasp = _top_down(can, 0.03)
+    runs = {}
+    for batched in (True, False):
+        trace = []
+        can.set_state(state)
+        out = execute_grasp(can, grasp, ExecutionConfig(batched=batched), callback=_recorder(can, trace))
+        runs[batched] = (out, np.array(trace), can.get_state())
+    can.set_state(state)
+    (a, trace_a, end_a), (b, trace_b, end_b) = runs[True], runs[False]
+    assert a.success and a.steps == 3675
+    assert a.to_dict(wall_time=False) == b.to_dict(wall_time=False)
+    assert trace_a.shape == trace_b.shape and np.array_equal(trace_a, trace_b)
+    assert np.array_equal(end_a, end_b)
+
+
+def test_speed_flags_stay_out_of_the_configs_identity():
+    """``early_exit`` and ``batched`` never change an outcome, so they are not fields: not in ``asdict`` (what a
+    benchmark's identity is built from), not in ``==``; ``replace`` and pickling keep them."""
+    import dataclasses
+    import pickle
+
+    cfg = ExecutionConfig(early_exit=True, batched=False)
+    assert cfg == ExecutionConfig() and dataclasses.asdict(cfg) == dataclasses.asdict(ExecutionConfig())
+    for copy in (dataclasses.replace(cfg, shake=False), pickle.loads(pickle.dumps(cfg))):
+        assert copy.early_exit is True and copy.batched is False
+    assert not ExecutionConfig().early_exit and ExecutionConfig().batched
