@@ -18,6 +18,7 @@ World frame: z up, metres, table top at z = 0. Body frames of YCB objects are th
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import mujoco
@@ -173,6 +174,8 @@ class Scene:
                                  if o.kind != "ycb"}
         self._camera0 = (m.cam_pos[self.camera_id].copy(), m.cam_quat[self.camera_id].copy())
         self.gripper = Gripper(m, self.data, config.gripper) if config.gripper is not None else None
+        self.settle_seconds = 0.0
+        """Wall-clock seconds spent in :meth:`settle` so far (for timings; it changes nothing)."""
         self.reset()
 
     def _body_geoms(self, body_id: int) -> tuple[int, ...]:
@@ -299,6 +302,14 @@ class Scene:
         contact chatter of light objects. Raises :class:`SimulationError` on NaN, the target
         below the table, or no rest within ``max_seconds``.
         """
+        wall0 = time.perf_counter()
+        try:
+            return self._settle(max_seconds, window_seconds, max_shift, max_turn, bodies)
+        finally:
+            self.settle_seconds += time.perf_counter() - wall0
+
+    def _settle(self, max_seconds: float, window_seconds: float, max_shift: float, max_turn: float,
+                bodies: tuple[int, ...] | None) -> float:
         m, d = self.model, self.data
         if bodies is None:
             bodies = (self.target_body, *(o.body_id for o in self.occluders
@@ -312,8 +323,7 @@ class Scene:
 
         before = poses()
         for w in range(n_windows):
-            for _ in range(window):
-                mujoco.mj_step(m, d)
+            mujoco.mj_step(m, d, window)  # MuJoCo's own loop: the same steps as one call each, less Python
             after = poses()
             if not np.isfinite(after).all():
                 raise SimulationError(f"physics diverged (NaN state) after {(w + 1) * window} steps")

@@ -82,6 +82,8 @@ class TrialSetup:
     render_seconds: float
     upright: bool = False
     """Whether the object was dropped upright (else in a uniformly random orientation)."""
+    settle_seconds: float = 0.0
+    """Wall-clock seconds of the drops' settling (part of ``setup_seconds``, as ``render_seconds`` is)."""
 
     @property
     def camera_position(self) -> np.ndarray:
@@ -145,7 +147,7 @@ class TrialWorld:
         c = self.config
         rng = np.random.default_rng([c.seed, self.class_index, index])
         t0 = time.perf_counter()
-        r0 = self.renderer.seconds
+        r0, s0 = self.renderer.seconds, self.scene.settle_seconds
         upright = bool(rng.random() < c.upright_probability)
         view = sample_view(self.scene, self.renderer, c.view, rng,
                            noise=c.noise if c.depth_noise == "realsense" else None,
@@ -158,7 +160,7 @@ class TrialWorld:
         self.scene.forward()
         return TrialSetup(self.key, self.class_index, index, view, partial, min(len(obs.partial_world), c.n_points),
                           complete, rgb_crop, K_crop, self.scene.get_state(), time.perf_counter() - t0,
-                          self.renderer.seconds - r0, upright)
+                          self.renderer.seconds - r0, upright, self.scene.settle_seconds - s0)
 
     def attempt(self, setup: TrialSetup, condition: str, cloud: np.ndarray, planner,
                 callback: StepCallback | None = None, viewpoint: np.ndarray | None = None) -> ConditionResult:
@@ -167,16 +169,27 @@ class TrialWorld:
         ``viewpoint`` (the camera position) orients normals of a single-view cloud; leave it None
         for a complete (ground-truth or completed) cloud.
         """
+        grasps, plan_seconds = self.plan(setup, condition, cloud, planner, viewpoint)
+        if not grasps:
+            self.scene.set_state(setup.state)
+            outcome = GraspOutcome(success=False, failure_mode=FailureMode.NO_GRASP, detail="the planner found none")
+            return ConditionResult(condition, planner.name, 0, None, outcome, plan_seconds)
+        outcome = self.execute(setup, grasps[0], callback)
+        return ConditionResult(condition, planner.name, len(grasps), grasps[0], outcome, plan_seconds)
+
+    def plan(self, setup: TrialSetup, condition: str, cloud: np.ndarray, planner,
+             viewpoint: np.ndarray | None = None) -> tuple[list[Grasp], float]:
+        """The grasps ``planner`` finds on ``cloud`` with the condition's own generator, and the seconds it took."""
         rng = condition_rng(self.config, self.class_index, setup.index, condition)
         t0 = time.perf_counter()
         grasps = planner.plan(np.asarray(cloud, dtype=np.float64), rng, viewpoint=viewpoint, table_height=0.0)
-        plan_seconds = time.perf_counter() - t0
+        return grasps, time.perf_counter() - t0
+
+    def execute(self, setup: TrialSetup, grasp: Grasp, callback: StepCallback | None = None,
+                execution: ExecutionConfig | None = None) -> GraspOutcome:
+        """Execute ``grasp`` from the trial's saved state (``execution``: default the trial config's)."""
         self.scene.set_state(setup.state)
-        if not grasps:
-            outcome = GraspOutcome(success=False, failure_mode=FailureMode.NO_GRASP, detail="the planner found none")
-            return ConditionResult(condition, planner.name, 0, None, outcome, plan_seconds)
-        outcome = execute_grasp(self.scene, grasps[0], self.config.execution, callback)
-        return ConditionResult(condition, planner.name, len(grasps), grasps[0], outcome, plan_seconds)
+        return execute_grasp(self.scene, grasp, execution or self.config.execution, callback)
 
 
 def with_occluders(config: TrialConfig, probability: float) -> TrialConfig:
