@@ -439,6 +439,24 @@ def test_image_argument_checks(model):
         model(cloud(), image_tokens=(tokens[0] * float("nan"), tokens[1]))
 
 
+@pytest.mark.parametrize("name", ["hgacnet", "xmfnet"])
+def test_precomputed_fps_index_of_an_fps_resampled_partial(name):
+    m = tiny(name).eval()
+    n, n_fps = m.config.num_points, m.config.num_fps_points
+    raw = cloud(2, 700, seed=4)
+    partial = torch.stack([resample_partial(raw[b], n) for b in range(2)])  # more points than n: exact FPS order
+    prefix = torch.arange(n_fps).expand(2, n_fps)
+    assert torch.equal(farthest_point_sample(partial, n_fps), prefix)  # FPS is greedy: its prefix is itself
+    with torch.no_grad():
+        ref = m(partial, image())
+        got = m(partial, image(), fps_index=prefix)
+    assert torch.equal(ref["fps_index"], got["fps_index"]) and torch.equal(ref["completion"], got["completion"])
+    for bad, match in ((prefix[:1], r"fps_index of shape \[2, 64\]"), (prefix.float(), "torch.float32"),
+                       (prefix + n, r"got values in \[256, 319\]"), (prefix.tolist(), "got list")):
+        with pytest.raises(ValueError, match=match):
+            m(partial, image(), fps_index=bad)
+
+
 def test_resample_partial():
     pts = cloud(1, 3000)[0]
     out = resample_partial(pts, 2048)

@@ -91,9 +91,13 @@ class AttentionDecoder(nn.Module):
             DecoderBranch(in_dim, mlp_dims, attn_dim, points_per_branch) for _ in range(branches))
         self.n_fps = n_fps
 
-    def forward(self, tokens: Tensor, partial: Tensor) -> DecoderOutput:
-        """``tokens`` ``[B, T, C]``, ``partial`` ``[B, N, 3]`` (``N >= n_fps``) -> :class:`DecoderOutput`."""
+    def forward(self, tokens: Tensor, partial: Tensor, fps_index: Tensor | None = None) -> DecoderOutput:
+        """``tokens`` ``[B, T, C]``, ``partial`` ``[B, N, 3]`` (``N >= n_fps``) -> :class:`DecoderOutput`.
+
+        ``fps_index`` ``[B, n_fps]`` (optional, checked by the caller): the FPS subsample's indices when the caller
+        knows them already, instead of running FPS again (see :meth:`~hgac.models.hgacnet.HGACNet.forward`)."""
         coarse = torch.cat([branch(tokens) for branch in self.branches], dim=1)
-        fps_index = farthest_point_sample(partial, self.n_fps)
+        if fps_index is None:
+            fps_index = farthest_point_sample(partial, self.n_fps)
         kept = gather_points(partial, fps_index).to(coarse.dtype)
         return DecoderOutput(torch.cat([coarse, kept], dim=1), coarse, fps_index)

@@ -133,6 +133,18 @@ class CompletionModel(nn.Module):
                 raise ValueError(f"expected {want} with finite values, got NaN or inf")
         return tuple(t.to(self._dtype()) for t in seq)
 
+    def check_fps_index(self, fps_index: object, batch: int, device: torch.device) -> Tensor:
+        """Validate a precomputed FPS index ``[B, num_fps_points]`` (integer, values in ``[0, num_points)``)."""
+        n, m = self.config.num_points, self.config.num_fps_points
+        want = f"fps_index of shape [{batch}, {m}], integer indices in [0, {n})"
+        if not isinstance(fps_index, Tensor):
+            raise ValueError(f"expected {want}, got {type(fps_index).__name__}")
+        if tuple(fps_index.shape) != (batch, m) or fps_index.dtype.is_floating_point or fps_index.dtype == torch.bool:
+            raise ValueError(f"expected {want}, got shape {tuple(fps_index.shape)} {fps_index.dtype}")
+        if fps_index.numel() and (int(fps_index.min()) < 0 or int(fps_index.max()) >= n):
+            raise ValueError(f"expected {want}, got values in [{int(fps_index.min())}, {int(fps_index.max())}]")
+        return fps_index.to(device=device, dtype=torch.long)
+
     def image_tokens_for(self, batch: int, rgb: object | None,
                          image_tokens: object | None) -> tuple[Tensor, ...] | None:
         """Image tokens from exactly one of ``rgb`` / ``image_tokens`` (None when the model has no image branch,
@@ -176,6 +188,10 @@ class HGACNet(CompletionModel):
         rgb: ``[B, 3, 224, 224]`` float in ``[0, 1]`` (ImageNet normalisation is applied inside), or
         image_tokens: the image encoder's output for those images (tuple of ``[B, N_s, C_s]``, e.g. cached, as
             the encoder is frozen). Exactly one of the two; both ignored when ``use_image=False``.
+        fps_index: optional ``[B, num_fps_points]`` indices of the FPS subsample of ``partial`` appended to the
+            prediction, when the caller has them (FPS costs ~10 ms per 2048-point cloud on CPU). A partial made
+            by :func:`resample_partial` from MORE than ``num_points`` points is in exact-FPS order, so (FPS being
+            greedy) its own FPS is ``arange(num_fps_points)``, exact ties aside: pass that. Default: computed.
 
     Returns a dict:
         ``completion`` ``[B, 2048, 3]``: ``coarse`` then the FPS subsample of ``partial``;
@@ -203,13 +219,15 @@ class HGACNet(CompletionModel):
         self.decoder = AttentionDecoder(self.fusion.out_dim, config.decoder_branches, config.decoder_points,
                                         config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points)
 
-    def forward(self, partial: Tensor, rgb: Tensor | None = None,
-                image_tokens: ImageTokens | None = None) -> dict[str, Tensor]:
+    def forward(self, partial: Tensor, rgb: Tensor | None = None, image_tokens: ImageTokens | None = None,
+                fps_index: Tensor | None = None) -> dict[str, Tensor]:
         partial = self.check_partial(partial)
         tokens = self.image_tokens_for(partial.shape[0], rgb, image_tokens)
+        if fps_index is not None:
+            fps_index = self.check_fps_index(fps_index, partial.shape[0], partial.device)
         enc = self.point_encoder(partial)
         fused = self.fusion(enc.global_features, enc.local_features, tokens, enc.global_index)
-        dec = self.decoder(fused.tokens, partial)
+        dec = self.decoder(fused.tokens, partial, fps_index)
         out = {"completion": dec.completion, "coarse": dec.coarse, "fps_index": dec.fps_index,
                "local_xyz": enc.local_xyz, "global_xyz": enc.global_xyz}
         if self.closs_point_head is not None and fused.image_latent is not None:

@@ -110,11 +110,13 @@ class XMFNet(CompletionModel):
         self.decoder = AttentionDecoder(self.fusion.out_dim, config.decoder_branches, config.decoder_points,
                                         config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points)
 
-    def forward(self, partial: Tensor, rgb: Tensor | None = None,
-                image_tokens: ImageTokens | None = None) -> dict[str, Tensor]:
+    def forward(self, partial: Tensor, rgb: Tensor | None = None, image_tokens: ImageTokens | None = None,
+                fps_index: Tensor | None = None) -> dict[str, Tensor]:
         partial = self.check_partial(partial)
         tokens = self.image_tokens_for(partial.shape[0], rgb, image_tokens)
+        if fps_index is not None:
+            fps_index = self.check_fps_index(fps_index, partial.shape[0], partial.device)
         feats, centres = self.point_encoder(partial)
-        dec = self.decoder(self.fusion(feats, tokens), partial)
+        dec = self.decoder(self.fusion(feats, tokens), partial, fps_index)
         return {"completion": dec.completion, "coarse": dec.coarse, "fps_index": dec.fps_index,
                 "global_xyz": centres}
