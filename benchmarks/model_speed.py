@@ -2,7 +2,7 @@
 
     python -m benchmarks.model_speed [--models hgacnet-cpu hgacnet xmfnet-cpu] [--threads N]
                                      [--infer-runs 7] [--train-steps 3] [--train-batch 8] [--json FILE]
-                                     [--compare-legacy]
+                                     [--compare-legacy] [--fps-index]
 
 For every model and both image paths (``live``: the frozen Swin runs on the RGB batch; ``cached``: precomputed
 image tokens are passed instead, as a feature cache would):
@@ -17,6 +17,9 @@ image tokens are passed instead, as a feature cache would):
 Inputs are random (unit-ball partial and ground-truth clouds of 2048 points, uniform RGB); weights are random
 (the Swin's ``frozen-random`` fallback, which runs exactly like pretrained weights). The torch thread count
 and the load average before and after are printed with the table: the machine is shared, so check the load.
+
+``--fps-index``: the partials are resampled by exact FPS from twice as many points (as the Completer does for
+larger clouds) and ``fps_index = arange(num_fps_points)`` is passed in, so the decoder skips its FPS.
 
 ``--compare-legacy``: the same measurements for the current code and for the pre-optimisation code paths
 (:func:`legacy_paths`, kept here verbatim as the reference), INTERLEAVED call by call on the same model, weights
@@ -197,13 +200,25 @@ def _legacy_window_attention(forward):
     return legacy_forward
 
 
+def _legacy_decoder_forward(self, tokens: Tensor, partial: Tensor, fps_index: Tensor | None = None):
+    from hgac.models.decoder import DecoderOutput
+    from hgac.ops import farthest_point_sample, gather_points
+
+    coarse = torch.cat([branch(tokens) for branch in self.branches], dim=1)
+    fps_index = farthest_point_sample(partial, self.n_fps)  # the old decoder always ran FPS
+    kept = gather_points(partial, fps_index).to(coarse.dtype)
+    return DecoderOutput(torch.cat([coarse, kept], dim=1), coarse, fps_index)
+
+
 def _legacy_patches() -> list[tuple[object, str, object]]:
     from timm.models.swin_transformer import WindowAttention
 
+    from hgac.models.decoder import AttentionDecoder
     from hgac.models.hga_encoder import GraphAttentionDownsampling, GraphDescriptor
     from hgac.models.mscf import MSCF, AttentionLayer, SelfAttention
 
-    return [(GraphDescriptor, "forward", _legacy_gd_forward), (MSCF, "forward", _legacy_mscf_forward),
+    return [(AttentionDecoder, "forward", _legacy_decoder_forward),
+            (GraphDescriptor, "forward", _legacy_gd_forward), (MSCF, "forward", _legacy_mscf_forward),
             (AttentionLayer, "forward", _legacy_attention_forward),
             (SelfAttention, "forward", _legacy_self_attention_forward),
             (GraphAttentionDownsampling, "score", _legacy_gad_score),
@@ -255,10 +270,10 @@ def _variants(compare_legacy: bool) -> dict[str, object]:
 
 
 def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, warmup: int,
-                compare_legacy: bool = False) -> list[dict]:
+                compare_legacy: bool = False, fps_given: bool = False) -> list[dict]:
     """Rows (``live`` and ``cached`` image path; per code variant with ``compare_legacy``) of one model."""
     from hgac.losses import total_loss
-    from hgac.models import create_model
+    from hgac.models import create_model, resample_partial
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # RandomImageEncoderWarning: random frozen Swin, same cost
@@ -270,6 +285,10 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
     p1, rgb1 = _clouds(1, n, g), torch.rand(1, 3, 224, 224, generator=g)
     pb, gtb, rgbb = _clouds(train_batch, n, g), _clouds(train_batch, 2048, g), torch.rand(train_batch, 3, 224, 224,
                                                                                           generator=g)
+    if fps_given:  # partials resampled by exact FPS from twice as many points: their FPS is the index prefix
+        p1, pb = (torch.stack([resample_partial(c, n) for c in _clouds(b, 2 * n, g)]) for b in (1, train_batch))
+    fps_args = {b: {"fps_index": torch.arange(config.num_fps_points).expand(b, -1)} if fps_given else {}
+                for b in (1, train_batch)}
     uses_image = model.image_encoder is not None
     tokens1 = model.image_encoder.encode(rgb1) if uses_image else None
     tokensb = model.image_encoder.encode(rgbb) if uses_image else None
@@ -289,12 +308,12 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
         outputs = {}
         for code, ctx in variants.items():
             with ctx(), torch.inference_mode():
-                outputs[code] = model(p1, **image_args(1))["completion"]
+                outputs[code] = model(p1, **image_args(1), **fps_args[1])["completion"]
         max_diff = max((outputs[c] - outputs["current"]).abs().max().item() for c in outputs)
 
         def infer(ctx, path: str = path) -> None:
             with ctx(), torch.inference_mode():
-                model(p1, **image_args(1, path))
+                model(p1, **image_args(1, path), **fps_args[1])
 
         infer_s = _timed({code: (lambda c=ctx: infer(c)) for code, ctx in variants.items()}, warmup, infer_runs)
         model.train()
@@ -302,15 +321,17 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
         def step(ctx, path: str = path) -> None:
             with ctx():
                 optimizer.zero_grad(set_to_none=True)
-                loss = total_loss(model(pb, **image_args(train_batch, path)), gtb, config)["loss"]
+                loss = total_loss(model(pb, **image_args(train_batch, path), **fps_args[train_batch]), gtb,
+                                  config)["loss"]
                 loss.backward()
                 optimizer.step()
 
         train_s = _timed({code: (lambda c=ctx: step(c)) for code, ctx in variants.items()}, warmup, train_steps)
         for code in variants:
             rows.append({
-                "model": name, "image": path, "code": code, "max_abs_diff_vs_current": max_diff if code != "current"
-                else 0.0, "trainable_params": counts["trainable"], "frozen_params": counts["frozen"],
+                "model": name, "image": path + (" +fps_index" if fps_given else ""), "code": code,
+                "max_abs_diff_vs_current": max_diff if code != "current" else 0.0,
+                "trainable_params": counts["trainable"], "frozen_params": counts["frozen"],
                 "infer_b1_ms_median": 1e3 * statistics.median(infer_s[code][0]),
                 "infer_b1_ms_all": [1e3 * t for t in infer_s[code][0]],
                 "infer_b1_cpu_ms_median": 1e3 * statistics.median(infer_s[code][1]),
@@ -353,6 +374,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     p.add_argument("--compare-legacy", action="store_true",
                    help="also time the pre-optimisation code paths, interleaved with the current ones")
+    p.add_argument("--fps-index", action="store_true",
+                   help="partials resampled by exact FPS and their fps_index passed in (the decoder skips its FPS)")
     a = p.parse_args(argv)
     if a.threads is not None:
         torch.set_num_threads(a.threads)
@@ -360,7 +383,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rows = []
     for name in a.models:
-        rows.extend(bench_model(name, a.infer_runs, a.train_steps, a.train_batch, a.warmup, a.compare_legacy))
+        rows.extend(bench_model(name, a.infer_runs, a.train_steps, a.train_batch, a.warmup, a.compare_legacy,
+                                a.fps_index))
         print(f"  {name}: done ({time.perf_counter() - t0:.0f} s)", flush=True)
     load_after = os.getloadavg()
     info = {"threads": torch.get_num_threads(), "torch": torch.__version__, "cpu_count": os.cpu_count(),
