@@ -1,6 +1,7 @@
 """Milliseconds per ``plan`` call of both grasp planners on synthetic 2048-point clouds.
 
-    python -m benchmarks.planning_speed [--runs 15] [--warmup 2] [--points 2048] [--compare] [--json FILE]
+    python -m benchmarks.planning_speed [--runs 15] [--warmup 2] [--points 2048] [--compare] [--ycb KEY ...]
+                                        [--json FILE]
 
 Clouds (world frame, metres, standing on the table z = 0): a 5 x 5 x 10 cm box and a cylinder of
 radius 3 cm, height 12 cm; *complete* = 2048 points uniform on the whole surface (normals estimated
@@ -45,6 +46,20 @@ def clouds(n: int) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
     return out
 
 
+def ycb_clouds(keys, n: int) -> dict[str, tuple[np.ndarray, None]]:
+    """Name -> complete cloud of ``n`` points uniform on each installed YCB mesh (OBJ frame, moved so that it
+    stands on z = 0 centred on the z axis), normals estimated: what an oracle trial plans on."""
+    from sim.assets import load_object
+    from sim.observe import sample_surface
+
+    out = {}
+    for key in keys:
+        a = load_object(key)
+        cloud = sample_surface(a.surface_vertices, a.surface_faces, n, np.random.default_rng(1))
+        out[f"ycb/{key}"] = (cloud - [cloud[:, 0].mean(), cloud[:, 1].mean(), cloud[:, 2].min()], None)
+    return out
+
+
 def grasp_key(grasps) -> list:
     """Everything a grasp holds, as exact bytes/floats: equal keys mean bitwise-equal grasps."""
     return [(g.position.tobytes(), g.rotation.tobytes(), g.width, g.score, g.contact_width, g.planner,
@@ -64,6 +79,8 @@ def main(argv=None) -> int:
     p.add_argument("--points", type=int, default=2048)
     p.add_argument("--compare", action="store_true",
                    help="also time the pre-issue-6 reference implementation, interleaved, and check equal grasps")
+    p.add_argument("--ycb", nargs="*", default=[], metavar="KEY",
+                   help="also complete clouds sampled on these installed YCB meshes (e.g. 025_mug 024_bowl)")
     p.add_argument("--json", default=None, help="also write the rows here")
     a = p.parse_args(argv)
 
@@ -72,7 +89,7 @@ def main(argv=None) -> int:
 
     load0 = os.getloadavg()
     rows = []
-    for cloud_name, (cloud, viewpoint) in clouds(a.points).items():
+    for cloud_name, (cloud, viewpoint) in {**clouds(a.points), **ycb_clouds(a.ycb, a.points)}.items():
         for planner_name in PLANNERS:
             planner = make_planner(planner_name)
             variants = {"new": planner.plan}
