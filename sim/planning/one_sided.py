@@ -175,5 +175,5 @@ class OneSidedPlanner(PlannerBase):
             opening = np.minimum(extent + 2 * cfg.clearance, grip.max_opening)
         cands = Candidates(frames, s_idx[f], k_idx[f], centre, opening, extent, depth, {})
         cands.terms = {"alignment": alignment, "centering": prepared.centering(centre),
-                       "top_down": np.maximum(0.0, -cands.world_z[:, 2])}
+                       "top_down": np.maximum(0.0, -cands.approach_z)}
         return cands
