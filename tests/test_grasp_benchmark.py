@@ -15,6 +15,7 @@ import pytest
 from benchmarks.grasp.config import BenchmarkConfig, Condition, protocol_settings
 from benchmarks.grasp.report import gap_closed, wilson_interval
 from benchmarks.grasp.runner import Journal
+from benchmarks.grasp.sources import SHIPPED_CHECKPOINTS
 from sim.trials import TrialConfig
 
 KEY = "005_tomato_soup_can"
@@ -287,3 +288,25 @@ def test_compare_joins_runs_of_the_same_trials_and_refuses_others(run_two, tmp_p
         compare([config.out, other])
     with pytest.raises(ValueError, match="not a finished benchmark run"):
         compare([config.out, tmp_path / "missing"])
+
+
+@pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
+@pytest.mark.parametrize("name", sorted(set(SHIPPED_CHECKPOINTS.values())))
+def test_every_shipped_checkpoint_matches_its_provenance_and_completes(name):
+    """A shipped model is the file its provenance JSON describes (SHA-256, config), and it completes a cloud."""
+    import hashlib
+
+    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
+    from hgac.completer import Completer
+
+    path = SHIPPED_MODELS_DIR / name
+    info = json.loads(path.with_suffix(".json").read_text())
+    assert info["file"] == name
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == info["sha256"]
+    assert info["train_config"]["config"] == name.removesuffix(".pt")
+    completer = Completer.from_checkpoint(path)
+    partial = np.random.default_rng(0).normal(size=(700, 3)) * 0.03 + [0.1, 0.0, 0.05]
+    rgb = np.full((224, 224, 3), 128, dtype=np.uint8)
+    full = completer(partial, rgb if completer.uses_image else None)
+    assert full.shape == (completer.num_output_points, 3) and np.isfinite(full).all()
+    assert np.abs(full.mean(axis=0) - partial.mean(axis=0)).max() < 0.05  # completed around the input, metres
