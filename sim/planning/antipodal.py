@@ -250,7 +250,7 @@ class AntipodalPlanner(PlannerBase):
         contacts, inverse = np.unique(np.r_[i, j], return_inverse=True)
         tree = cKDTree(pts) if tree is None else tree
         near = cKDTree(pts[contacts]).sparse_distance_matrix(tree, radius, output_type="ndarray")
-        owner, nbr = near["i"], near["j"]
+        owner, nbr = np.ascontiguousarray(near["i"]), np.ascontiguousarray(near["j"])  # (fields are strided)
         count = np.bincount(owner, minlength=len(contacts))
         crowded = np.nonzero(count > k)[0]
         if len(crowded):  # the old rule: the k nearest within reach
