@@ -274,11 +274,15 @@ def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
 
 
 def test_compare_joins_runs_of_the_same_trials_and_refuses_others(run_two, tmp_path):
-    from benchmarks.grasp.compare import compare
+    from benchmarks.grasp.compare import compare, main, merge
 
-    config, _ = run_two
+    config, summary = run_two
     table = compare([config.out, config.out])
     assert table.splitlines()[0].count("`partial/antipodal`") == 1 and KEY in table
+    merged, _ = merge([config.out])
+    assert merged["objects"][KEY]["conditions"] == summary["objects"][KEY]["conditions"]
+    assert main([str(config.out), "--plot", str(tmp_path / "bars.png")]) == 0
+    assert (tmp_path / "bars.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     other = tmp_path / "other"
     shutil.copytree(config.out, other)
     trials = json.loads((other / "trials.json").read_text())

@@ -1,10 +1,12 @@
 """One table from several benchmark runs of the same trials (one per completion model).
 
     python -m benchmarks.grasp.compare runs/grasp/hgacnet-full runs/grasp/hgacnet-no-image-full [--out FILE.md]
+        [--plot FILE.png]
 
 The runs must share their trials (seed, protocol, planner): their ``partial`` and ``oracle`` conditions are then
 the same trials with the same outcomes, which is checked, and each run adds its model's column. Prints a
-markdown table of success per object and group (95% Wilson intervals) and each model's gap closed.
+markdown table of success per object and group (95% Wilson intervals) and each model's gap closed, and with
+``--plot`` the same as grouped bars (one bar per condition).
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from benchmarks.grasp.report import _pct
+from benchmarks.grasp.report import _pct, plot_success
 
 
 def load(out: Path) -> tuple[dict, dict, dict]:
@@ -27,7 +29,9 @@ def load(out: Path) -> tuple[dict, dict, dict]:
     return summary, trials["config"], {(t["object"], t["trial"]): t for t in trials["trials"]}
 
 
-def compare(outs: list[Path]) -> str:
+def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
+    """The runs as one summary (``conditions``, ``objects``, ``overall`` as in a run's summary.json) with every
+    model's column between the shared partial and oracle ones, and the runs' own summaries."""
     runs = [load(o) for o in outs]
     base_summary, base_config, base_trials = runs[0]
     shared = [lab for lab in base_summary["conditions"] if lab.split("/")[0] in ("partial", "oracle")]
@@ -42,16 +46,27 @@ def compare(outs: list[Path]) -> str:
     for summary, _, _ in runs:
         columns += [(summary, lab) for lab in summary["conditions"] if lab.split("/")[0] not in ("partial", "oracle")]
     columns += [(base_summary, lab) for lab in shared if lab.startswith("oracle/")]
-    lines = ["| object | split | " + " | ".join(f"`{lab}`" for _, lab in columns) + " |",
-             "|---|---|" + "---|" * len(columns)]
-    for key, o in base_summary["objects"].items():
-        lines.append(f"| {key} | {o['split']} | " + " | ".join(_pct(s["objects"][key]["conditions"][lab])
-                                                           for s, lab in columns) + " |")
-    for group in base_summary["overall"]:
-        lines.append(f"| **{group}** | | " + " | ".join(f"**{_pct(s['overall'][group][lab])}**"
-                                                      for s, lab in columns) + " |")
+    merged = {
+        "conditions": [lab for _, lab in columns],
+        "objects": {key: {"split": o["split"],
+                          "conditions": {lab: s["objects"][key]["conditions"][lab] for s, lab in columns}}
+                    for key, o in base_summary["objects"].items()},
+        "overall": {group: {lab: s["overall"][group][lab] for s, lab in columns} for group in base_summary["overall"]},
+    }
+    return merged, [summary for summary, _, _ in runs]
+
+
+def compare(outs: list[Path]) -> str:
+    merged, summaries = merge(outs)
+    labels = merged["conditions"]
+    lines = ["| object | split | " + " | ".join(f"`{lab}`" for lab in labels) + " |",
+             "|---|---|" + "---|" * len(labels)]
+    for key, o in merged["objects"].items():
+        lines.append(f"| {key} | {o['split']} | " + " | ".join(_pct(o["conditions"][lab]) for lab in labels) + " |")
+    for group, rates in merged["overall"].items():
+        lines.append(f"| **{group}** | | " + " | ".join(f"**{_pct(rates[lab])}**" for lab in labels) + " |")
     lines.append("")
-    for summary, _, _ in runs:
+    for summary in summaries:
         for planner, gaps in summary.get("gap_closed", {}).items():
             vals = ", ".join(f"{g} {v:.2f}" if v is not None else f"{g} n/a" for g, v in gaps.items())
             lines.append(f"* gap closed by `{summary['model']}` ({planner}): {vals}")
@@ -63,9 +78,12 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", type=Path, nargs="+", help="benchmark output folders")
     p.add_argument("--out", type=Path, default=None, help="also write the table here")
+    p.add_argument("--plot", type=Path, default=None, help="also draw success per object per condition here (PNG)")
     a = p.parse_args(argv)
     try:
         table = compare(a.runs)
+        if a.plot is not None:
+            plot_success(merge(a.runs)[0], a.plot)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
