@@ -36,7 +36,7 @@ from hgac.io import atomic_write, config_identity, folder_lock
 from sim.noise import DepthNoiseConfig
 from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, ray_map_shards, shards_of
 from sim.physics import PhysicsConfig
-from sim.views import ViewDistribution
+from sim.views import SAMPLER_VERSION, ViewDistribution
 
 TEST_EVERY = 5
 """Sample ``i`` is in the test split when ``i % TEST_EVERY == TEST_EVERY - 1``: 80/20 per object."""
@@ -72,8 +72,9 @@ class GenerateConfig:
     """YCB objects compiled into each object's scene as possible occluders."""
     save_depth: bool = False
     """Also store depth (uint16 mm) and segmentation (uint8) images."""
-    view: ViewDistribution = field(default_factory=ViewDistribution)
-    """Ranges of poses, cameras and occluders."""
+    view: ViewDistribution = field(default_factory=lambda: ViewDistribution(search_downscale=4))
+    """Ranges of poses, cameras and occluders; occluder placements are searched at 1/4 resolution first
+    (``search_downscale``; 1 draws exactly the views of datasets made before it existed)."""
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     """The depth noise model used when ``depth_noise == "realsense"``."""
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
@@ -102,8 +103,8 @@ class GenerateConfig:
                 raise ValueError(message)
 
     def identity(self) -> dict:
-        """The settings that determine the samples' content (JSON-ready)."""
-        return config_identity(self, self.RUN_FIELDS)
+        """The settings that determine the samples' content (JSON-ready), and the view sampler's version."""
+        return {**config_identity(self, self.RUN_FIELDS), "sampler_version": SAMPLER_VERSION}
 
 
 @dataclass
@@ -397,6 +398,8 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
     p.add_argument("--ycb-occluders", type=int, default=d.n_ycb_occluders,
                    help="other YCB objects available as occluders in each object's scene")
     p.add_argument("--save-depth", action="store_true", help="also store depth and segmentation images")
+    p.add_argument("--search-downscale", type=int, default=d.view.search_downscale,
+                   help="occluder placements are estimated at 1/N resolution first (1: always full resolution)")
     a = p.parse_args(None if argv is None else list(argv))
     from sim.assets import load_catalog
 
@@ -407,7 +410,8 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
                               camera_height=a.camera_size[0], camera_width=a.camera_size[1],
                               camera_fovy_deg=a.camera_fovy, depth_noise=a.depth_noise,
                               occluder_probability=a.occluder_probability, n_ycb_occluders=a.ycb_occluders,
-                              save_depth=a.save_depth, backend=backend_from_args(a))
+                              save_depth=a.save_depth, backend=backend_from_args(a),
+                              view=replace(d.view, search_downscale=a.search_downscale))
     except ValueError as exc:
         p.error(str(exc))
 

@@ -192,6 +192,9 @@ def test_low_resolution_occluder_search_keeps_the_promised_fraction_with_reused_
 def test_the_view_sampler_settings_are_part_of_the_dataset_identity(tmp_path):
     from sim.views import ViewDistribution
 
-    old = config(tmp_path).identity()
-    new = config(tmp_path, view=ViewDistribution(search_downscale=4)).identity()
-    assert old["view"]["search_downscale"] == 1 and new["view"]["search_downscale"] == 4 and old != new
+    from sim.views import SAMPLER_VERSION
+
+    default = config(tmp_path).identity()
+    full_res = config(tmp_path, view=ViewDistribution(search_downscale=1)).identity()
+    assert default["view"]["search_downscale"] == 4 and full_res["view"]["search_downscale"] == 1
+    assert default != full_res and default["sampler_version"] == SAMPLER_VERSION == 2
