@@ -103,7 +103,7 @@ def test_run_writes_every_output(run_two):
     # the antipodal planner on the complete cloud of a can grasps it
     assert rates["oracle/antipodal"]["successes"] >= 1
     t = summary["timings"]["median"]
-    assert t["total_s"] > 0 and t["plan_s"] > 0 and t["physics_s"] > 0 and t["render_s"] > 0
+    assert t["total_s"] > 0 and t["plan_s"] > 0 and t["physics_s"] > 0 and t["render_s"] > 0 and t["other_s"] > 0
     assert "oracle/antipodal" in (out / "summary.md").read_text()
 
 

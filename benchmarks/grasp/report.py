@@ -96,10 +96,17 @@ def _mean_metrics(rows: list[dict]) -> dict:
 
 
 def trial_timing(record: dict, labels: list[str]) -> dict[str, float]:
-    """Wall seconds of one trial split into rendering, physics (settling + grasp execution), planning, completion."""
+    """Wall seconds of one trial split into rendering, physics (settling + grasp execution), planning, completion
+    and the rest of the setup (view and occluder sampling, depth noise, back-projection, cloud sampling).
+
+    Records written before settling was timed apart count the whole setup but rendering as physics."""
     t = record.get("timings", {})
     render = t.get("render_s", 0.0)
-    physics = t.get("setup_s", 0.0) - render
+    if "settle_s" in t:
+        physics = t["settle_s"]
+        other = t.get("setup_s", 0.0) - render - physics
+    else:
+        physics, other = t.get("setup_s", 0.0) - render, 0.0
     plan = completion = 0.0
     for lab in labels:
         c = t.get(lab, {})
@@ -107,7 +114,7 @@ def trial_timing(record: dict, labels: list[str]) -> dict[str, float]:
         plan += c.get("plan_s", 0.0)
         completion += c.get("cloud_s", 0.0)
     return {"render_s": render, "physics_s": physics, "plan_s": plan, "completion_s": completion,
-            "total_s": render + physics + plan + completion}
+            "other_s": other, "total_s": render + physics + plan + completion + other}
 
 
 def timing_summary(records: list[dict], labels: list[str]) -> dict:
@@ -153,7 +160,8 @@ def markdown(summary: dict) -> str:
     if t:
         lines += ["", f"Median wall time per trial ({t['n']} trials, all conditions): {t['total_s']:.2f} s = "
                   f"rendering {t['render_s']:.3f} + physics {t['physics_s']:.3f} + planning {t['plan_s']:.3f} + "
-                  f"completion {t['completion_s']:.3f} s; one planner call {1000 * t['plan_per_call_s']:.0f} ms."]
+                  f"completion {t['completion_s']:.3f} + other setup {t.get('other_s', 0.0):.3f} s (medians of each "
+                  f"part); one planner call {1000 * t['plan_per_call_s']:.0f} ms."]
     return "\n".join(lines) + "\n"
 
 
@@ -181,12 +189,12 @@ def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
                             detail])
     with atomic_write(out / "timings.csv", "w") as fh:
         w = csv.writer(fh)
-        w.writerow(["object", "trial", "render_s", "physics_s", "plan_s", "completion_s", "total_s"])
+        w.writerow(["object", "trial", "render_s", "physics_s", "plan_s", "completion_s", "other_s", "total_s"])
         for r in records:
             if r["status"] == "ok":
                 t = trial_timing(r, labels)
-                w.writerow([r["object"], r["trial"], *(f"{t[k]:.5f}" for k in
-                                                       ("render_s", "physics_s", "plan_s", "completion_s", "total_s"))])
+                parts = ("render_s", "physics_s", "plan_s", "completion_s", "other_s", "total_s")
+                w.writerow([r["object"], r["trial"], *(f"{t[k]:.5f}" for k in parts)])
     summary = summarize(config, records)
     with atomic_write(out / "summary.json", "w") as fh:
         json.dump(json_safe(summary), fh, indent=1, allow_nan=False)

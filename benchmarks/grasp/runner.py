@@ -97,7 +97,8 @@ class TrialRunner:
                                    "rotation": obs.T_world_object[:3, :3].tolist()},
                       camera={"distance": setup.view.camera.distance, "azimuth_deg": setup.view.camera.azimuth_deg,
                               "elevation_deg": setup.view.camera.elevation_deg})
-        record["timings"] = {"setup_s": setup.setup_seconds, "render_s": setup.render_seconds}
+        record["timings"] = {"setup_s": setup.setup_seconds, "render_s": setup.render_seconds,
+                             "settle_s": setup.settle_seconds}
         trace = None
         if record_motion:
             trace = TrialTrace(obs.rgb, obs.depth, obs.segmentation, obs.K_depth, obs.T_world_camera,
