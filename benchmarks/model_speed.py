@@ -9,7 +9,8 @@ image tokens are passed instead, as a feature cache would):
 
 * **inference**: batch 1, eval mode, ``torch.inference_mode``; ``--warmup`` untimed calls, then the median of
   ``--infer-runs`` timed calls (milliseconds of wall time, and of process CPU time, which sums the threads and
-  is less disturbed by other jobs on a shared machine);
+  is less disturbed by other jobs on a shared machine); and at ``--large-batch`` (32): one warm-up, then the
+  median of ``--large-runs`` calls;
 * **training**: batch ``--train-batch`` (8), train mode, forward + ``hgac.losses.total_loss`` (Chamfer + C-Loss
   where active) + backward + Adam step on the trainable parameters; ``--warmup`` untimed steps (they allocate the
   optimizer state), then ``--train-steps`` timed steps: samples/s = batch / median step time.
@@ -270,7 +271,8 @@ def _variants(compare_legacy: bool) -> dict[str, object]:
 
 
 def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, warmup: int,
-                compare_legacy: bool = False, fps_given: bool = False) -> list[dict]:
+                compare_legacy: bool = False, fps_given: bool = False, large_batch: int = 32,
+                large_runs: int = 3) -> list[dict]:
     """Rows (``live`` and ``cached`` image path; per code variant with ``compare_legacy``) of one model."""
     from hgac.losses import total_loss
     from hgac.models import create_model, resample_partial
@@ -289,7 +291,9 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
         p1, pb = (torch.stack([resample_partial(c, n) for c in _clouds(b, 2 * n, g)]) for b in (1, train_batch))
     fps_args = {b: {"fps_index": torch.arange(config.num_fps_points).expand(b, -1)} if fps_given else {}
                 for b in (1, train_batch)}
+    pL, rgbL = _clouds(large_batch, n, g), torch.rand(large_batch, 3, 224, 224, generator=g)
     uses_image = model.image_encoder is not None
+    tokensL = model.image_encoder.encode(rgbL) if uses_image and large_batch else None
     tokens1 = model.image_encoder.encode(rgb1) if uses_image else None
     tokensb = model.image_encoder.encode(rgbb) if uses_image else None
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
@@ -301,8 +305,8 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
             if path == "none":
                 return {}
             if path == "live":
-                return {"rgb": rgb1 if batch == 1 else rgbb}
-            return {"image_tokens": tokens1 if batch == 1 else tokensb}
+                return {"rgb": rgb1 if batch == 1 else rgbL if batch == large_batch else rgbb}
+            return {"image_tokens": tokens1 if batch == 1 else tokensL if batch == large_batch else tokensb}
 
         model.eval()
         outputs = {}
@@ -316,6 +320,13 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
                 model(p1, **image_args(1, path), **fps_args[1])
 
         infer_s = _timed({code: (lambda c=ctx: infer(c)) for code, ctx in variants.items()}, warmup, infer_runs)
+
+        def infer_large(ctx, path: str = path) -> None:
+            with ctx(), torch.inference_mode():
+                model(pL, **image_args(large_batch, path))
+
+        large_s = (_timed({code: (lambda c=ctx: infer_large(c)) for code, ctx in variants.items()}, 1, large_runs)
+                   if large_batch and not fps_given else None)
         model.train()
 
         def step(ctx, path: str = path) -> None:
@@ -335,6 +346,8 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
                 "infer_b1_ms_median": 1e3 * statistics.median(infer_s[code][0]),
                 "infer_b1_ms_all": [1e3 * t for t in infer_s[code][0]],
                 "infer_b1_cpu_ms_median": 1e3 * statistics.median(infer_s[code][1]),
+                "infer_large_batch": large_batch if large_s else None,
+                "infer_large_ms_median": 1e3 * statistics.median(large_s[code][0]) if large_s else None,
                 "train_batch": train_batch, "train_step_s_median": statistics.median(train_s[code][0]),
                 "train_samples_per_s": train_batch / statistics.median(train_s[code][0]),
                 "train_step_s_all": train_s[code][0], "train_step_cpu_s_median": statistics.median(train_s[code][1]),
@@ -346,14 +359,20 @@ def format_table(rows: list[dict]) -> str:
     b = rows[0]["train_batch"] if rows else 8
     compare = any(r.get("code", "current") != "current" for r in rows)
     code_head, code_sep = ("code | ", "---|") if compare else ("", "")
+    big = next((r["infer_large_batch"] for r in rows if r.get("infer_large_batch")), None)
+    big_head, big_sep = (f"inference b{big} (ms per batch / per sample) | ", "---|") if big else ("", "")
     lines = [f"| model | image | {code_head}trainable / frozen params (M) | inference b1 (ms, median) | "
-             f"inference b1 CPU time (ms, median) | training b{b} (samples/s) | training step (s, median) |",
-             f"|---|---|{code_sep}---|---|---|---|---|"]
+             f"inference b1 CPU time (ms, median) | {big_head}training b{b} (samples/s) | training step (s, median) |",
+             f"|---|---|{code_sep}---|---|---|{big_sep}---|---|"]
     for r in rows:
         code = f"{r['code']} | " if compare else ""
+        large = ""
+        if big:
+            ms = r.get("infer_large_ms_median")
+            large = f"{ms:.0f} / {ms / big:.0f} | " if ms is not None else "- | "
         lines.append(f"| {r['model']} | {r['image']} | {code}{r['trainable_params'] / 1e6:.2f} / "
                      f"{r['frozen_params'] / 1e6:.1f} | {r['infer_b1_ms_median']:.0f} | "
-                     f"{r['infer_b1_cpu_ms_median']:.0f} | {r['train_samples_per_s']:.2f} | "
+                     f"{r['infer_b1_cpu_ms_median']:.0f} | {large}{r['train_samples_per_s']:.2f} | "
                      f"{r['train_step_s_median']:.2f} |")
     if compare:
         diffs = ", ".join(f"{r['model']} {r['image']} {r['max_abs_diff_vs_current']:.1e}" for r in rows
@@ -371,6 +390,8 @@ def main(argv=None) -> int:
     p.add_argument("--train-steps", type=int, default=3, help="timed training steps per row")
     p.add_argument("--train-batch", type=int, default=8, help="training batch size")
     p.add_argument("--warmup", type=int, default=1, help="untimed calls / steps before timing")
+    p.add_argument("--large-batch", type=int, default=32, help="also time inference at this batch (0: skip)")
+    p.add_argument("--large-runs", type=int, default=3, help="timed inference calls at --large-batch (1 warm-up)")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     p.add_argument("--compare-legacy", action="store_true",
                    help="also time the pre-optimisation code paths, interleaved with the current ones")
@@ -384,7 +405,7 @@ def main(argv=None) -> int:
     rows = []
     for name in a.models:
         rows.extend(bench_model(name, a.infer_runs, a.train_steps, a.train_batch, a.warmup, a.compare_legacy,
-                                a.fps_index))
+                                a.fps_index, a.large_batch, a.large_runs))
         print(f"  {name}: done ({time.perf_counter() - t0:.0f} s)", flush=True)
     load_after = os.getloadavg()
     info = {"threads": torch.get_num_threads(), "torch": torch.__version__, "cpu_count": os.cpu_count(),

@@ -61,6 +61,9 @@ def test_completer_bf16_is_close_to_fp32_and_keeps_the_output_dtype(model):
     # the network frame is the partial cloud's unit ball (radius ~6 cm here); bf16 keeps 8 significant bits
     assert 0 < diff.max() < 0.01 and diff.mean() < 0.002, (diff.max(), diff.mean())
     assert "bf16" in repr(bf)
+    # the copied FPS subsample of the input is not rounded to bf16: those rows equal the fp32 ones
+    n_fps = bf.config.num_fps_points
+    np.testing.assert_allclose(out[-n_fps:], ref[-n_fps:], atol=1e-6)
     with pytest.raises(ValueError, match="precision"):
         Completer(model, precision="half")
 

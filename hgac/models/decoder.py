@@ -99,5 +99,7 @@ class AttentionDecoder(nn.Module):
         coarse = torch.cat([branch(tokens) for branch in self.branches], dim=1)
         if fps_index is None:
             fps_index = farthest_point_sample(partial, self.n_fps)
-        kept = gather_points(partial, fps_index).to(coarse.dtype)
-        return DecoderOutput(torch.cat([coarse, kept], dim=1), coarse, fps_index)
+        kept = gather_points(partial, fps_index)
+        # under bf16 autocast the predicted points are bf16: the copied input points keep their precision
+        dtype = torch.promote_types(coarse.dtype, kept.dtype)
+        return DecoderOutput(torch.cat([coarse.to(dtype), kept.to(dtype)], dim=1), coarse, fps_index)
