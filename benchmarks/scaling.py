@@ -3,9 +3,10 @@
     python -m benchmarks.scaling [--out docs/perf] [--timings runs/grasp/hgacnet-full/timings.csv]
         [--skip workers|points|objects ...]
 
-* **workers**: wall time of one fixed job (data generation: 3 objects x 8 samples; grasp trials:
-  3 objects x 3 trials, partial + oracle, antipodal) with the local backend at 1 and 2 workers and
-  with the Ray backend on a local 2-CPU instance (Ray's start-up is timed apart and left out). Every
+* **workers**: wall time of one fixed job (data generation: 3 objects x 30 samples; grasp trials:
+  3 objects x 8 trials, partial + oracle, antipodal) with the local backend at 1 and 2 workers and
+  with the Ray backend on a local 2-CPU instance (Ray's start-up is timed apart and left out; its
+  worker processes start inside the job, as the local pool's do). Every
   variant runs the same items, so the outputs are identical (checked: the trials' results files and
   the samples' bytes are compared) and only the wall time differs. On this 2-core machine two
   workers is the ceiling; the point is the shape (and Ray's overhead), not cluster numbers.
@@ -38,6 +39,9 @@ POINTS = (512, 1024, 2048, 4096, 8192)
 COMPLETION_POINTS = (1024, 2048, 8192, 32768)
 GEN_OBJECTS = ("003_cracker_box", "006_mustard_bottle", "025_mug")
 TRIAL_OBJECTS = ("005_tomato_soup_can", "006_mustard_bottle", "061_foam_brick")
+GEN_SAMPLES, TRIALS = 30, 8
+"""Job sizes: large enough that process start-up (torch and MuJoCo imports, scene compiles: seconds) is
+not all that is measured."""
 
 
 def _median_ms(fn, runs: int) -> float:
@@ -67,23 +71,23 @@ def workers_scaling(tmp: Path) -> dict:
     ensure_ray(BackendConfig(name="ray"), workers=2)
     ray_start_s = time.perf_counter() - t0
     variants = [("local", 1), ("local", 2), ("ray", 2)]
-    gen_base = GenerateConfig(out=tmp, objects=GEN_OBJECTS, samples_per_object=8)
+    gen_base = GenerateConfig(out=tmp, objects=GEN_OBJECTS, samples_per_object=GEN_SAMPLES)
     trial_base = BenchmarkConfig(conditions=(Condition("partial", "antipodal"), Condition("oracle", "antipodal")),
-                                 objects=TRIAL_OBJECTS, trials_per_object=3, trial=TrialConfig(), out=tmp,
+                                 objects=TRIAL_OBJECTS, trials_per_object=TRIALS, trial=TrialConfig(), out=tmp,
                                  progress=False)
     rows, reference = [], {}
     for job in ("generate", "trials"):
         for backend, workers in variants:
             out = tmp / f"{job}-{backend}-{workers}"
-            b = BackendConfig(name=backend, shard_size=4 if job == "generate" else 1)
+            b = BackendConfig(name=backend, shard_size=10 if job == "generate" else 2)
             t0 = time.perf_counter()
             if job == "generate":
                 generate(replace(gen_base, out=out, workers=workers, backend=b), progress=False)
-                n, result = len(GEN_OBJECTS) * 8, _tree_bytes(out)
+                n, result = len(GEN_OBJECTS) * GEN_SAMPLES, _tree_bytes(out)
             else:
                 cfg = replace(trial_base, out=out, workers=workers, backend=b)
                 write_outputs(cfg, run_trials(cfg))
-                n, result = len(TRIAL_OBJECTS) * 3, (out / "trials.json").read_bytes()
+                n, result = len(TRIAL_OBJECTS) * TRIALS, (out / "trials.json").read_bytes()
             wall = time.perf_counter() - t0
             same = reference.setdefault(job, result) == result
             rows.append({"job": job, "backend": backend, "workers": workers, "items": n, "wall_s": wall,

@@ -233,7 +233,10 @@ _WORKER: SampleWriter | None = None
 
 
 def _worker_init(config: GenerateConfig) -> None:
+    from sim.render import one_rasteriser_thread_per_worker
+
     global _WORKER
+    one_rasteriser_thread_per_worker()
     _WORKER = SampleWriter(config)
 
 
@@ -245,10 +248,13 @@ def _worker_write(task: SampleTask) -> str:
 def _encode_shard(config: GenerateConfig, tasks: list[SampleTask]) -> list[tuple[str, int, bytes]]:
     """Ray task: the encoded samples of one shard (one object). The writer (and its compiled scene) is
     kept between tasks that the same worker process runs for the same config."""
+    from sim.render import one_rasteriser_thread_per_worker
+
     global _WORKER
     if _WORKER is None or _WORKER.config != config:
         if _WORKER is not None:
             _WORKER.close()
+        one_rasteriser_thread_per_worker()
         _WORKER = SampleWriter(config)
     return [(t.key, t.index, _WORKER.encode(t)) for t in tasks]
 

@@ -49,6 +49,18 @@ def load_triton_before_gl() -> None:
             pass
 
 
+def one_rasteriser_thread_per_worker() -> None:
+    """In a worker process of a parallel job: let Mesa's CPU rasteriser (llvmpipe) use one thread.
+
+    llvmpipe starts one rendering thread per core in every process; with one worker per core those
+    threads contend (measured: 2 generator workers on 2 cores 21.2 s -> 18.0 s for 90 samples, the
+    same bytes). Call before the process's first GL context; an ``LP_NUM_THREADS`` set by the user wins.
+    """
+    import os
+
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
 # body-level labels of the segmentation images
 LABEL_BACKGROUND, LABEL_TABLE, LABEL_TARGET, LABEL_OCCLUDER, LABEL_GRIPPER = 0, 1, 2, 3, 4
 

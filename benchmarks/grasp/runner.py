@@ -213,7 +213,10 @@ _RUNNER: TrialRunner | None = None
 
 
 def _init_worker(config: BenchmarkConfig) -> None:
+    from sim.render import one_rasteriser_thread_per_worker
+
     global _RUNNER
+    one_rasteriser_thread_per_worker()
     _RUNNER = TrialRunner(config)
 
 
@@ -232,6 +235,9 @@ def _run_shard(context: tuple[BenchmarkConfig, bool], shard: list[tuple[str, int
     if _RUNNER is None or _RUNNER.config != config:
         if _RUNNER is not None:
             _RUNNER.close()
+        from sim.render import one_rasteriser_thread_per_worker
+
+        one_rasteriser_thread_per_worker()
         _RUNNER = TrialRunner(config)
     return [_RUNNER.run(key, index, record_motion) for key, index in shard]
 
