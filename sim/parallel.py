@@ -102,11 +102,12 @@ def ensure_ray(backend: BackendConfig, workers: int) -> None:
     ray = import_ray()
     if ray.is_initialized():
         return
-    env = {k: os.environ[k] for k in ("MUJOCO_GL", "HGAC_CACHE_DIR", "HGAC_YCB_DIR") if k in os.environ}
+    env = {k: os.environ[k] for k in ("MUJOCO_GL", "HGAC_CACHE_DIR", "HGAC_YCB_CATALOG", "XDG_CACHE_HOME")
+           if k in os.environ}
     env.setdefault("MUJOCO_GL", "egl")
     runtime_env = {"env_vars": env}
     if backend.address is None:
-        # a local instance talks over loopback only
+        # the local instance registers its node under the loopback address
         ray.init(num_cpus=max(1, workers), include_dashboard=False, runtime_env=runtime_env,
                  log_to_driver=False, _node_ip_address="127.0.0.1")
     else:
