@@ -190,9 +190,7 @@ def test_low_resolution_occluder_search_keeps_the_promised_fraction_with_reused_
 
 
 def test_the_view_sampler_settings_are_part_of_the_dataset_identity(tmp_path):
-    from sim.views import ViewDistribution
-
-    from sim.views import SAMPLER_VERSION
+    from sim.views import SAMPLER_VERSION, ViewDistribution
 
     default = config(tmp_path).identity()
     full_res = config(tmp_path, view=ViewDistribution(search_downscale=1)).identity()
