@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from benchmarks.grasp.report import _pct, plot_success
+from benchmarks.grasp.report import plot_success, success_table
 
 
 def load(out: Path) -> tuple[dict, dict, dict]:
@@ -58,14 +58,7 @@ def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
 
 def compare(outs: list[Path]) -> str:
     merged, summaries = merge(outs)
-    labels = merged["conditions"]
-    lines = ["| object | split | " + " | ".join(f"`{lab}`" for lab in labels) + " |",
-             "|---|---|" + "---|" * len(labels)]
-    for key, o in merged["objects"].items():
-        lines.append(f"| {key} | {o['split']} | " + " | ".join(_pct(o["conditions"][lab]) for lab in labels) + " |")
-    for group, rates in merged["overall"].items():
-        lines.append(f"| **{group}** | | " + " | ".join(f"**{_pct(rates[lab])}**" for lab in labels) + " |")
-    lines.append("")
+    lines = [*success_table(merged), ""]
     for summary in summaries:
         for planner, gaps in summary.get("gap_closed", {}).items():
             vals = ", ".join(f"{g} {v:.2f}" if v is not None else f"{g} n/a" for g, v in gaps.items())

@@ -137,7 +137,9 @@ def _pct(rate: dict) -> str:
     return f"{100 * rate['rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
-def markdown(summary: dict) -> str:
+def success_table(summary: dict) -> list[str]:
+    """Markdown rows: success per object and per group (bold) for every condition of ``summary``
+    (its ``conditions``, ``objects`` and ``overall``), as ``rate% [95% interval]``."""
     labels = summary["conditions"]
     lines = ["| object | split | " + " | ".join(f"`{lab}`" for lab in labels) + " |",
              "|---|---|" + "---|" * len(labels)]
@@ -145,6 +147,12 @@ def markdown(summary: dict) -> str:
         lines.append(f"| {key} | {o['split']} | " + " | ".join(_pct(o["conditions"][lab]) for lab in labels) + " |")
     for g, rates in summary["overall"].items():
         lines.append(f"| **{g}** | | " + " | ".join(f"**{_pct(rates[lab])}**" for lab in labels) + " |")
+    return lines
+
+
+def markdown(summary: dict) -> str:
+    labels = summary["conditions"]
+    lines = success_table(summary)
     lines += ["", "Success rate with its 95% Wilson interval, over "
               f"{summary['n_trials']} trials (each trial: one seeded pose and view, every condition on it).", ""]
     modes = sorted({m for rates in summary["overall"]["all"].values() for m in rates["failure_modes"]})
