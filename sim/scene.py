@@ -18,6 +18,7 @@ World frame: z up, metres, table top at z = 0. Body frames of YCB objects are th
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -177,6 +178,21 @@ class Scene:
         self.settle_seconds = 0.0
         """Wall-clock seconds spent in :meth:`settle` so far (for timings; it changes nothing)."""
         self.reset()
+
+    def fork(self) -> Scene:
+        """Another live state of the same compiled scene, starting as a copy of this one's.
+
+        The fork has its own ``MjData`` (and gripper handle on it) and shares everything else: the
+        ``MjModel``, spec, assets and occluder slots. Edits to the model (occluder sizes, the camera)
+        therefore show in both; only data (poses, velocities, controls) is the fork's own. Forks let
+        several grasps run at once from threads (MuJoCo releases the GIL while it steps); stepping a
+        fork from the same state gives the same result bit for bit as stepping this scene.
+        """
+        other = copy.copy(self)
+        other.data = copy.copy(self.data)  # mj_copyData: the whole state, warm start included
+        other.gripper = Gripper(other.model, other.data, self.config.gripper) if self.gripper is not None else None
+        other.settle_seconds = 0.0
+        return other
 
     def _body_geoms(self, body_id: int) -> tuple[int, ...]:
         return tuple(int(g) for g in np.nonzero(self.model.geom_bodyid == body_id)[0])

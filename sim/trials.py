@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 import zlib
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +24,9 @@ from sim.noise import DepthNoiseConfig
 from sim.physics import PhysicsConfig
 from sim.planning.grasp import Grasp
 from sim.views import View, ViewDistribution
+
+if TYPE_CHECKING:
+    from sim.scene import Scene
 
 
 @dataclass(frozen=True)
@@ -162,19 +166,27 @@ class TrialWorld:
                           complete, rgb_crop, K_crop, self.scene.get_state(), time.perf_counter() - t0,
                           self.renderer.seconds - r0, upright, self.scene.settle_seconds - s0)
 
+    def fork_scene(self) -> Scene:
+        """A scene sharing this world's model with its own live state (:meth:`Scene.fork`), to execute
+        grasps of a trial from another thread while this world's scene sets up the next one."""
+        return self.scene.fork()
+
     def attempt(self, setup: TrialSetup, condition: str, cloud: np.ndarray, planner,
-                callback: StepCallback | None = None, viewpoint: np.ndarray | None = None) -> ConditionResult:
+                callback: StepCallback | None = None, viewpoint: np.ndarray | None = None,
+                scene: Scene | None = None) -> ConditionResult:
         """Plan on ``cloud`` (world frame) with ``planner`` and execute its best grasp from the trial's state.
 
         ``viewpoint`` (the camera position) orients normals of a single-view cloud; leave it None
-        for a complete (ground-truth or completed) cloud.
+        for a complete (ground-truth or completed) cloud. ``scene``: where the grasp runs, this
+        world's scene (default) or one of its forks (:meth:`fork_scene`); the outcome is the same.
         """
+        scene = scene or self.scene
         grasps, plan_seconds = self.plan(setup, condition, cloud, planner, viewpoint)
         if not grasps:
-            self.scene.set_state(setup.state)
+            scene.set_state(setup.state)
             outcome = GraspOutcome(success=False, failure_mode=FailureMode.NO_GRASP, detail="the planner found none")
             return ConditionResult(condition, planner.name, 0, None, outcome, plan_seconds)
-        outcome = self.execute(setup, grasps[0], callback)
+        outcome = self.execute(setup, grasps[0], callback, scene=scene)
         return ConditionResult(condition, planner.name, len(grasps), grasps[0], outcome, plan_seconds)
 
     def plan(self, setup: TrialSetup, condition: str, cloud: np.ndarray, planner,
@@ -186,10 +198,12 @@ class TrialWorld:
         return grasps, time.perf_counter() - t0
 
     def execute(self, setup: TrialSetup, grasp: Grasp, callback: StepCallback | None = None,
-                execution: ExecutionConfig | None = None) -> GraspOutcome:
-        """Execute ``grasp`` from the trial's saved state (``execution``: default the trial config's)."""
-        self.scene.set_state(setup.state)
-        return execute_grasp(self.scene, grasp, execution or self.config.execution, callback)
+                execution: ExecutionConfig | None = None, scene: Scene | None = None) -> GraspOutcome:
+        """Execute ``grasp`` from the trial's saved state (``execution``: default the trial config's) on
+        ``scene`` (default this world's; or a fork of it, :meth:`fork_scene`)."""
+        scene = scene or self.scene
+        scene.set_state(setup.state)
+        return execute_grasp(scene, grasp, execution or self.config.execution, callback)
 
 
 def with_occluders(config: TrialConfig, probability: float) -> TrialConfig:

@@ -104,6 +104,7 @@ def test_run_writes_every_output(run_two):
     assert rates["oracle/antipodal"]["successes"] >= 1
     t = summary["timings"]["median"]
     assert t["total_s"] > 0 and t["plan_s"] > 0 and t["physics_s"] > 0 and t["render_s"] > 0 and t["other_s"] > 0
+    assert 0 < t["wall_s"] < 10
     assert "oracle/antipodal" in (out / "summary.md").read_text()
 
 
@@ -135,6 +136,39 @@ def test_two_workers_give_the_same_results_file(run_two, tmp_path):
     two = replace(config, out=tmp_path / "two-workers", workers=2, rerun=None)
     write_outputs(two, run_trials(two))
     assert (two.out / "trials.json").read_bytes() == (config.out / "trials.json").read_bytes()
+
+
+def test_conditions_on_threads_give_the_same_results_and_motion(run_two, tmp_path):
+    """One thread or one per cloud source (each on its own fork of the scene): the same trials.json, and the same
+    recorded motion of every condition."""
+    from benchmarks.grasp.report import write_outputs
+    from benchmarks.grasp.runner import TrialRunner, run_trials
+
+    config, _ = run_two
+    results = {}
+    for threads in (1, 3):
+        c = replace(config, out=tmp_path / f"threads-{threads}", threads=threads, rerun=None)
+        write_outputs(c, run_trials(c))
+        results[threads] = (c.out / "trials.json").read_bytes()
+        timings = json.loads((c.out / "trials.jsonl").read_text().splitlines()[0])["timings"]
+        assert 0 < timings["wall_s"]
+    assert results[1] == results[3]
+    traces = {}
+    for threads in (1, 2):
+        runner = TrialRunner(replace(config, threads=threads, rerun=None))
+        assert runner.threads == threads
+        try:
+            record, traces[threads] = runner.run(KEY, 1, record_motion=True)
+        finally:
+            runner.close()
+    one, two = traces[1], traces[2]
+    assert set(one.motion) == set(two.motion) == {c.label for c in CONDITIONS}
+    assert record["status"] == "ok" and any(len(m["t"]) for m in one.motion.values())
+    for label in one.motion:
+        for k, v in one.motion[label].items():
+            assert np.array_equal(v, two.motion[label][k]), (label, k)
+    with pytest.raises(ValueError, match="threads"):
+        replace(config, threads=0)
 
 
 def test_a_folder_is_written_by_one_run_at_a_time(run_two, tmp_path):
@@ -234,8 +268,12 @@ def test_a_completion_model_condition(tmp_path, ycb_all):
 
     model = create_model("hgacnet", seed=0, **TINY).eval()
     ckpt = save_checkpoint(tmp_path / "tiny.pt", model, model.config.to_dict(), model_name="tiny", model_seed=0)
-    config = _config(tmp_path / "out", trials=1, conditions=conditions_for("tiny", "antipodal"), checkpoint=str(ckpt))
+    config = _config(tmp_path / "out", trials=1, conditions=conditions_for("tiny", "antipodal"), checkpoint=str(ckpt),
+                     threads=2)
     summary = run(config)
+    serial = replace(config, out=tmp_path / "serial", threads=1, rerun=None)
+    run(serial)  # the completion in a thread of its own beside the baselines, or all in turn: the same results
+    assert (serial.out / "trials.json").read_bytes() == (config.out / "trials.json").read_bytes()
     assert summary["model"] == "tiny" and set(summary["gap_closed"]) == {"antipodal"}
     metrics = summary["objects"][KEY]["completion"]
     assert metrics["cd_mm2"] > 0 and 0 <= metrics["fscore@5mm"] <= 1

@@ -270,6 +270,38 @@ def test_batched_targets_step_through_the_same_states(can):
     assert np.array_equal(end_a, end_b)
 
 
+def test_a_grasp_on_a_fork_from_threads_matches_the_original_scene(can):
+    """Scene forks share the model, not the state: two grasps stepped at once on two forks, each in its own
+    thread, give the states of the same grasps stepped one after the other on the scene itself."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    state = can.get_state()
+    grasps = [_top_down(can, 0.03), _top_down(can, 0.01, width=0.075)]
+    serial = []
+    for grasp in grasps:
+        trace = []
+        can.set_state(state)
+        out = execute_grasp(can, grasp, callback=_recorder(can, trace))
+        serial.append((out.to_dict(wall_time=False), np.array(trace), can.get_state()))
+    can.set_state(state)
+    forks = [can.fork() for _ in grasps]
+    assert all(f.model is can.model and f.data is not can.data and f.gripper.data is f.data for f in forks)
+
+    def run(fork, grasp):
+        trace = []
+        fork.set_state(state)
+        out = execute_grasp(fork, grasp, callback=_recorder(fork, trace))
+        return out.to_dict(wall_time=False), np.array(trace), fork.get_state()
+
+    with ThreadPoolExecutor(2) as pool:
+        threaded = list(pool.map(run, forks, grasps))
+    assert np.array_equal(can.get_state(), state)  # the forks' stepping left the original alone
+    assert serial[0][0]["success"]
+    for (a, trace_a, end_a), (b, trace_b, end_b) in zip(serial, threaded, strict=True):
+        assert a == b and trace_a.shape == trace_b.shape and np.array_equal(trace_a, trace_b)
+        assert np.array_equal(end_a, end_b)
+
+
 def test_speed_flags_stay_out_of_the_configs_identity():
     """``early_exit`` and ``batched`` never change an outcome, so they are not fields: not in ``asdict`` (what a
     benchmark's identity is built from), not in ``==``; ``replace`` and pickling keep them."""

@@ -2,7 +2,7 @@
 
     python -m benchmarks.grasp --model hgacnet [--protocol default|full] [--objects KEY ...] [--trials N]
         [--seed S] [--planner antipodal|one-sided] [--checkpoint PATH] [--out DIR] [--workers W]
-        [--device cpu|cuda] [--rerun PATH | --no-rerun] [--backend local|ray [--address ADDR]]
+        [--threads T] [--device cpu|cuda] [--rerun PATH | --no-rerun] [--backend local|ray [--address ADDR]]
     python -m benchmarks.grasp replay OUT --trial OBJECT:INDEX [--rrd PATH | --spawn]
 
 Each trial settles one YCB object in a seeded random pose, observes it once with the simulated
@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="checkpoint of --model (default: the shipped one)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: runs/grasp/MODEL-PROTOCOL)")
     p.add_argument("--workers", type=int, default=1, help="processes (one core each)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="threads per worker running a trial's cloud sources side by side (default: the cores "
+                        "each worker has, cpu_count // workers; 1 on Ray); never changes a result")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the completion model runs")
     p.add_argument("--rerun", type=Path, default=None, help="recording path (default: OUT/recording.rrd)")
     p.add_argument("--no-rerun", action="store_true", help="do not record")
@@ -71,7 +74,8 @@ def config_from_args(a: argparse.Namespace) -> BenchmarkConfig:
                            trials_per_object=trials, trial=trial,
                            checkpoint=a.checkpoint, out=out, workers=max(1, a.workers), device=a.device,
                            rerun=None if a.no_rerun else (a.rerun or out / "recording.rrd"),
-                           progress=not a.no_progress, backend=backend_from_args(a))
+                           progress=not a.no_progress, backend=backend_from_args(a),
+                           threads=a.threads)
 
 
 def run(config: BenchmarkConfig) -> dict:

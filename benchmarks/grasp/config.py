@@ -51,8 +51,13 @@ class BenchmarkConfig:
     progress: bool = True
     backend: BackendConfig = field(default_factory=BackendConfig)
     """Where trials run (local processes or Ray tasks); never changes a result."""
+    threads: int | None = None
+    """Threads per worker that run a trial's cloud sources side by side (each source's conditions on its own
+    copy of the physics state; MuJoCo, torch and most of the planner release the GIL). None: the cores this
+    worker has to itself, ``os.cpu_count() // workers`` (1 on the Ray backend, whose tasks ask for one CPU).
+    Never changes a result."""
 
-    RUN_FIELDS = ("out", "workers", "rerun", "progress", "objects", "trials_per_object", "backend")
+    RUN_FIELDS = ("out", "workers", "rerun", "progress", "objects", "trials_per_object", "backend", "threads")
     """Fields that never change a trial's result (``device`` does: CUDA kernels round differently)."""
 
     def __post_init__(self) -> None:
@@ -66,6 +71,18 @@ class BenchmarkConfig:
         models = {c.source for c in self.conditions} - {"partial", "oracle"}
         if len(models) > 1:
             raise ValueError(f"one completion model per run, got {sorted(models)}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1 (or None for one per free core), got {self.threads}")
+
+    def resolved_threads(self) -> int:
+        """Threads per worker for a trial's conditions (``threads``, or its default)."""
+        import os
+
+        if self.threads is not None:
+            return self.threads
+        if self.backend.name == "ray":
+            return 1
+        return max(1, (os.cpu_count() or 1) // max(1, self.workers))
 
     @property
     def model(self) -> str | None:

@@ -99,7 +99,10 @@ def trial_timing(record: dict, labels: list[str]) -> dict[str, float]:
     """Wall seconds of one trial split into rendering, physics (settling + grasp execution), planning, completion
     and the rest of the setup (view and occluder sampling, depth noise, back-projection, cloud sampling).
 
-    Records written before settling was timed apart count the whole setup but rendering as physics."""
+    ``total_s`` sums the parts; ``wall_s`` is the trial's wall clock, less than the sum when the conditions ran
+    side by side on threads (the parts then each count their own thread's time). Records written before
+    settling was timed apart count the whole setup but rendering as physics; before the wall clock was
+    recorded, ``wall_s`` is the sum."""
     t = record.get("timings", {})
     render = t.get("render_s", 0.0)
     if "settle_s" in t:
@@ -113,8 +116,9 @@ def trial_timing(record: dict, labels: list[str]) -> dict[str, float]:
         physics += c.get("execute_s", 0.0)
         plan += c.get("plan_s", 0.0)
         completion += c.get("cloud_s", 0.0)
+    total = render + physics + plan + completion + other
     return {"render_s": render, "physics_s": physics, "plan_s": plan, "completion_s": completion,
-            "other_s": other, "total_s": render + physics + plan + completion + other}
+            "other_s": other, "total_s": total, "wall_s": t.get("wall_s", total)}
 
 
 def timing_summary(records: list[dict], labels: list[str]) -> dict:
@@ -166,10 +170,12 @@ def markdown(summary: dict) -> str:
             lines.append(f"* {planner}: " + ", ".join(f"{k} {v:.2f}" for k, v in g.items()))
     t = summary["timings"].get("median")
     if t:
-        lines += ["", f"Median wall time per trial ({t['n']} trials, all conditions): {t['total_s']:.2f} s = "
+        wall = t.get("wall_s", t["total_s"])
+        lines += ["", f"Median wall time per trial ({t['n']} trials, all conditions): {wall:.2f} s;"
+                  f" time in each part (medians, summed over the trial's conditions; {t['total_s']:.2f} s in all): "
                   f"rendering {t['render_s']:.3f} + physics {t['physics_s']:.3f} + planning {t['plan_s']:.3f} + "
-                  f"completion {t['completion_s']:.3f} + other setup {t.get('other_s', 0.0):.3f} s (medians of each "
-                  f"part); one planner call {1000 * t['plan_per_call_s']:.0f} ms."]
+                  f"completion {t['completion_s']:.3f} + other setup {t.get('other_s', 0.0):.3f} s; one planner call "
+                  f"{1000 * t['plan_per_call_s']:.0f} ms."]
     return "\n".join(lines) + "\n"
 
 
@@ -197,11 +203,11 @@ def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
                             detail])
     with atomic_write(out / "timings.csv", "w") as fh:
         w = csv.writer(fh)
-        w.writerow(["object", "trial", "render_s", "physics_s", "plan_s", "completion_s", "other_s", "total_s"])
+        parts = ("render_s", "physics_s", "plan_s", "completion_s", "other_s", "total_s", "wall_s")
+        w.writerow(["object", "trial", *parts])
         for r in records:
             if r["status"] == "ok":
                 t = trial_timing(r, labels)
-                parts = ("render_s", "physics_s", "plan_s", "completion_s", "other_s", "total_s")
                 w.writerow([r["object"], r["trial"], *(f"{t[k]:.5f}" for k in parts)])
     summary = summarize(config, records)
     with atomic_write(out / "summary.json", "w") as fh:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -63,28 +64,48 @@ class TrialRunner:
         self.planners = {p: make_planner(p, gripper=config.trial.gripper, pregrasp_distance=pregrasp)
                          for p in dict.fromkeys(c.planner for c in config.conditions)}
         self._world = None
+        # conditions of one cloud source run in order in one task (the cloud is made once); the tasks of a
+        # trial run side by side, each on its own fork of the scene, the slowest (a completion) first
+        groups: dict[str, list[Condition]] = {}
+        for cond in config.conditions:
+            groups.setdefault(cond.source, []).append(cond)
+        self.groups = sorted(groups.values(), key=lambda g: g[0].source in ("partial", "oracle"))
+        self.threads = min(config.resolved_threads(), len(self.groups))
+        self._pool = None
+        self._forks: list = []
 
     def world(self, key: str):
         from sim.trials import TrialWorld
 
         if self._world is None or self._world.key != key:
-            self.close()
+            self._close_world()
             self._world = TrialWorld(key, self.config.trial)
+            if self.threads > 1:
+                self._forks = [self._world.fork_scene() for _ in self.groups]
         return self._world
 
-    def close(self) -> None:
+    def _close_world(self) -> None:
         if self._world is not None:
             self._world.close()
             self._world = None
+            self._forks = []
+
+    def close(self) -> None:
+        self._close_world()
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
     def run(self, key: str, index: int, record_motion: bool = False) -> tuple[dict, TrialTrace | None]:
         """One trial: its record (JSON-ready) and, with ``record_motion``, what a recording needs."""
         from sim.assets import load_catalog
 
+        t0 = time.perf_counter()
         record = {"object": key, "split": load_catalog().get(key).split, "trial": int(index),
                   "seed": self.config.trial.seed, "status": "ok", "conditions": {}, "timings": {}}
         try:
             world = self.world(key)
+            t0 = time.perf_counter()  # the trial's wall clock leaves out building the object's scene (once per object)
             setup = world.setup(index)
         except Exception as exc:  # a trial that cannot be set up is recorded, the run goes on
             record.update(status=CRASHED, error=_error_text(exc))
@@ -103,13 +124,31 @@ class TrialRunner:
         if record_motion:
             trace = TrialTrace(obs.rgb, obs.depth, obs.segmentation, obs.K_depth, obs.T_world_camera,
                                setup.partial[: setup.partial_unique], setup.complete)
-        clouds = {}
-        for cond in self.config.conditions:
-            record["conditions"][cond.label], record["timings"][cond.label] = self._condition(
-                world, setup, cond, clouds, trace)
+        if self.threads > 1:
+            if self._pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="condition")
+            futures = [self._pool.submit(self._group, world, setup, group, self._forks[i], trace)
+                       for i, group in enumerate(self.groups)]
+            done = {}
+            for f in futures:
+                done.update(f.result())
+        else:
+            done = {}
+            for group in self.groups:
+                done.update(self._group(world, setup, group, world.scene, trace))
+        for cond in self.config.conditions:  # the config's order, however the tasks finished
+            record["conditions"][cond.label], record["timings"][cond.label] = done[cond.label]
+        record["timings"]["wall_s"] = time.perf_counter() - t0
         return record, trace
 
-    def _condition(self, world, setup, cond: Condition, clouds: dict, trace: TrialTrace | None):
+    def _group(self, world, setup, group: list[Condition], scene, trace: TrialTrace | None) -> dict:
+        """The conditions of one cloud source, in order, on ``scene`` (the world's or a fork of it)."""
+        clouds: dict = {}
+        return {c.label: self._condition(world, setup, c, clouds, trace, scene) for c in group}
+
+    def _condition(self, world, setup, cond: Condition, clouds: dict, trace: TrialTrace | None, scene):
         timings: dict[str, float] = {}
         try:
             if cond.source not in clouds:
@@ -118,9 +157,9 @@ class TrialRunner:
                 if trace is not None:
                     trace.clouds[cond.source] = clouds[cond.source].cloud.astype(np.float32)
             src = clouds[cond.source]
-            motion = _MotionLog(world.scene) if trace is not None else None
+            motion = _MotionLog(scene) if trace is not None else None
             result = world.attempt(setup, cond.label, src.cloud, self.planners[cond.planner],
-                                   callback=motion, viewpoint=src.viewpoint)
+                                   callback=motion, viewpoint=src.viewpoint, scene=scene)
             if motion is not None:
                 trace.motion[cond.label] = motion.arrays()
         except Exception as exc:
