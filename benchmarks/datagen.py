@@ -17,6 +17,12 @@ sample needs: the render-only floor of the same view (``floor 3-pass``: depth an
 rendered apart, as this benchmark measured before the renderer could do both in one pass). Scene
 compilation, paid once per object and generator, is reported apart. Both samplers' occlusion
 statistics are printed too: the new one must draw the same distribution.
+
+Last, per object, the same samples are made whole in a row with the new sampler, twice, in
+alternating order: one by one (``SampleWriter.encode``) and pipelined (``encode_many``, what
+``sim.generate`` runs: each sample's resampling, ground truth and compression on a helper thread
+while the next one settles and renders). Their throughput is set against the render floor; the exit
+status is 1 when their bytes differ.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import time
 from collections import Counter
 from pathlib import Path
@@ -40,6 +47,10 @@ def _timed_sample(writer, task) -> tuple[float, dict, Counter]:
     sample = writer.make_sample(task)
     np.savez_compressed(io.BytesIO(), **sample)  # the write, minus the disk
     return time.perf_counter() - t0, sample, renderer.passes - before
+
+
+def _floor_once(renderer) -> None:
+    renderer.rgb(), renderer.depth_and_segmentation()
 
 
 def _floor(renderer) -> tuple[float, float]:
@@ -62,6 +73,7 @@ def run(objects: list[str], samples: int, search_downscale: int = 4) -> dict:
                for p, v in views.items()}
     writers = {p: SampleWriter(c) for p, c in configs.items()}
     rows, stats = [], {p: {"occlusion_ratio": [], "occluder": [], "passes": Counter()} for p in PATHS}
+    mismatches: list[str] = []
     for key in objects:
         ci = catalog.index(key)
         pool = occluder_pool(configs["new"], ci, catalog.keys)
@@ -84,7 +96,26 @@ def run(objects: list[str], samples: int, search_downscale: int = 4) -> dict:
             f1, f3 = _floor(writers["new"].scene_for(task)[1])
             floor.append(f1)
             floor3.append(f3)
+        # the same samples again with the default sampler, whole: one by one, then pipelined (encode_many: each
+        # sample's second half on a helper thread while the next is observed), in alternating order
+        tasks = [SampleTask(key, ci, i, pool) for i in range(samples)]
+        block = {}
+        for mode in (("one_by_one", "pipelined") if len(rows) % 2 == 0 else ("pipelined", "one_by_one")):
+            t0, c0 = time.perf_counter(), time.process_time()
+            if mode == "pipelined":
+                data = [d for _, d in writers["new"].encode_many(tasks)]
+            else:
+                data = [writers["new"].encode(t) for t in tasks]
+            block[mode] = (time.perf_counter() - t0, data, time.process_time() - c0)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in tasks:  # the floor's CPU time (all threads of this process, the rasteriser's too)
+            _floor_once(writers["new"].scene_for(tasks[-1])[1])
+        floor_cpu = (time.process_time() - c0) / (time.perf_counter() - t0)
+        if block["pipelined"][1] != block["one_by_one"][1]:
+            mismatches.append(key)
         row = {"object": key, "compile_s": float(np.mean(list(compile_s.values()))),
+               "one_by_one_block_s": block["one_by_one"][0], "pipelined_block_s": block["pipelined"][0],
+               "one_by_one_cpu_s": block["one_by_one"][2], "floor_cores_busy": floor_cpu,
                "render_floor_s": float(np.median(floor)), "render_floor_mean_s": float(np.mean(floor)),
                "render_floor_3pass_mean_s": float(np.mean(floor3))}
         for p in PATHS:
@@ -100,6 +131,17 @@ def run(objects: list[str], samples: int, search_downscale: int = 4) -> dict:
            "ratio_over_render_floor": {p: total[p] / total["render_floor"] for p in PATHS},
            "ratio_over_render_floor_3pass": {p: total[p] / total["render_floor_3pass"] for p in PATHS},
            "speedup_new_over_old": total["old"] / total["new"]}
+    blocks = {m: sum(r[f"{m}_block_s"] for r in rows) for m in ("one_by_one", "pipelined")}
+    out["whole_samples"] = {
+        "samples_per_s": {m: n / v for m, v in blocks.items()},
+        "ratio_over_render_floor": {m: v / total["render_floor"] for m, v in blocks.items()},
+        "pipelined_speedup": blocks["one_by_one"] / blocks["pipelined"],
+        # on C cores no schedule of the same work beats (CPU seconds of a sample) / C: against the floor's wall time
+        "cpu_s_per_sample": sum(r["one_by_one_cpu_s"] for r in rows) / n,
+        "floor_cores_busy": float(np.mean([r["floor_cores_busy"] for r in rows])),
+        "cores": os.cpu_count(),
+        "ratio_lower_bound": (sum(r["one_by_one_cpu_s"] for r in rows) / (os.cpu_count() or 1)) / total["render_floor"],
+        "same_bytes": not mismatches, "mismatched_objects": mismatches}
     for p in PATHS:
         ratios = np.array(stats[p]["occlusion_ratio"])
         occluded = np.array([bool(o) for o in stats[p]["occluder"]])
@@ -137,6 +179,14 @@ def main(argv=None) -> int:
               f"({ratio3[path]:.2f}x the 3-pass floor)")
     print(f"render floor: {sps['render_floor']:.2f} samples/s (3-pass: {sps['render_floor_3pass']:.2f}); "
           f"new over old: {res['speedup_new_over_old']:.2f}x faster")
+    w = res["whole_samples"]
+    print(f"new sampler, whole samples in a row: one by one {w['samples_per_s']['one_by_one']:.2f} samples/s "
+          f"({w['ratio_over_render_floor']['one_by_one']:.2f}x the floor), pipelined "
+          f"{w['samples_per_s']['pipelined']:.2f} samples/s ({w['ratio_over_render_floor']['pipelined']:.2f}x the "
+          f"floor): {w['pipelined_speedup']:.2f}x; same bytes: {w['same_bytes']}")
+    print(f"a sample costs {w['cpu_s_per_sample'] * 1e3:.0f} ms of CPU (the floor keeps "
+          f"{w['floor_cores_busy']:.2f} cores busy): on {w['cores']} cores no schedule of this work gets below "
+          f"{w['ratio_lower_bound']:.2f}x the floor")
     for path in PATHS:
         v = res[f"{path}_views"]
         q = v["occlusion_ratio_quartiles"]
@@ -146,7 +196,7 @@ def main(argv=None) -> int:
               f"render passes per sample: {passes}")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
-    return 0
+    return 0 if w["same_bytes"] else 1
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ import argparse
 import io
 import json
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -37,6 +37,10 @@ from sim.noise import DepthNoiseConfig
 from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, ray_map_shards, shards_of
 from sim.physics import PhysicsConfig
 from sim.views import SAMPLER_VERSION, ViewDistribution
+
+POOL_RUN = 8
+"""Samples per task of the local process pool (one object's, in index order): long enough for the
+observe/finish overlap of :meth:`SampleWriter.encode_many`, short enough to spread the work."""
 
 TEST_EVERY = 5
 """Sample ``i`` is in the test split when ``i % TEST_EVERY == TEST_EVERY - 1``: 80/20 per object."""
@@ -159,8 +163,10 @@ class SampleWriter:
 
     def make_sample(self, task: SampleTask) -> dict[str, np.ndarray]:
         """The arrays of one sample (see docs/dataset.md)."""
-        from sim.camera import object_crop
-        from sim.observe import complete_cloud, resample_to
+        return self.finish(self.observe(task))
+
+    def observe(self, task: SampleTask) -> _Observed:
+        """The part of a sample that needs the scene: drop, settle, view search, observation."""
         from sim.scene import SimulationError
         from sim.views import sample_view
 
@@ -173,12 +179,22 @@ class SampleWriter:
                                rng, noise=noise)
         except SimulationError as exc:
             raise SimulationError(f"sample {task.index} of {task.key}: {exc}") from exc
+        pos, quat = scene.target_pose()
+        return _Observed(task, scene, view, rng, scene.target_transform(), pos, quat)
+
+    def finish(self, observed: _Observed) -> dict[str, np.ndarray]:
+        """The rest of a sample, from what :meth:`observe` kept: it reads no scene state (only the target's
+        mesh), so it may run while the scene already sets up the next sample."""
+        from sim.assets import load_catalog
+        from sim.camera import object_crop
+        from sim.observe import complete_cloud, resample_to
+
+        c = self.config
+        task, view, rng, pos, quat = observed.task, observed.view, observed.rng, observed.pos, observed.quat
         obs = view.observation
         rgb, K_rgb, crop_box = object_crop(obs.rgb, obs.target_mask, obs.K_rgb, out_size=c.rgb_size)
         partial = resample_to(obs.partial_world, c.n_points, rng).astype(np.float32)
-        complete = complete_cloud(scene, c.n_points, rng)
-        pos, quat = scene.target_pose()
-        from sim.assets import load_catalog
+        complete = complete_cloud(observed.scene, c.n_points, rng, T_world_object=observed.T_world_object)
 
         sample = {
             "rgb": rgb,
@@ -213,15 +229,72 @@ class SampleWriter:
 
     def encode(self, task: SampleTask) -> bytes:
         """The ``.npz`` file of one sample, as bytes (what both backends write)."""
-        buffer = io.BytesIO()
-        np.savez_compressed(buffer, **self.make_sample(task))
-        return buffer.getvalue()
+        return _npz_bytes(self.make_sample(task))
+
+    def _finish_encoded(self, observed: _Observed) -> bytes:
+        return _npz_bytes(self.finish(observed))
+
+    def encode_many(self, tasks: Iterable[SampleTask]) -> Iterator[tuple[SampleTask, bytes]]:
+        """``(task, encode(task))`` in order, with each sample's second half (resampling, ground truth,
+        compression: :meth:`finish`) run on a helper thread while this one observes the next sample.
+
+        The bytes are those of :meth:`encode`: each sample has its own generator, used in the same order,
+        and the second half reads no scene state. Settling and rendering release the GIL, which is what the
+        overlap runs in. A failing sample raises after the samples before it have been yielded.
+        """
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(1, thread_name_prefix="sample-finish") as pool:
+            pending = None
+            for task in tasks:
+                try:
+                    observed = self.observe(task)
+                except BaseException:
+                    if pending is not None:
+                        yield pending[0], pending[1].result()
+                    raise
+                if pending is not None:
+                    yield pending[0], pending[1].result()
+                pending = (task, pool.submit(self._finish_encoded, observed))
+            if pending is not None:
+                yield pending[0], pending[1].result()
 
     def write(self, task: SampleTask) -> Path:
         path = sample_path(self.config.out, task.key, task.index)
         if not path.is_file():
             write_sample(path, self.encode(task))
         return path
+
+    def write_many(self, tasks: Sequence[SampleTask]) -> Iterator[Path]:
+        """Write the missing samples of ``tasks`` (pipelined as :meth:`encode_many`), yielding each path once
+        its file is complete."""
+        todo = [t for t in tasks if not sample_path(self.config.out, t.key, t.index).is_file()]
+        for task, data in self.encode_many(todo):
+            path = sample_path(self.config.out, task.key, task.index)
+            write_sample(path, data)
+            yield path
+
+
+@dataclass
+class _Observed:
+    """What :meth:`SampleWriter.observe` hands to :meth:`SampleWriter.finish`."""
+
+    task: SampleTask
+    scene: object
+    """The object's scene (only its target mesh is read later)."""
+    view: object
+    """The :class:`sim.views.View` (its observation's images and cloud are owned copies)."""
+    rng: np.random.Generator
+    """The sample's generator, where the view sampling left it."""
+    T_world_object: np.ndarray
+    pos: np.ndarray
+    quat: np.ndarray
+
+
+def _npz_bytes(sample: dict[str, np.ndarray]) -> bytes:
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **sample)
+    return buffer.getvalue()
 
 
 def write_sample(path: Path, data: bytes) -> None:
@@ -240,9 +313,10 @@ def _worker_init(config: GenerateConfig) -> None:
     _WORKER = SampleWriter(config)
 
 
-def _worker_write(task: SampleTask) -> str:
+def _worker_write(tasks: list[SampleTask]) -> int:
+    """Pool task: write a run of one object's samples (pipelined); returns how many were written."""
     assert _WORKER is not None
-    return str(_WORKER.write(task))
+    return sum(1 for _ in _WORKER.write_many(tasks))
 
 
 def _encode_shard(config: GenerateConfig, tasks: list[SampleTask]) -> list[tuple[str, int, bytes]]:
@@ -256,7 +330,7 @@ def _encode_shard(config: GenerateConfig, tasks: list[SampleTask]) -> list[tuple
             _WORKER.close()
         one_rasteriser_thread_per_worker()
         _WORKER = SampleWriter(config)
-    return [(t.key, t.index, _WORKER.encode(t)) for t in tasks]
+    return [(t.key, t.index, data) for t, data in _WORKER.encode_many(tasks)]
 
 
 def asset_fingerprint(key: str) -> str:
@@ -366,8 +440,7 @@ def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: 
     elif config.workers <= 1:
         writer = SampleWriter(config)
         try:
-            for t in todo:
-                writer.write(t)
+            for _ in writer.write_many(todo):
                 bar.update()
         finally:
             writer.close()
@@ -375,9 +448,10 @@ def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: 
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch threads
+        runs = shards_of(todo, lambda t: t.key, POOL_RUN)  # one object per run: a worker keeps its scene
         with ctx.Pool(config.workers, initializer=_worker_init, initargs=(config,)) as pool:
-            for _ in pool.imap_unordered(_worker_write, todo, chunksize=4):
-                bar.update()
+            for n in pool.imap_unordered(_worker_write, runs):
+                bar.update(n)
     bar.close()
     return [sample_path(config.out, t.key, t.index) for t in tasks]
 

@@ -113,18 +113,22 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.
     return (1 - s1)[:, None] * a + (s1 * (1 - r2))[:, None] * b + (s1 * r2)[:, None] * c
 
 
-def complete_cloud(scene: Scene, n_points: int, rng: np.random.Generator, oversample: int = 8) -> np.ndarray:
-    """Ground-truth complete cloud of the target at its current pose: (n_points, 3) float32, world.
+def complete_cloud(scene: Scene, n_points: int, rng: np.random.Generator, oversample: int = 8,
+                   T_world_object: np.ndarray | None = None) -> np.ndarray:
+    """Ground-truth complete cloud of the target: (n_points, 3) float32, world frame.
 
     ``oversample * n_points`` area-uniform surface samples are thinned to ``n_points`` by
-    farthest point sampling, which keeps the density uniform and the coverage even.
+    farthest point sampling, which keeps the density uniform and the coverage even. The cloud is
+    placed at ``T_world_object`` (4x4, OBJ frame to world), by default the target's current pose;
+    passing the pose lets it be computed after the scene has moved on (only the mesh is read).
     """
     a = scene.target_asset
     dense = sample_surface(a.surface_vertices, a.surface_faces, n_points * max(1, oversample), rng,
                            a.cumulative_face_area)
     if oversample > 1:
         dense = dense[spread_indices(dense, n_points)]
-    return transform_points(scene.target_transform(), dense).astype(np.float32)
+    T = scene.target_transform() if T_world_object is None else T_world_object
+    return transform_points(T, dense).astype(np.float32)
 
 
 def spread_indices(points: np.ndarray, n: int) -> np.ndarray:

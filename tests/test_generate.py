@@ -86,6 +86,37 @@ def test_rerun_is_a_no_op_and_extension_keeps_old_samples(reference, tmp_path):
             assert arrays_equal(sample_path(small, key, i), sample_path(reference, key, i)), (key, i)
 
 
+def test_pipelined_samples_are_the_one_by_one_bytes_and_a_failure_keeps_order(reference, tmp_path):
+    """encode_many (each sample's second half on a helper thread while the next is observed) gives the bytes of
+    encode (all of a sample in turn), which the files hold; a sample that fails raises after those before it."""
+    from sim.generate import SampleWriter, plan_tasks
+    from sim.scene import SimulationError
+
+    cfg = config(tmp_path / "unused", n=5)
+    tasks = [t for t in plan_tasks(cfg) if t.index in (1, 2, 3)]
+    writer = SampleWriter(cfg)
+    try:
+        piped = list(writer.encode_many(tasks))
+        assert [t for t, _ in piped] == tasks
+        for task, data in piped:
+            assert data == writer.encode(task) == sample_path(reference, task.key, task.index).read_bytes()
+        observe = writer.observe
+
+        def failing(task):
+            if task is tasks[2]:
+                raise SimulationError("no view")
+            return observe(task)
+
+        writer.observe = failing
+        seen = []
+        with pytest.raises(SimulationError, match="no view"):
+            for task, data in writer.encode_many(tasks):
+                seen.append((task, data))
+        assert seen == piped[:2]
+    finally:
+        writer.close()
+
+
 def test_other_settings_are_refused(reference):
     with pytest.raises(ValueError, match="other settings"):
         generate(config(reference, n=5, seed=1), progress=False)
