@@ -12,7 +12,9 @@ Every record must be the same as the first count's, timings aside; the exit stat
 Printed per thread count, medians over trials: the trial's wall clock (building each object's scene is left
 out, as in the benchmark's ``wall_s``), its setup (settle, render, clouds: always one thread), the conditions
 phase (wall - setup), the sum of the conditions' own times (cloud + plan + execute, each on its thread's clock)
-and the ratio of the wall clock to the first count's. Needs a completion model only for ``--model`` other than
+and the ratio of the wall clock to the first count's; and, from the first count's trials, setup plus the
+longest source's own time (for the completion: the model, its planning and its grasp), which bounds what
+threads can reach. Needs a completion model only for ``--model`` other than
 ``partial`` / ``oracle``.
 """
 
@@ -56,10 +58,14 @@ def run(model: str, protocol: str, objects, trials: int | None, thread_counts: l
                     if record["status"] != "ok":
                         continue
                     tm = record["timings"]
-                    own = sum(tm[lab].get(k, 0.0) for lab in record["conditions"]
-                              for k in ("cloud_s", "plan_s", "execute_s"))
+                    per_source: dict[str, float] = {}
+                    for lab, cond in record["conditions"].items():
+                        per_source[cond["source"]] = per_source.get(cond["source"], 0.0) + sum(
+                            tm[lab].get(k, 0.0) for k in ("cloud_s", "plan_s", "execute_s"))
                     rows[t].append({"wall_s": tm["wall_s"], "setup_s": tm["setup_s"],
-                                    "conditions_s": tm["wall_s"] - tm["setup_s"], "conditions_own_s": own})
+                                    "conditions_s": tm["wall_s"] - tm["setup_s"],
+                                    "conditions_own_s": sum(per_source.values()),
+                                    "longest_source_s": max(per_source.values())})
                 first = {k: v for k, v in records[thread_counts[0]].items() if k != "timings"}
                 for t in thread_counts[1:]:
                     if {k: v for k, v in records[t].items() if k != "timings"} != first:
@@ -110,6 +116,11 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(f"{t:>7} | {m['wall_s']:>9.3f}s | {m['setup_s']:>5.3f}s | {m['conditions_s']:>9.3f}s | "
               f"{m['conditions_own_s']:>13.3f}s | {m['wall_s'] / ref:.2f}")
+    one = res["threads"][str(counts[0])]
+    if one["n"]:
+        bound = one["setup_s"] + one["longest_source_s"]
+        print(f"setup + the longest source's own time (threads={counts[0]}): {one['setup_s']:.3f} + "
+              f"{one['longest_source_s']:.3f} = {bound:.3f} s; each runs in turn, so no thread count beats it")
     print(f"load after: {res['load_after']}; records identical across thread counts: {not res['mismatches']}")
     for m in res["mismatches"]:
         print(f"  differs: {m}")
