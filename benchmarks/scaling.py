@@ -4,8 +4,9 @@
         [--skip workers|points|objects ...]
 
 * **workers**: wall time of one fixed job (data generation: 3 objects x 30 samples; grasp trials:
-  3 objects x 8 trials, partial + oracle, antipodal) with the local backend at 1 and 2 workers and
-  with the Ray backend on a local 2-CPU instance (Ray's start-up is timed apart and left out; its
+  3 objects x 8 trials, partial + oracle, antipodal) with the local backend at 1 and 2 workers (and, for
+  trials, 1 worker running each trial's two sources on 2 threads) and with the Ray backend on a local 2-CPU
+  instance (Ray's start-up is timed apart and left out; its
   worker processes start inside the job, as the local pool's do). Every
   variant runs the same items, so the outputs are identical (checked: the trials' results files and
   the samples' bytes are compared) and only the wall time differs. On this 2-core machine two
@@ -70,30 +71,32 @@ def workers_scaling(tmp: Path) -> dict:
     t0 = time.perf_counter()
     ensure_ray(BackendConfig(name="ray"), workers=2)
     ray_start_s = time.perf_counter() - t0
-    variants = [("local", 1), ("local", 2), ("ray", 2)]
+    variants = {"generate": [("local", 1, 1), ("local", 2, 1), ("ray", 2, 1)],
+                # one process running a trial's sources on 2 threads (benchmarks.grasp's default on 2 cores)
+                "trials": [("local", 1, 1), ("local", 1, 2), ("local", 2, 1), ("ray", 2, 1)]}
     gen_base = GenerateConfig(out=tmp, objects=GEN_OBJECTS, samples_per_object=GEN_SAMPLES)
     trial_base = BenchmarkConfig(conditions=(Condition("partial", "antipodal"), Condition("oracle", "antipodal")),
                                  objects=TRIAL_OBJECTS, trials_per_object=TRIALS, trial=TrialConfig(), out=tmp,
                                  progress=False)
     rows, reference = [], {}
     for job in ("generate", "trials"):
-        for backend, workers in variants:
-            out = tmp / f"{job}-{backend}-{workers}"
+        for backend, workers, threads in variants[job]:
+            out = tmp / f"{job}-{backend}-{workers}x{threads}"
             b = BackendConfig(name=backend, shard_size=10 if job == "generate" else 2)
             t0 = time.perf_counter()
             if job == "generate":
                 generate(replace(gen_base, out=out, workers=workers, backend=b), progress=False)
                 n, result = len(GEN_OBJECTS) * GEN_SAMPLES, _tree_bytes(out)
             else:
-                cfg = replace(trial_base, out=out, workers=workers, backend=b)
+                cfg = replace(trial_base, out=out, workers=workers, backend=b, threads=threads)
                 write_outputs(cfg, run_trials(cfg))
                 n, result = len(TRIAL_OBJECTS) * TRIALS, (out / "trials.json").read_bytes()
             wall = time.perf_counter() - t0
             same = reference.setdefault(job, result) == result
-            rows.append({"job": job, "backend": backend, "workers": workers, "items": n, "wall_s": wall,
-                         "items_per_s": n / wall, "same_result_as_first": same})
-            print(f"{job:<9}{backend:<7}{workers:>3} workers {wall:7.1f} s  {n / wall:6.2f} items/s"
-                  f"  same result: {same}", flush=True)
+            rows.append({"job": job, "backend": backend, "workers": workers, "threads": threads, "items": n,
+                         "wall_s": wall, "items_per_s": n / wall, "same_result_as_first": same})
+            print(f"{job:<9}{backend:<7}{workers:>3} workers x {threads} threads {wall:7.1f} s  {n / wall:6.2f} "
+                  f"items/s  same result: {same}", flush=True)
     ray.shutdown()
     return {"ray_start_s": ray_start_s, "rows": rows}
 
@@ -167,14 +170,21 @@ def plot(results: dict, path: Path) -> None:
         ax = axes[0]
         rows = results["workers"]["rows"]
         for job, marker in (("generate", "o"), ("trials", "s")):
-            base = next(r["items_per_s"] for r in rows if r["job"] == job and r["workers"] == 1)
+            base = next(r["items_per_s"] for r in rows if r["job"] == job and r["workers"] == 1
+                        and r.get("threads", 1) == 1)
             for backend, colour in (("local", "tab:blue"), ("ray", "tab:orange")):
                 pts = [(r["workers"], r["items_per_s"] / base) for r in rows if r["job"] == job
-                       and r["backend"] == backend]
+                       and r["backend"] == backend and r.get("threads", 1) == 1]
                 ax.plot(*zip(*pts, strict=True), marker=marker, color=colour, linestyle="-" if job == "generate"
                         else "--", label=f"{job}, {backend}")
+            for r in rows:
+                if r["job"] == job and r.get("threads", 1) > 1:
+                    ax.plot(r["workers"] * r["threads"], r["items_per_s"] / base, marker="*", markersize=11,
+                            color="tab:green", linestyle="none",
+                            label=f"{job}, {r['workers']} worker x {r['threads']} threads")
         ax.plot([1, 2], [1, 2], color="grey", linewidth=0.8, label="linear")
-        ax.set(xlabel="workers", ylabel="throughput / 1 local worker", title="workers (2-core CPU)", xticks=[1, 2])
+        ax.set(xlabel="cores used (workers x threads)", ylabel="throughput / 1 local worker",
+               title="workers (2-core CPU)", xticks=[1, 2])
         ax.legend(fontsize=8)
     if "points" in results:
         ax = axes[1]
