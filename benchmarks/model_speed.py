@@ -2,7 +2,7 @@
 
     python -m benchmarks.model_speed [--models hgacnet-cpu hgacnet xmfnet-cpu] [--threads N]
                                      [--infer-runs 7] [--train-steps 3] [--train-batch 8] [--json FILE]
-                                     [--compare-legacy] [--fps-index]
+                                     [--compare-legacy] [--fps-index] [--device cpu|cuda] [--precision fp32|bf16]
 
 For every model and both image paths (``live``: the frozen Swin runs on the RGB batch; ``cached``: precomputed
 image tokens are passed instead, as a feature cache would):
@@ -246,17 +246,26 @@ def _clouds(b: int, n: int, g: torch.Generator) -> torch.Tensor:
     return x / x.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
 
 
-def _timed(fns: dict[str, object], warmup: int, runs: int) -> dict[str, tuple[list[float], list[float]]]:
+def _sync(device: torch.device | None) -> None:
+    if device is not None and device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _timed(fns: dict[str, object], warmup: int, runs: int, device: torch.device | None = None
+           ) -> dict[str, tuple[list[float], list[float]]]:
     """``(wall seconds, process CPU seconds)`` per call of each function, the functions called in turn
-    (interleaved) ``runs`` times. CPU time sums all threads; on a shared machine it is the steadier number."""
+    (interleaved) ``runs`` times. CPU time sums all threads; on a shared machine it is the steadier number.
+    On CUDA each call is timed to the end of its kernels (the device is synchronised before and after)."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     times: dict[str, tuple[list[float], list[float]]] = {key: ([], []) for key in fns}
     for _ in range(runs):
         for key, fn in fns.items():
+            _sync(device)
             t0, c0 = time.perf_counter(), time.process_time()
             fn()
+            _sync(device)
             times[key][0].append(time.perf_counter() - t0)
             times[key][1].append(time.process_time() - c0)
     return times
@@ -272,11 +281,14 @@ def _variants(compare_legacy: bool) -> dict[str, object]:
 
 def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, warmup: int,
                 compare_legacy: bool = False, fps_given: bool = False, large_batch: int = 32,
-                large_runs: int = 3) -> list[dict]:
-    """Rows (``live`` and ``cached`` image path; per code variant with ``compare_legacy``) of one model."""
+                large_runs: int = 3, device: str = "cpu", precision: str = "fp32") -> list[dict]:
+    """Rows (``live`` and ``cached`` image path; per code variant with ``compare_legacy``) of one model, on
+    ``device`` with the forward pass in ``precision`` (``hgac.precision.autocast``; losses in float32)."""
     from hgac.losses import total_loss
     from hgac.models import create_model, resample_partial
+    from hgac.precision import autocast, outputs_to_float32
 
+    dev = torch.device(device)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # RandomImageEncoderWarning: random frozen Swin, same cost
         model = create_model(name, seed=0)
@@ -292,6 +304,9 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
     fps_args = {b: {"fps_index": torch.arange(config.num_fps_points).expand(b, -1)} if fps_given else {}
                 for b in (1, train_batch)}
     pL, rgbL = _clouds(large_batch, n, g), torch.rand(large_batch, 3, 224, 224, generator=g)
+    model.to(dev)
+    p1, rgb1, pb, gtb, rgbb, pL, rgbL = (t.to(dev) for t in (p1, rgb1, pb, gtb, rgbb, pL, rgbL))
+    fps_args = {b: {k: v.to(dev) for k, v in a.items()} for b, a in fps_args.items()}
     uses_image = model.image_encoder is not None
     tokensL = model.image_encoder.encode(rgbL) if uses_image and large_batch else None
     tokens1 = model.image_encoder.encode(rgb1) if uses_image else None
@@ -311,36 +326,40 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
         model.eval()
         outputs = {}
         for code, ctx in variants.items():
-            with ctx(), torch.inference_mode():
-                outputs[code] = model(p1, **image_args(1), **fps_args[1])["completion"]
+            with ctx(), torch.inference_mode(), autocast(dev, precision):
+                outputs[code] = model(p1, **image_args(1), **fps_args[1])["completion"].float()
         max_diff = max((outputs[c] - outputs["current"]).abs().max().item() for c in outputs)
 
         def infer(ctx, path: str = path) -> None:
-            with ctx(), torch.inference_mode():
+            with ctx(), torch.inference_mode(), autocast(dev, precision):
                 model(p1, **image_args(1, path), **fps_args[1])
 
-        infer_s = _timed({code: (lambda c=ctx: infer(c)) for code, ctx in variants.items()}, warmup, infer_runs)
+        infer_s = _timed({code: (lambda c=ctx: infer(c)) for code, ctx in variants.items()}, warmup, infer_runs,
+                         dev)
 
         def infer_large(ctx, path: str = path) -> None:
-            with ctx(), torch.inference_mode():
+            with ctx(), torch.inference_mode(), autocast(dev, precision):
                 model(pL, **image_args(large_batch, path))
 
-        large_s = (_timed({code: (lambda c=ctx: infer_large(c)) for code, ctx in variants.items()}, 1, large_runs)
-                   if large_batch and not fps_given else None)
+        large_s = (_timed({code: (lambda c=ctx: infer_large(c)) for code, ctx in variants.items()}, 1, large_runs,
+                          dev) if large_batch and not fps_given else None)
         model.train()
 
         def step(ctx, path: str = path) -> None:
             with ctx():
                 optimizer.zero_grad(set_to_none=True)
-                loss = total_loss(model(pb, **image_args(train_batch, path), **fps_args[train_batch]), gtb,
-                                  config)["loss"]
+                with autocast(dev, precision):
+                    out = model(pb, **image_args(train_batch, path), **fps_args[train_batch])
+                loss = total_loss(outputs_to_float32(out), gtb, config)["loss"]
                 loss.backward()
                 optimizer.step()
 
-        train_s = _timed({code: (lambda c=ctx: step(c)) for code, ctx in variants.items()}, warmup, train_steps)
+        train_s = _timed({code: (lambda c=ctx: step(c)) for code, ctx in variants.items()}, warmup, train_steps,
+                         dev)
         for code in variants:
             rows.append({
                 "model": name, "image": path + (" +fps_index" if fps_given else ""), "code": code,
+                "device": str(dev), "precision": precision,
                 "max_abs_diff_vs_current": max_diff if code != "current" else 0.0,
                 "trainable_params": counts["trainable"], "frozen_params": counts["frozen"],
                 "infer_b1_ms_median": 1e3 * statistics.median(infer_s[code][0]),
@@ -397,7 +416,11 @@ def main(argv=None) -> int:
                    help="also time the pre-optimisation code paths, interleaved with the current ones")
     p.add_argument("--fps-index", action="store_true",
                    help="partials resampled by exact FPS and their fps_index passed in (the decoder skips its FPS)")
+    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (CUDA timings wait for the kernels)")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="forward pass precision")
     a = p.parse_args(argv)
+    if a.device.startswith("cuda") and not torch.cuda.is_available():
+        p.error(f"--device {a.device}: CUDA is not available here")
     if a.threads is not None:
         torch.set_num_threads(a.threads)
     load_before = os.getloadavg()
@@ -405,14 +428,17 @@ def main(argv=None) -> int:
     rows = []
     for name in a.models:
         rows.extend(bench_model(name, a.infer_runs, a.train_steps, a.train_batch, a.warmup, a.compare_legacy,
-                                a.fps_index, a.large_batch, a.large_runs))
+                                a.fps_index, a.large_batch, a.large_runs, a.device, a.precision))
         print(f"  {name}: done ({time.perf_counter() - t0:.0f} s)", flush=True)
     load_after = os.getloadavg()
-    info = {"threads": torch.get_num_threads(), "torch": torch.__version__, "cpu_count": os.cpu_count(),
+    card = torch.cuda.get_device_name(torch.device(a.device)) if a.device.startswith("cuda") else None
+    info = {"device": a.device, "card": card, "precision": a.precision,
+            "threads": torch.get_num_threads(), "torch": torch.__version__, "cpu_count": os.cpu_count(),
             "load_before": load_before, "load_after": load_after, "wall_s": time.perf_counter() - t0,
             "infer_runs": a.infer_runs, "train_steps": a.train_steps, "warmup": a.warmup}
     print(format_table(rows))
-    print(f"torch {info['torch']}, {info['threads']} thread(s), {info['cpu_count']} CPUs; load average (1/5/15 min) "
+    print(f"device {a.device}{f' ({card})' if card else ''}, {a.precision}; "
+          f"torch {info['torch']}, {info['threads']} thread(s), {info['cpu_count']} CPUs; load average (1/5/15 min) "
           f"before {'/'.join(f'{x:.2f}' for x in load_before)}, after {'/'.join(f'{x:.2f}' for x in load_after)}; "
           f"wall {info['wall_s']:.0f} s")
     if a.json:

@@ -88,6 +88,8 @@ class GenerateConfig:
     RUN_FIELDS = ("out", "objects", "samples_per_object", "workers", "backend")
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))  # a str is welcome too
+        object.__setattr__(self, "objects", tuple(self.objects))
         checks = [
             (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),
             (self.samples_per_object >= 1, f"samples_per_object must be >= 1, got {self.samples_per_object}"),

@@ -120,6 +120,8 @@ def test_pipelined_samples_are_the_one_by_one_bytes_and_a_failure_keeps_order(re
 def test_other_settings_are_refused(reference):
     with pytest.raises(ValueError, match="other settings"):
         generate(config(reference, n=5, seed=1), progress=False)
+    as_text = GenerateConfig(out=str(reference), objects=list(OBJECTS), samples_per_object=5)
+    assert as_text == config(reference, n=5) and isinstance(as_text.out, Path)  # str and list are taken too
 
 
 def test_killed_parallel_run_resumes_to_the_same_bytes(reference, tmp_path):
