@@ -100,7 +100,6 @@ class TrialRunner:
         """One trial: its record (JSON-ready) and, with ``record_motion``, what a recording needs."""
         from sim.assets import load_catalog
 
-        t0 = time.perf_counter()
         record = {"object": key, "split": load_catalog().get(key).split, "trial": int(index),
                   "seed": self.config.trial.seed, "status": "ok", "conditions": {}, "timings": {}}
         try:
@@ -131,13 +130,10 @@ class TrialRunner:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="condition")
             futures = [self._pool.submit(self._group, world, setup, group, self._forks[i], trace)
                        for i, group in enumerate(self.groups)]
-            done = {}
-            for f in futures:
-                done.update(f.result())
+            parts = [f.result() for f in futures]
         else:
-            done = {}
-            for group in self.groups:
-                done.update(self._group(world, setup, group, world.scene, trace))
+            parts = [self._group(world, setup, group, world.scene, trace) for group in self.groups]
+        done = {label: result for part in parts for label, result in part.items()}
         for cond in self.config.conditions:  # the config's order, however the tasks finished
             record["conditions"][cond.label], record["timings"][cond.label] = done[cond.label]
         record["timings"]["wall_s"] = time.perf_counter() - t0
