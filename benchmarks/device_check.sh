@@ -16,7 +16,8 @@
 #   2. benchmarks.model_speed on the card, fp32 and bf16 (inference b1/b32, training b8);
 #   3. benchmarks.precision on the card: shipped hgacnet-cpu, fp32 vs bf16, accuracy and latency;
 #   4. hgac.train under torchrun with nccl (one process: one GPU), a few bf16 steps on the small dataset.
-# Each step has its own limit (570 s in all, inside the device tool's 10 minutes a command); every step
+# Each step has its own limit (450 s in all, leaving the device tool's 10 minutes a command some slack and
+# the 15 minutes of a session room for a rerun); every step
 # runs even when one before it failed, and the exit status counts the failed steps. OUT ends up with ~10
 # files; to bring back fewer, pack them: `... run /tmp/dc; tar -czf "$OUT/device_check.tgz" -C /tmp dc`.
 set -uo pipefail
@@ -24,6 +25,7 @@ cd "$(dirname "$0")/.."
 here=.device
 
 prepare() {
+    set -e  # a broken preparation must fail here, not on the GPU machine's clock
     mkdir -p "$here"
     grep -qxF "/$here/" .git/info/exclude 2>/dev/null || echo "/$here/" >> .git/info/exclude
     rm -rf "$here/small_dataset" "$here/test_subset"
@@ -64,31 +66,31 @@ run() {
         local name=$1 limit=$2; shift 2
         local t0=$SECONDS
         echo "== $name: $*"
-        timeout "$limit" "$@" 2>&1 | tee "$out/$name.log"
+        timeout -k 10 "$limit" "$@" 2>&1 | tee "$out/$name.log"
         local rc=${PIPESTATUS[0]}
         echo "$name rc=$rc $((SECONDS - t0))s" | tee -a "$out/steps.txt"
         [ "$rc" -eq 0 ] || failed=$((failed + 1))
     }
     { nvidia-smi -L 2>/dev/null || echo "no nvidia-smi"
-      python -c "import torch, timm; print('torch', torch.__version__, 'timm', timm.__version__, 'cuda',
+      timeout -k 5 60 python -c "import torch, timm; print('torch', torch.__version__, 'timm', timm.__version__, 'cuda',
 torch.cuda.is_available(), torch.cuda.get_device_name() if torch.cuda.is_available() else '-')"
     } 2>&1 | tee "$out/card.txt"
     local deselect=()
     python -c "import fpsample" 2>/dev/null || deselect=(--deselect tests/test_ops.py::test_fpsample_path_equals_torch_path
         --deselect tests/test_ops.py::test_fps_duplicates_fallback_never_repeats)  # they test fpsample itself
-    step tests 180 python -m pytest -q -p no:cacheprovider -rs tests/test_ops.py tests/test_precision.py \
-        tests/test_completer.py "${deselect[@]}"
+    step tests 150 python -m pytest -q -p no:cacheprovider -rs tests/test_ops.py tests/test_precision.py \
+        tests/test_completer.py ${deselect[@]+"${deselect[@]}"}
     # SPEED_ARGS: extra model_speed arguments (a dry run on the CPU: --models xmfnet-cpu --large-batch 2 ...)
     # shellcheck disable=SC2086
-    step model_speed_fp32 100 python -m benchmarks.model_speed --device "$device" --infer-runs 11 \
+    step model_speed_fp32 80 python -m benchmarks.model_speed --device "$device" --infer-runs 11 \
         --json "$out/model_speed_${device}_fp32.json" ${SPEED_ARGS:-}
     # shellcheck disable=SC2086
-    step model_speed_bf16 100 python -m benchmarks.model_speed --device "$device" --precision bf16 \
+    step model_speed_bf16 80 python -m benchmarks.model_speed --device "$device" --precision bf16 \
         --infer-runs 11 --json "$out/model_speed_${device}_bf16.json" ${SPEED_ARGS:-}
-    step precision 100 python -m benchmarks.precision --checkpoint assets/models/hgacnet-cpu.pt --data "$data" \
+    step precision 80 python -m benchmarks.precision --checkpoint assets/models/hgacnet-cpu.pt --data "$data" \
         --split test --device "$device" --batch-size 8 --repeats 5 --train-steps 3 --train-batch 4 \
         --no-progress --json "$out/precision_${device}.json"
-    step torchrun 90 python -m torch.distributed.run --standalone --nproc-per-node 1 -m hgac.train \
+    step torchrun 60 python -m torch.distributed.run --standalone --nproc-per-node 1 -m hgac.train \
         --data "$HGAC_SMALL_DATASET" --config hgacnet-cpu --epochs 1 --batch-size 4 --max-steps 4 \
         --device "$device" --precision bf16 --out "$(mktemp -d)/train" --no-progress
     echo "failed steps: $failed" | tee -a "$out/steps.txt"

@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--threads takes distinct counts >= 1, got {a.threads!r}")
     print(f"load before: {_load()}")
     res = run(a.model, a.protocol, a.objects, a.trials, counts, progress=not a.no_progress)
-    ref = res["threads"][str(counts[0])].get("wall_s")
+    ref = res["threads"][str(counts[0])].get("wall_s") or float("nan")  # nan: the reference finished no trial
     print(f"{'threads':>7} | {'trial wall':>10} | {'setup':>6} | {'conditions':>10} | {'conditions own':>14} | ratio")
     for t in counts:
         m = res["threads"][str(t)]

@@ -89,7 +89,7 @@ class GenerateConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))  # a str is welcome too
-        object.__setattr__(self, "objects", tuple(self.objects))
+        object.__setattr__(self, "objects", (self.objects,) if isinstance(self.objects, str) else tuple(self.objects))
         checks = [
             (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),
             (self.samples_per_object >= 1, f"samples_per_object must be >= 1, got {self.samples_per_object}"),
@@ -255,9 +255,10 @@ class SampleWriter:
                     if pending is not None:
                         yield pending[0], pending[1].result()
                     raise
+                queued = (task, pool.submit(self._finish_encoded, observed))  # runs while the last is written
                 if pending is not None:
                     yield pending[0], pending[1].result()
-                pending = (task, pool.submit(self._finish_encoded, observed))
+                pending = queued
             if pending is not None:
                 yield pending[0], pending[1].result()
 

@@ -166,11 +166,6 @@ class TrialWorld:
                           complete, rgb_crop, K_crop, self.scene.get_state(), time.perf_counter() - t0,
                           self.renderer.seconds - r0, upright, self.scene.settle_seconds - s0)
 
-    def fork_scene(self) -> Scene:
-        """A scene sharing this world's model with its own live state (:meth:`Scene.fork`), to execute
-        grasps of a trial from another thread while this world's scene sets up the next one."""
-        return self.scene.fork()
-
     def attempt(self, setup: TrialSetup, condition: str, cloud: np.ndarray, planner,
                 callback: StepCallback | None = None, viewpoint: np.ndarray | None = None,
                 scene: Scene | None = None) -> ConditionResult:
@@ -178,9 +173,11 @@ class TrialWorld:
 
         ``viewpoint`` (the camera position) orients normals of a single-view cloud; leave it None
         for a complete (ground-truth or completed) cloud. ``scene``: where the grasp runs, this
-        world's scene (default) or one of its forks (:meth:`fork_scene`); the outcome is the same.
+        world's scene (default) or one of its forks (``world.scene.fork()``), for grasps of one trial run
+        side by side from threads; the outcome is the same. The model is shared: nothing may edit it (a
+        :meth:`setup` does) while a fork steps.
         """
-        scene = scene or self.scene
+        scene = self.scene if scene is None else scene
         grasps, plan_seconds = self.plan(setup, condition, cloud, planner, viewpoint)
         if not grasps:
             scene.set_state(setup.state)
@@ -200,8 +197,8 @@ class TrialWorld:
     def execute(self, setup: TrialSetup, grasp: Grasp, callback: StepCallback | None = None,
                 execution: ExecutionConfig | None = None, scene: Scene | None = None) -> GraspOutcome:
         """Execute ``grasp`` from the trial's saved state (``execution``: default the trial config's) on
-        ``scene`` (default this world's; or a fork of it, :meth:`fork_scene`)."""
-        scene = scene or self.scene
+        ``scene`` (default this world's; or a fork of it, see :meth:`attempt`)."""
+        scene = self.scene if scene is None else scene
         scene.set_state(setup.state)
         return execute_grasp(scene, grasp, execution or self.config.execution, callback)
 

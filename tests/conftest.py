@@ -58,8 +58,14 @@ def small_dataset(tmp_path_factory):
 
     premade = os.environ.get("HGAC_SMALL_DATASET")
     if premade:
-        if not (Path(premade) / "dataset.json").is_file():
-            pytest.fail(f"HGAC_SMALL_DATASET={premade} holds no dataset.json")
+        import json
+
+        header = Path(premade) / "dataset.json"
+        info = json.loads(header.read_text()) if header.is_file() else {}
+        made = (sorted(o["key"] for o in info.get("objects", [])), info.get("generator", {}).get("seed"))
+        if made != (sorted(SMALL_DATASET_OBJECTS), 0):
+            pytest.fail(f"HGAC_SMALL_DATASET={premade} is not this fixture's dataset (objects and seed {made}); "
+                        "make it with benchmarks/device_check.sh prepare")
         return Path(premade)
     _require_ycb()
     out = tmp_path_factory.mktemp("small_dataset")

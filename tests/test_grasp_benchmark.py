@@ -162,13 +162,47 @@ def test_conditions_on_threads_give_the_same_results_and_motion(run_two, tmp_pat
         finally:
             runner.close()
     one, two = traces[1], traces[2]
-    assert set(one.motion) == set(two.motion) == {c.label for c in CONDITIONS}
+    labels = [c.label for c in CONDITIONS]  # recordings list clouds and motion in the config's order
+    assert list(one.motion) == list(two.motion) == labels
+    assert list(one.clouds) == list(two.clouds) == list(dict.fromkeys(c.source for c in CONDITIONS))
     assert record["status"] == "ok" and any(len(m["t"]) for m in one.motion.values())
     for label in one.motion:
         for k, v in one.motion[label].items():
             assert np.array_equal(v, two.motion[label][k]), (label, k)
     with pytest.raises(ValueError, match="threads"):
         replace(config, threads=0)
+
+
+def test_a_failing_source_group_stops_the_trial_only_once_the_others_are_done(run_two):
+    """An error outside a condition's own handling ends the trial, but not while another group still steps
+    on its fork of the shared model (the next setup would edit that model)."""
+    import threading
+    import time
+
+    from benchmarks.grasp.runner import TrialRunner
+
+    config, _ = run_two
+    runner = TrialRunner(replace(config, threads=2, rerun=None))
+    group = runner._group
+    started, finished = threading.Event(), threading.Event()
+
+    def flaky(world, setup, conds, scene, record_motion):
+        if conds[0].source == "partial":
+            started.wait(5)  # let the other group get going first
+            raise RuntimeError("broken source")
+        started.set()
+        time.sleep(0.3)
+        out = group(world, setup, conds, scene, record_motion)
+        finished.set()
+        return out
+
+    runner._group = flaky
+    try:
+        with pytest.raises(RuntimeError, match="broken source"):
+            runner.run(KEY, 0)
+        assert started.is_set() and finished.is_set()  # run() returned only after the running group ended
+    finally:
+        runner.close()
 
 
 def test_a_folder_is_written_by_one_run_at_a_time(run_two, tmp_path):

@@ -54,7 +54,8 @@ class BenchmarkConfig:
     threads: int | None = None
     """Threads per worker that run a trial's cloud sources side by side (each source's conditions on its own
     copy of the physics state; MuJoCo, torch and most of the planner release the GIL). None: the cores this
-    worker has to itself, ``os.cpu_count() // workers`` (1 on the Ray backend, whose tasks ask for one CPU).
+    worker has to itself, the cores this process may run on // ``workers`` (1 on the Ray backend, whose tasks
+    ask for one CPU).
     Never changes a result."""
 
     RUN_FIELDS = ("out", "workers", "rerun", "progress", "objects", "trials_per_object", "backend", "threads")
@@ -82,7 +83,8 @@ class BenchmarkConfig:
             return self.threads
         if self.backend.name == "ray":
             return 1
-        return max(1, (os.cpu_count() or 1) // max(1, self.workers))
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        return max(1, cores // max(1, self.workers))
 
     @property
     def model(self) -> str | None:

@@ -81,7 +81,7 @@ class TrialRunner:
             self._close_world()
             self._world = TrialWorld(key, self.config.trial)
             if self.threads > 1:
-                self._forks = [self._world.fork_scene() for _ in self.groups]
+                self._forks = [self._world.scene.fork() for _ in self.groups]
         return self._world
 
     def _close_world(self) -> None:
@@ -91,10 +91,10 @@ class TrialRunner:
             self._forks = []
 
     def close(self) -> None:
-        self._close_world()
-        if self._pool is not None:
-            self._pool.shutdown()
+        if self._pool is not None:  # no grasp may still step on a fork when the world goes
+            self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        self._close_world()
 
     def run(self, key: str, index: int, record_motion: bool = False) -> tuple[dict, TrialTrace | None]:
         """One trial: its record (JSON-ready) and, with ``record_motion``, what a recording needs."""
@@ -123,51 +123,65 @@ class TrialRunner:
         if record_motion:
             trace = TrialTrace(obs.rgb, obs.depth, obs.segmentation, obs.K_depth, obs.T_world_camera,
                                setup.partial[: setup.partial_unique], setup.complete)
+        groups = [(group, self._forks[i] if self.threads > 1 else world.scene) for i, group in enumerate(self.groups)]
         if self.threads > 1:
-            if self._pool is None:
-                from concurrent.futures import ThreadPoolExecutor
+            from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 
+            if self._pool is None:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="condition")
-            futures = [self._pool.submit(self._group, world, setup, group, self._forks[i], trace)
-                       for i, group in enumerate(self.groups)]
+            futures = [self._pool.submit(self._group, world, setup, group, scene, trace is not None)
+                       for group, scene in groups]
+            _, pending = wait(futures, return_when=FIRST_EXCEPTION)
+            if pending:  # a group raised outside its conditions: stop the others before the scene is reused
+                for f in pending:
+                    f.cancel()
+                wait(pending)
+                raise next(f.exception() for f in futures if not f.cancelled() and f.exception() is not None)
             parts = [f.result() for f in futures]
         else:
-            parts = [self._group(world, setup, group, world.scene, trace) for group in self.groups]
-        done = {label: result for part in parts for label, result in part.items()}
+            parts = [self._group(world, setup, group, scene, trace is not None) for group, scene in groups]
+        clouds = {source: c for _, part_clouds in parts for source, c in part_clouds.items()}
+        done = {label: result for part, _ in parts for label, result in part.items()}
         for cond in self.config.conditions:  # the config's order, however the tasks finished
-            record["conditions"][cond.label], record["timings"][cond.label] = done[cond.label]
+            out, timings, motion = done[cond.label]
+            record["conditions"][cond.label], record["timings"][cond.label] = out, timings
+            if trace is not None:
+                if cond.source in clouds and cond.source not in trace.clouds:
+                    trace.clouds[cond.source] = clouds[cond.source].cloud.astype(np.float32)
+                if motion is not None:
+                    trace.motion[cond.label] = motion
         record["timings"]["wall_s"] = time.perf_counter() - t0
         return record, trace
 
-    def _group(self, world, setup, group: list[Condition], scene, trace: TrialTrace | None) -> dict:
-        """The conditions of one cloud source, in order, on ``scene`` (the world's or a fork of it)."""
+    def _group(self, world, setup, group: list[Condition], scene, record_motion: bool) -> tuple[dict, dict]:
+        """The conditions of one cloud source, in order, on ``scene`` (the world's or a fork of it): per label
+        ``(result, timings, motion arrays or None)``, and the source's cloud (when it could be made)."""
         clouds: dict = {}
-        return {c.label: self._condition(world, setup, c, clouds, trace, scene) for c in group}
+        return {c.label: self._condition(world, setup, c, clouds, record_motion, scene) for c in group}, clouds
 
-    def _condition(self, world, setup, cond: Condition, clouds: dict, trace: TrialTrace | None, scene):
+    def _condition(self, world, setup, cond: Condition, clouds: dict, record_motion: bool, scene):
         timings: dict[str, float] = {}
+        motion = None
         try:
             if cond.source not in clouds:
                 clouds[cond.source] = self.sources[cond.source](setup)
                 timings["cloud_s"] = clouds[cond.source].seconds
-                if trace is not None:
-                    trace.clouds[cond.source] = clouds[cond.source].cloud.astype(np.float32)
             src = clouds[cond.source]
-            motion = _MotionLog(scene) if trace is not None else None
+            log = _MotionLog(scene) if record_motion else None
             result = world.attempt(setup, cond.label, src.cloud, self.planners[cond.planner],
-                                   callback=motion, viewpoint=src.viewpoint, scene=scene)
-            if motion is not None:
-                trace.motion[cond.label] = motion.arrays()
+                                   callback=log, viewpoint=src.viewpoint, scene=scene)
+            if log is not None:
+                motion = log.arrays()
         except Exception as exc:
             return {"source": cond.source, "planner": cond.planner, "success": False, "failure_mode": CRASHED,
-                    "error": _error_text(exc)}, timings
+                    "error": _error_text(exc)}, timings, None
         timings.update(plan_s=result.plan_seconds, execute_s=result.outcome.wall_time)
         out = result.to_dict()
         out["outcome"].pop("wall_time")
         out.pop("plan_seconds")  # timings live apart from results: the same seed gives the same results
         out.update(source=cond.source, success=bool(result.outcome.success),
                    failure_mode=result.outcome.failure_mode.value, cloud_metrics=src.metrics)
-        return out, timings
+        return out, timings, motion
 
 
 class _MotionLog:
