@@ -31,7 +31,6 @@ from pathlib import Path
 
 import numpy as np
 
-from hgac.data.ycb_complete import SCHEMA_VERSION
 from hgac.io import atomic_write, config_identity, folder_lock
 from sim.noise import DepthNoiseConfig
 from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, ray_map_shards, shards_of
@@ -349,6 +348,7 @@ def asset_fingerprint(key: str) -> str:
 
 def _dataset_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> dict:
     import hgac
+    from hgac.data.ycb_complete import SCHEMA_VERSION  # here, not at the top: workers need no torch
     from sim.assets import load_catalog
 
     catalog = load_catalog()

@@ -134,7 +134,7 @@ def complete_cloud(scene: Scene, n_points: int, rng: np.random.Generator, oversa
 def spread_indices(points: np.ndarray, n: int) -> np.ndarray:
     """Indices of ``n`` well-spread points: bucket farthest point sampling (fpsample's kd-line variant,
     deterministic from the first point; ~15x faster than exact FPS on 30k points, equally even)."""
-    from hgac.ops.sampling import fps_numpy
+    from hgac.fps import fps_numpy
 
     return fps_numpy(points, n, method="bucket")
 

@@ -117,6 +117,16 @@ def test_pipelined_samples_are_the_one_by_one_bytes_and_a_failure_keeps_order(re
         writer.close()
 
 
+def test_simulator_workers_do_not_import_torch():
+    """Data and trial workers sample clouds and write samples without torch (seconds of start-up per process)."""
+    code = ("import sys, numpy as np\n"
+            "import sim.generate, sim.trials, benchmarks.grasp.runner\n"
+            "from sim.observe import resample_to\n"
+            "resample_to(np.random.default_rng(0).random((500, 3)), 64, np.random.default_rng(1))\n"
+            "assert 'torch' not in sys.modules, 'torch was imported'\n")
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=120)
+
+
 def test_other_settings_are_refused(reference):
     with pytest.raises(ValueError, match="other settings"):
         generate(config(reference, n=5, seed=1), progress=False)

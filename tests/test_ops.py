@@ -451,6 +451,7 @@ def test_fps_numpy_matches_torch_and_numpy_fallback(monkeypatch):
     np.testing.assert_array_equal(idx, farthest_point_sample(torch.from_numpy(pts)[None], 64, 5)[0].numpy())
     np.testing.assert_array_equal(idx, ref_fps(pts, 64, 5))
     monkeypatch.setattr(sampling_mod, "_fpsample", None)
+    monkeypatch.setattr(importlib.import_module("hgac.fps"), "_fpsample", None)  # where fps_numpy looks
     np.testing.assert_array_equal(fps_numpy(pts, 64, start_index=5), idx)
     np.testing.assert_array_equal(farthest_point_sample(torch.from_numpy(pts)[None], 64, 5)[0].numpy(), idx)
     with pytest.raises(ValueError, match="fpsample"):

@@ -5,11 +5,11 @@ to the selected set; repeatedly select the unselected point with the largest suc
 to the HIGHEST index. Points already selected are never selected again, so ``n_samples == N`` returns a
 permutation even when the cloud contains duplicate points.
 
-CPU tensors (and :func:`fps_numpy`) use the Rust ``fpsample`` package (``fpsample.fps_sampling``), which
-implements the same exact algorithm in float32 and (empirically, fpsample 1.0.2) breaks exact ties by the
-highest index too; the torch loop uses that rule and sums ``(dx^2 + dy^2) + dz^2`` in fpsample's order, so
-on float32 input the two give identical indices, regular grids with many exact ties included (checked in
-``tests/test_ops.py``). Remaining differences:
+CPU tensors (and :func:`hgac.fps.fps_numpy`, re-exported here) use the Rust ``fpsample`` package
+(``fpsample.fps_sampling``), which implements the same exact algorithm in float32 and (empirically,
+fpsample 1.0.2) breaks exact ties by the highest index too; the torch loop uses that rule and sums
+``(dx^2 + dy^2) + dz^2`` in fpsample's order, so on float32 input the two give identical indices, regular
+grids with many exact ties included (checked in ``tests/test_ops.py``). Remaining differences:
 
 * once only duplicates of already selected points remain, ``fpsample`` repeats indices; such outputs are
   detected and recomputed with the (masking) torch loop, so the no-repeat guarantee holds on every path;
@@ -20,34 +20,16 @@ Pass ``backend="torch"`` to force the torch loop on CPU (e.g. for float64 FPS).
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from .knn import check_points
+from hgac.fps import _check_counts, _fps_one_fpsample, _fpsample, fps_numpy
 
-try:
-    import fpsample as _fpsample
-except ImportError:  # pragma: no cover - exercised only without fpsample
-    _fpsample = None
+from .knn import check_points
 
 __all__ = ["farthest_point_sample", "fps_numpy", "gather_points"]
 
 _BACKENDS = ("auto", "torch", "fpsample")
-
-
-def _check_counts(n_points: int, n_samples: int, start_index: int) -> None:
-    if not isinstance(n_samples, (int, np.integer)) or isinstance(n_samples, bool) or n_samples < 1:
-        raise ValueError(f"n_samples must be a positive int, got {n_samples!r}")
-    if n_samples > n_points:
-        raise ValueError(
-            f"n_samples={n_samples} is larger than the number of points N={n_points}; "
-            "FPS cannot return more distinct points than the cloud has"
-        )
-    if not isinstance(start_index, (int, np.integer)) or isinstance(start_index, bool):
-        raise ValueError(f"start_index must be an int, got {start_index!r}")
-    if not 0 <= start_index < n_points:
-        raise ValueError(f"start_index must satisfy 0 <= start_index < N={n_points}, got {start_index}")
 
 
 def _fps_torch(xyz: Tensor, n_samples: int, start_index: int) -> Tensor:
@@ -82,35 +64,6 @@ def _fps_torch(xyz: Tensor, n_samples: int, start_index: int) -> Tensor:
             dist.scatter_(1, cur, -1.0)  # selected points stay at -1: never picked again
             cur = dist.argmax(dim=-1, keepdim=True)
     return (n - 1) - out
-
-
-def _fps_numpy_loop(points: np.ndarray, n_samples: int, start_index: int) -> np.ndarray:
-    """Same algorithm and tie rule (highest index) as :func:`_fps_torch`, float64, one cloud."""
-    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64)[::-1].T)  # [D, N], reversed
-    n = pts.shape[1]
-    out = np.empty(n_samples, dtype=np.int64)
-    dist = np.full(n, np.inf)
-    cur = n - 1 - int(start_index)
-    for i in range(n_samples):
-        out[i] = cur
-        if i == n_samples - 1:
-            break
-        d2 = (pts[0] - pts[0, cur]) ** 2
-        for j in range(1, pts.shape[0]):
-            d2 += (pts[j] - pts[j, cur]) ** 2
-        np.minimum(dist, d2, out=dist)
-        dist[cur] = -1.0  # stays -1 under np.minimum: never picked again
-        cur = int(np.argmax(dist))
-    return (n - 1) - out
-
-
-def _fps_one_fpsample(points: np.ndarray, n_samples: int, start_index: int) -> np.ndarray | None:
-    """fpsample indices (int64) for one cloud, or None when it repeated an index (duplicate points)."""
-    idx = np.asarray(_fpsample.fps_sampling(points, int(n_samples), start_idx=int(start_index)))
-    idx = idx.astype(np.int64, copy=False)
-    if np.unique(idx).size != idx.size:
-        return None
-    return idx
 
 
 def farthest_point_sample(
@@ -159,49 +112,6 @@ def farthest_point_sample(
         else:
             out[i] = torch.from_numpy(idx)
     return out
-
-
-def fps_numpy(points: np.ndarray, n_samples: int, start_index: int = 0, method: str = "exact") -> np.ndarray:
-    """Farthest point sampling of one cloud, for non-torch callers.
-
-    Args:
-        points: ``[N, D]`` array (``D = 3`` for xyz), finite.
-        n_samples: ``1 <= n_samples <= N``.
-        start_index: first selected index, ``0 <= start_index < N``.
-        method: ``"exact"`` (below) or ``"bucket"``: fpsample's bucket kd-line FPS
-            (``bucket_fps_kdline_sampling``, tree height 7), an approximation that spreads points as
-            evenly at ~15x the speed on 30k-point clouds; deterministic for a given ``start_index``,
-            but neither its first index nor its order equal exact FPS. Falls back to exact FPS where
-            fpsample is missing or repeats indices.
-
-    Returns:
-        ``[n_samples]`` ``int64`` indices into ``points``, first = ``start_index``, no repeats. Uses
-        ``fpsample`` when installed (falling back to a numpy loop for clouds whose duplicates make it repeat
-        indices), otherwise a float64 numpy loop. Same conventions as :func:`farthest_point_sample`.
-    """
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] < 1:
-        raise ValueError(f"points must have shape [N, D] (e.g. [N, 3]), got shape {pts.shape}")
-    if pts.shape[0] == 0:
-        raise ValueError("points must contain at least one point (N >= 1), got N=0")
-    if not np.issubdtype(pts.dtype, np.number) or not np.isfinite(pts).all():
-        raise ValueError("points contains NaN/inf or non-numeric values; expected finite coordinates")
-    _check_counts(pts.shape[0], n_samples, start_index)
-    if method not in ("exact", "bucket"):
-        raise ValueError(f"method must be 'exact' or 'bucket', got {method!r}")
-    if method == "bucket" and _fpsample is not None and n_samples < pts.shape[0]:
-        idx = np.asarray(
-            _fpsample.bucket_fps_kdline_sampling(np.asarray(pts, dtype=np.float32), int(n_samples), h=7,
-                                                 start_idx=int(start_index)),
-            dtype=np.int64,
-        )
-        if len(np.unique(idx)) == n_samples:
-            return idx
-    if _fpsample is not None:
-        idx = _fps_one_fpsample(np.asarray(pts, dtype=np.float32), n_samples, start_index)
-        if idx is not None:
-            return idx
-    return _fps_numpy_loop(pts, int(n_samples), int(start_index))
 
 
 def gather_points(xyz: Tensor, idx: Tensor) -> Tensor:
