@@ -56,7 +56,7 @@ def _floor_once(renderer) -> None:
 def _floor(renderer) -> tuple[float, float]:
     """Seconds to render the current state's images: (RGB + depth-and-segmentation, the 3 apart)."""
     t0 = time.perf_counter()
-    renderer.rgb(), renderer.depth_and_segmentation()
+    _floor_once(renderer)
     t1 = time.perf_counter()
     renderer.rgb(), renderer.depth(), renderer.segmentation()
     return t1 - t0, time.perf_counter() - t1
