@@ -13,9 +13,9 @@ Printed per thread count, medians over trials: the trial's wall clock (building 
 out, as in the benchmark's ``wall_s``), its setup (settle, render, clouds: always one thread), the conditions
 phase (wall - setup), the sum of the conditions' own times (cloud + plan + execute, each on its thread's clock)
 and the ratio of the wall clock to the first count's; and, from the first count's trials, setup plus the
-longest source's own time (for the completion: the model, its planning and its grasp), which bounds what
-threads can reach. Needs a completion model only for ``--model`` other than
-``partial`` / ``oracle``.
+longest source's own time (for the completion: the model, its planning and its grasp) and setup plus the
+conditions' own time shared over the cores: two bounds on what threads can reach. Needs a completion model
+only for ``--model`` other than ``partial`` / ``oracle``.
 """
 
 from __future__ import annotations
@@ -121,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
         bound = one["setup_s"] + one["longest_source_s"]
         print(f"setup + the longest source's own time (threads={counts[0]}): {one['setup_s']:.3f} + "
               f"{one['longest_source_s']:.3f} = {bound:.3f} s; each runs in turn, so no thread count beats it")
+        cores = res["cpu_count"] or 1
+        work = one["setup_s"] + one["conditions_own_s"] / cores
+        print(f"setup + the conditions' own time over {cores} cores: {one['setup_s']:.3f} + "
+              f"{one['conditions_own_s']:.3f} / {cores} = {work:.3f} s: the work itself, however it is split")
     print(f"load after: {res['load_after']}; records identical across thread counts: {not res['mismatches']}")
     for m in res["mismatches"]:
         print(f"  differs: {m}")
