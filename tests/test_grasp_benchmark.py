@@ -291,6 +291,24 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     assert rc == 1 and "does not exist" in capsys.readouterr().err
 
 
+def test_a_missing_shipped_checkpoint_says_why(tmp_path, monkeypatch):
+    import benchmarks.grasp.sources as sources
+
+    # A non-editable install: the package sits in site-packages, with no checkout (pyproject.toml) above it.
+    monkeypatch.setattr(sources, "REPO_ROOT", tmp_path / "site-packages")
+    monkeypatch.setattr(sources, "SHIPPED_MODELS_DIR", tmp_path / "site-packages" / "assets" / "models")
+    with pytest.raises(ValueError, match=r"non-editable install.*pip install -e \."):
+        sources.resolve_checkpoint("hgacnet", None)
+    # A checkout whose shipped file was deleted.
+    (tmp_path / "repo" / "assets" / "models").mkdir(parents=True)
+    (tmp_path / "repo" / "pyproject.toml").write_text("[project]\n")
+    monkeypatch.setattr(sources, "REPO_ROOT", tmp_path / "repo")
+    monkeypatch.setattr(sources, "SHIPPED_MODELS_DIR", tmp_path / "repo" / "assets" / "models")
+    with pytest.raises(ValueError, match=r"git checkout assets/models/hgacnet-cpu\.pt"):
+        sources.resolve_checkpoint("hgacnet", None)
+    assert sources.checkpoint_fingerprint("hgacnet", None) is None
+
+
 @pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
 def test_a_completion_model_condition(tmp_path, ycb_all):
     """A (tiny, untrained) checkpoint plugs in as a cloud source: its completions are scored against the truth."""

@@ -94,8 +94,13 @@ def resolve_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
                          " pass --checkpoint PATH (a checkpoint written by python -m hgac.train)")
     path = SHIPPED_MODELS_DIR / SHIPPED_CHECKPOINTS[model]
     if not path.is_file():
-        raise ValueError(f"the shipped checkpoint of {model!r} is missing ({path}); train one with python -m "
-                         "hgac.train (docs/training.md) and pass --checkpoint PATH")
+        if not (REPO_ROOT / "pyproject.toml").is_file():
+            raise ValueError(f"the shipped checkpoint of {model!r} is not installed: the shipped models live in the "
+                             "source checkout's assets/models/, which a non-editable install (pip install .) does not "
+                             "copy. Install from a clone with pip install -e ., or pass --checkpoint PATH")
+        raise ValueError(f"the shipped checkpoint of {model!r} is missing ({path}); restore it with git checkout "
+                         f"{path.relative_to(REPO_ROOT)}, or train one with python -m hgac.train "
+                         "(docs/training.md) and pass --checkpoint PATH")
     return path
 
 
