@@ -294,10 +294,10 @@ def test_cli_errors_are_clear(tmp_path, capsys):
 def test_a_missing_shipped_checkpoint_says_why(tmp_path, monkeypatch):
     import benchmarks.grasp.sources as sources
 
-    # A non-editable install: the package sits in site-packages, with no checkout (pyproject.toml) above it.
+    # An installed wheel (no checkout, i.e. no pyproject.toml, above the package) that lost its package data.
     monkeypatch.setattr(sources, "REPO_ROOT", tmp_path / "site-packages")
-    monkeypatch.setattr(sources, "SHIPPED_MODELS_DIR", tmp_path / "site-packages" / "assets" / "models")
-    with pytest.raises(ValueError, match=r"non-editable install.*pip install -e \."):
+    monkeypatch.setattr(sources, "SHIPPED_MODELS_DIR", tmp_path / "site-packages" / "benchmarks" / "grasp" / "models")
+    with pytest.raises(ValueError, match=r"missing from this installation.*--force-reinstall"):
         sources.resolve_checkpoint("hgacnet", None)
     # A checkout whose shipped file was deleted.
     (tmp_path / "repo" / "assets" / "models").mkdir(parents=True)

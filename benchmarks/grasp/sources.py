@@ -17,7 +17,8 @@ from sim.trials import TrialSetup
 
 BASELINE_SOURCES = ("partial", "oracle")
 REPO_ROOT = Path(__file__).resolve().parents[2]
-SHIPPED_MODELS_DIR = REPO_ROOT / "assets" / "models"
+#: In a checkout a symlink to ``assets/models/``; an installed wheel carries the files themselves (package data).
+SHIPPED_MODELS_DIR = Path(__file__).parent / "models"
 #: ``--model`` names and the checkpoint shipped for each (trained with hgac.train, provenance beside it)
 SHIPPED_CHECKPOINTS = {
     "hgacnet": "hgacnet-cpu.pt",
@@ -95,11 +96,10 @@ def resolve_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
     path = SHIPPED_MODELS_DIR / SHIPPED_CHECKPOINTS[model]
     if not path.is_file():
         if not (REPO_ROOT / "pyproject.toml").is_file():
-            raise ValueError(f"the shipped checkpoint of {model!r} is not installed: the shipped models live in the "
-                             "source checkout's assets/models/, which a non-editable install (pip install .) does not "
-                             "copy. Install from a clone with pip install -e ., or pass --checkpoint PATH")
+            raise ValueError(f"the shipped checkpoint of {model!r} is missing from this installation ({path}): "
+                             "reinstall hgac (pip install --force-reinstall), or pass --checkpoint PATH")
         raise ValueError(f"the shipped checkpoint of {model!r} is missing ({path}); restore it with git checkout "
-                         f"{path.relative_to(REPO_ROOT)}, or train one with python -m hgac.train "
+                         f"assets/models/{path.name}, or train one with python -m hgac.train "
                          "(docs/training.md) and pass --checkpoint PATH")
     return path
 
