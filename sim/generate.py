@@ -370,6 +370,8 @@ def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) 
 
     path = config.out / "dataset.json"
     new = _dataset_header(config, tasks)
+    # Catalog order, not the command line's: the same objects give the same header however they were listed.
+    new["objects"] = sorted(new["objects"], key=lambda o: o["class_index"])
     if path.is_file():
         old = json.loads(path.read_text())
         for field_name in ("schema_version", "generator", "catalog"):
@@ -387,6 +389,8 @@ def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) 
             by_key[o["key"]] = o
         new["objects"] = sorted(by_key.values(), key=lambda o: o["class_index"])
         new["created_with"] = old.get("created_with", new["created_with"])
+        if new == old:
+            return  # a resumed or repeated run leaves the header's bytes (and every fingerprint of them) alone
     config.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, new)
 

@@ -76,8 +76,11 @@ def test_samples_have_the_documented_content(reference):
 def test_rerun_is_a_no_op_and_extension_keeps_old_samples(reference, tmp_path):
     first = sample_path(reference, OBJECTS[0], 0)
     mtime = first.stat().st_mtime_ns
+    header = (reference / "dataset.json").read_bytes()
     generate(config(reference, n=5), progress=False)
     assert first.stat().st_mtime_ns == mtime
+    # OBJECTS is not in catalog order: a rerun must not reorder (rewrite) the header that caches fingerprint.
+    assert (reference / "dataset.json").read_bytes() == header
     small = tmp_path / "small"
     generate(config(small, n=2), progress=False)
     generate(config(small, n=3), progress=False)
@@ -151,6 +154,7 @@ def test_killed_parallel_run_resumes_to_the_same_bytes(reference, tmp_path):
         assert arrays_equal(f, reference / f.relative_to(out))
     generate(config(out, n=5), progress=False)
     assert not list((out / "samples").glob("*/.*.tmp")), "temporary files must be cleaned up"
+    assert (out / "dataset.json").read_bytes() == (reference / "dataset.json").read_bytes()
     for key in OBJECTS:
         for i in range(5):
             assert arrays_equal(sample_path(out, key, i), sample_path(reference, key, i)), (key, i)
