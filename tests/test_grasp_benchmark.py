@@ -289,6 +289,30 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     rc = main(["--model", "hgacnet", "--checkpoint", str(tmp_path / "missing.pt"), "--objects", KEY,
                "--out", str(tmp_path / "y")])
     assert rc == 1 and "does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["--objects", "not_an_object", "--out", str(tmp_path / "z")])
+    assert exc.value.code == 2 and "unknown YCB object 'not_an_object'" in capsys.readouterr().err
+
+
+def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(tmp_path, capsys):
+    from benchmarks.grasp.__main__ import main
+    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
+
+    shipped = SHIPPED_MODELS_DIR / "hgacnet-cpu.pt"
+    for label in ("xmfnet", "hgacnet-no-image", "banana"):  # all would label hgacnet-cpu's results wrongly
+        out = tmp_path / label
+        rc = main(["--model", label, "--checkpoint", str(shipped), "--objects", KEY, "--trials", "1",
+                   "--out", str(out)])
+        err = capsys.readouterr().err
+        assert rc == 1 and "holds a 'hgacnet-cpu' model" in err and "--model hgacnet" in err, err
+        assert not out.exists()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(shipped.read_bytes()[:100_000])
+    out = tmp_path / "bad"
+    rc = main(["--model", "hgacnet", "--checkpoint", str(truncated), "--objects", KEY, "--trials", "1",
+               "--out", str(out)])
+    assert rc == 1 and "cannot read checkpoint" in capsys.readouterr().err
+    assert not (out / "run.json").exists(), "a refused checkpoint must not claim the results folder"
 
 
 def test_a_missing_shipped_checkpoint_says_why(tmp_path, monkeypatch):

@@ -82,12 +82,12 @@ def run(config: BenchmarkConfig) -> dict:
     """Run (or resume) a benchmark and write its outputs; returns the summary."""
     from benchmarks.grasp.report import write_outputs
     from benchmarks.grasp.runner import run_trials
-    from benchmarks.grasp.sources import resolve_checkpoint
+    from benchmarks.grasp.sources import check_checkpoint
     from sim.assets import require_installed
 
     require_installed(config.objects)
     if config.model is not None:
-        resolve_checkpoint(config.model, config.checkpoint)  # fail before any trial runs
+        check_checkpoint(config.model, config.checkpoint)  # fail before run.json is written or a trial runs
     from benchmarks.grasp.runner import check_or_write_identity
 
     check_or_write_identity(config)  # refuse another configuration before a recording is started
@@ -199,6 +199,9 @@ def main(argv=None) -> int:
         p.error(f"--trials must be >= 1, got {a.trials}")
     try:
         config = config_from_args(a)
+    except KeyError as exc:  # an unknown --objects key: the catalog's message lists the known ones
+        p.error(exc.args[0])
+    try:
         summary = run(config)
     except (AssetError, ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -104,6 +104,23 @@ def resolve_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
     return path
 
 
+def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
+    """Resolve ``--model``/``--checkpoint``, read the file and check that it holds that model.
+
+    ``--model`` names the conditions' columns, so a checkpoint of another model would mislabel every result.
+    A config and its CPU-sized variant count as the same model (``--model hgacnet`` takes an ``hgacnet-cpu``
+    checkpoint, as the shipped one is). Raises ``ValueError`` (``CheckpointError`` for an unreadable file).
+    """
+    from hgac.checkpoint import read_checkpoint
+
+    path = resolve_checkpoint(model, checkpoint)
+    name = read_checkpoint(path).get("model_name")  # None: saved without a config name, nothing to check
+    if name is not None and name.removesuffix("-cpu") != model.removesuffix("-cpu"):
+        raise ValueError(f"checkpoint {path} holds a {name!r} model, not {model!r}: pass --model "
+                         f"{name.removesuffix('-cpu')} so the results are labelled with the model that made them")
+    return path
+
+
 def checkpoint_fingerprint(model: str, checkpoint: str | Path | None) -> str | None:
     """SHA-256 of the checkpoint ``--model`` resolves to (None when it cannot be resolved)."""
     import hashlib
