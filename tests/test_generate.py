@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -158,6 +159,23 @@ def test_killed_parallel_run_resumes_to_the_same_bytes(reference, tmp_path):
     for key in OBJECTS:
         for i in range(5):
             assert arrays_equal(sample_path(out, key, i), sample_path(reference, key, i)), (key, i)
+
+
+def test_a_damaged_sample_is_named_in_a_clear_error(reference, tmp_path):
+    good = sample_path(reference, OBJECTS[0], 0)
+    data = good.read_bytes()
+    damaged = {"truncated": data[:3000], "text": b"not a sample\n", "empty": b""}
+    sample = load_sample(good)
+    sample["partial"][0, 1] = np.nan
+    nan_path = tmp_path / "nan.npz"
+    np.savez(nan_path, **sample)
+    for name, raw in damaged.items():
+        path = tmp_path / f"{name}.npz"
+        path.write_bytes(raw)
+        with pytest.raises(ValueError, match=rf"cannot read dataset sample {re.escape(str(path))}"):
+            load_sample(path)
+    with pytest.raises(ValueError, match=rf"{re.escape(str(nan_path))}: partial contains NaN"):
+        load_sample(nan_path)
 
 
 def test_reader_splits_filters_and_changes_frame(reference):

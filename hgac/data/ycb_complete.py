@@ -12,6 +12,8 @@ OpenCV camera frame of the sample's view instead.
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -32,13 +34,20 @@ def load_sample(path: str | Path) -> dict[str, np.ndarray]:
     """All arrays of one sample file; raises ``ValueError`` naming the file when it is unreadable."""
     path = Path(path)
     try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+        if magic != b"PK\x03\x04":  # else np.load guesses (a pickle, a .npy) and says something misleading
+            raise ValueError("not an .npz archive" + (" (empty file)" if not magic else ""))
         with np.load(path, allow_pickle=False) as z:
             sample = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # e.g. a truncated write
         raise ValueError(f"cannot read dataset sample {path}: {exc}") from exc
     missing = [k for k in REQUIRED_KEYS if k not in sample]
     if missing:
         raise ValueError(f"dataset sample {path} lacks {', '.join(missing)}")
+    for key in ("partial", "complete"):
+        if not np.isfinite(sample[key]).all():
+            raise ValueError(f"dataset sample {path}: {key} contains NaN or inf")
     return sample
 
 
