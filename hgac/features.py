@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -279,7 +280,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
     config = model_config_for(args.config, args.model_overrides, args.image_weights)
     model = build_model(config, args.seed)
     if model.image_encoder is None:
-        raise SystemExit(f"config {args.config!r} has no image branch (use_image=False): nothing to cache")
+        raise ValueError(f"config {args.config!r} has no image branch (use_image=False): nothing to cache")
     out = args.out if args.out is not None else Path(args.data) / "image_features"
     folder = build_feature_cache(args.data, model.image_encoder, out, batch_size=args.batch_size, objects=args.objects,
                                  dtype=args.dtype, device=args.device, progress=args.progress)
@@ -287,5 +288,15 @@ def main(argv: Sequence[str] | None = None) -> Path:
     return folder
 
 
+def cli(argv: Sequence[str] | None = None) -> int:
+    """``python -m hgac.features``: user errors as one ``error:`` line, exit code 2 (see ``hgac.train.cli``)."""
+    try:
+        main(argv)
+    except (FileNotFoundError, ValueError) as exc:  # FeatureCacheError is a ValueError
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

@@ -653,5 +653,16 @@ def main(argv: Sequence[str] | None = None) -> list[RunSummary]:
     return summaries
 
 
+def cli(argv: Sequence[str] | None = None) -> int:
+    """``python -m hgac.train``: a user error (missing data, a run of other settings, a bad cache) is one
+    ``error:`` line and exit code 2, as in ``hgac.evaluate``; a bug still shows its traceback."""
+    try:
+        main(argv)
+    except (FileNotFoundError, ValueError) as exc:  # CheckpointError and FeatureCacheError are ValueErrors
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

@@ -84,6 +84,22 @@ def test_cli_maps_one_to_one_to_train_config(tmp_path):
         TrainConfig(data=tmp_path, epochs=0)
 
 
+def test_cli_user_errors_are_one_line_and_exit_2(small_dataset, tmp_path, capsys):
+    from hgac.features import cli as features_cli
+    from hgac.train import cli
+
+    assert cli(["--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")]) == 2
+    assert "dataset.json" in capsys.readouterr().err
+    assert cli(["--data", str(small_dataset), "--objects", "not_an_object", "--out", str(tmp_path / "r")]) == 2
+    assert "not_an_object" in capsys.readouterr().err
+    assert cli(["--data", str(small_dataset), "--batch-size", "0", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "batch_size" in err and "Traceback" not in err
+    assert features_cli(["--data", str(small_dataset), "--config", "hgacnet-no-image-cpu",
+                         "--out", str(tmp_path / "f")]) == 2
+    assert "no image branch" in capsys.readouterr().err
+
+
 def test_epoch_batches_depend_on_seed_and_epoch_only():
     a = epoch_batches(13, 4, seed=0, epoch=2, min_last=2)
     assert a == epoch_batches(13, 4, seed=0, epoch=2, min_last=2)
