@@ -133,7 +133,7 @@ class Completer:
     # ------------------------------------------------------------------ input preparation
     def prepare_partial(self, partial_xyz: ArrayLike) -> Tensor:
         """Validate one cloud ``[N, 3]`` and resample it to ``[num_points, 3]`` (float64, CPU)."""
-        want = "partial_xyz of shape [N, 3] (xyz in metres, N >= 1, finite)"
+        want = "partial_xyz of shape [N, 3] (xyz in metres, finite, at least 2 distinct points)"
         if isinstance(partial_xyz, Tensor):
             pts = partial_xyz.detach().cpu()
         elif isinstance(partial_xyz, (np.ndarray, list, tuple)):
@@ -153,6 +153,8 @@ class Completer:
         if not bool(torch.isfinite(pts).all()):
             n_bad = int((~torch.isfinite(pts)).any(dim=1).sum())
             raise ValueError(f"expected {want}, got {n_bad} point(s) with NaN or inf (drop invalid depth first)")
+        if not bool((pts != pts[:1]).any()):  # the network frame would divide by a zero extent
+            raise ValueError(f"expected {want}, got {pts.shape[0]} copies of one point: no shape to complete from")
         from hgac.models import resample_partial
 
         generator = torch.Generator().manual_seed(self.seed)

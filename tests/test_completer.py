@@ -116,6 +116,8 @@ def test_rgb_resize_matches_pil_bilinear(completer):
     (np.zeros((10, 2), np.float32), r"\[N, 3\]"),
     (np.zeros((3, 10, 3), np.float32), r"\[N, 3\]"),
     (np.zeros(30, np.float32), r"\[N, 3\]"),
+    (np.ones((1, 3), np.float32), "1 copies of one point"),
+    (np.tile(np.float32([[0.1, 0.2, 0.3]]), (100, 1)), "100 copies of one point"),
     (np.array([["a", "b", "c"]]), "dtype"),
     ("points", "numpy array or torch tensor"),
 ])
