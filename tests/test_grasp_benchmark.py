@@ -294,6 +294,23 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     assert exc.value.code == 2 and "unknown YCB object 'not_an_object'" in capsys.readouterr().err
 
 
+def test_a_damaged_shipped_checkpoint_is_refused(tmp_path, monkeypatch):
+    import benchmarks.grasp.sources as sources
+
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(sources.SHIPPED_MODELS_DIR / "hgacnet-cpu.json", models)
+    raw = bytearray((sources.SHIPPED_MODELS_DIR / "hgacnet-cpu.pt").read_bytes())
+    (models / "hgacnet-cpu.pt").write_bytes(raw)
+    monkeypatch.setattr(sources, "SHIPPED_MODELS_DIR", models)
+    assert sources.check_checkpoint("hgacnet", None) == models / "hgacnet-cpu.pt"
+    at = len(raw) // 3  # inside the weights: torch.load reads such a file without complaint
+    raw[at:at + 2000] = bytes(b ^ 0xFF for b in raw[at:at + 2000])
+    (models / "hgacnet-cpu.pt").write_bytes(raw)
+    with pytest.raises(ValueError, match="damaged or was replaced"):
+        sources.check_checkpoint("hgacnet", None)
+
+
 def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(tmp_path, capsys):
     from benchmarks.grasp.__main__ import main
     from benchmarks.grasp.sources import SHIPPED_MODELS_DIR

@@ -7,6 +7,7 @@ each trial records how good the cloud was next to whether the grasp held.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,6 +115,13 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
     from hgac.checkpoint import read_checkpoint
 
     path = resolve_checkpoint(model, checkpoint)
+    if checkpoint is None:  # a shipped model: its provenance records the file's hash
+        provenance = path.with_suffix(".json")
+        want = json.loads(provenance.read_text())["sha256"] if provenance.is_file() else None
+        have = checkpoint_fingerprint(model, None)
+        if want is not None and have != want:
+            raise ValueError(f"the shipped checkpoint {path} is damaged or was replaced: its SHA-256 {have} is not "
+                             f"the {want} of {provenance.name}; restore it (git checkout, or reinstall)")
     name = read_checkpoint(path).get("model_name")  # None: saved without a config name, nothing to check
     if name is not None and name.removesuffix("-cpu") != model.removesuffix("-cpu"):
         raise ValueError(f"checkpoint {path} holds a {name!r} model, not {model!r}: pass --model "
