@@ -375,10 +375,15 @@ def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) 
     if path.is_file():
         old = json.loads(path.read_text())
         for field_name in ("schema_version", "generator", "catalog"):
-            if old.get(field_name) != new[field_name]:
+            there, now = old.get(field_name), new[field_name]
+            if there != now:
+                if isinstance(there, dict) and isinstance(now, dict):  # name the settings, not the whole dicts
+                    keys = sorted(k for k in set(there) | set(now) if there.get(k) != now.get(k))
+                    there = ", ".join(f"{k}={there.get(k)!r}" for k in keys)
+                    now = ", ".join(f"{k}={now.get(k)!r}" for k in keys)
                 raise ValueError(
                     f"{config.out} holds a dataset made with other settings ({field_name} differs):\n"
-                    f"  there: {old.get(field_name)}\n  now:   {new[field_name]}\n"
+                    f"  there: {there}\n  now:   {now}\n"
                     "Use the same settings to resume or extend it, or another --out."
                 )
         by_key = {o["key"]: o for o in old["objects"]}

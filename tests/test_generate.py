@@ -132,8 +132,9 @@ def test_simulator_workers_do_not_import_torch():
 
 
 def test_other_settings_are_refused(reference):
-    with pytest.raises(ValueError, match="other settings"):
+    with pytest.raises(ValueError, match="other settings") as exc:
         generate(config(reference, n=5, seed=1), progress=False)
+    assert "there: seed=0\n  now:   seed=1\n" in str(exc.value)  # the one setting that differs, by name
     as_text = GenerateConfig(out=str(reference), objects=list(OBJECTS), samples_per_object=5)
     assert as_text == config(reference, n=5) and isinstance(as_text.out, Path)  # str and list are taken too
 
