@@ -661,6 +661,10 @@ def cli(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as exc:  # CheckpointError and FeatureCacheError are ValueErrors
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("interrupted: the last checkpoint written is kept; add --resume to the same command to go on from "
+              "it", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -522,6 +522,10 @@ def main(argv: Iterable[str] | None = None) -> int:
     except (AssetError, ValueError, SimulationError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"interrupted: the samples already in {config.out} are complete and kept; run the same command "
+              "again to go on", file=sys.stderr)
+        return 130
     print(f"{len(paths)} samples in {config.out}")
     return 0
 

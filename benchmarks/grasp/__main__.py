@@ -206,6 +206,10 @@ def main(argv=None) -> int:
     except (AssetError, ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished trials are kept in {config.out}; run the same command again to go on",
+              file=sys.stderr)
+        return 130
     from benchmarks.grasp.report import markdown
 
     print(markdown(summary))
