@@ -83,8 +83,12 @@ def _commands_in(text: str, source: Path) -> list[DocCommand]:
     rel = source.relative_to(ROOT).as_posix()
     found: list[DocCommand] = []
     snippets: list[tuple[int, str, bool]] = []  # (line number, text, from a shell block)
-    for match in re.finditer(r"```(bash|sh|console|shell)?\n(.*?)```", text, re.S):
-        if match.group(1) is None and "python -m" not in match.group(2):
+    # Fences open and close at the start of a line; a block of another language (python) is skipped whole, so
+    # its closing fence is never taken for an opening one.
+    for match in re.finditer(r"^```(\w*)[ \t]*\n(.*?)^```", text, re.S | re.M):
+        if match.group(1) not in ("", "bash", "sh", "console", "shell"):
+            continue
+        if not match.group(1) and "python -m" not in match.group(2):
             continue
         first_line = text.count("\n", 0, match.start(2)) + 1
         lines = match.group(2).split("\n")
@@ -96,7 +100,7 @@ def _commands_in(text: str, source: Path) -> list[DocCommand]:
                 line = line.rstrip()[:-1] + " " + lines[i].strip()
             snippets.append((first_line + start, line, True))
             i += 1
-    prose = re.sub(r"```.*?```", lambda m: "\n" * m.group(0).count("\n"), text, flags=re.S)
+    prose = re.sub(r"^```.*?^```", lambda m: "\n" * m.group(0).count("\n"), text, flags=re.S | re.M)
     for match in re.finditer(r"`((?:python -m|torchrun) [^`]+)`", prose):
         snippets.append((prose.count("\n", 0, match.start()) + 1, match.group(1), False))
 
@@ -220,7 +224,8 @@ def test_a_subcommand_flag_is_checked_in_prose(monkeypatch, capsys):
 
 
 def test_usage_brackets_and_variables_are_read_as_a_user_would():
-    text = ("```bash\nCOMMON=\"--data d --seed 0\"\n"
+    text = ("```python\nimport hgac  # python -m hgac.train --not-a-flag\n```\nProse.\n"
+            "```bash\nCOMMON=\"--data d --seed 0\"\n"
             "python -m hgac.evaluate --checkpoint R/best.pt --data DATA [--split test] [--objects KEY ...] \\\n"
             "    --out e   # comment\n"
             "python -m benchmarks.grasp replay r --trial 025_mug:3 [--rrd FILE | --spawn] --device cpu|cuda\n"
@@ -236,4 +241,4 @@ def test_usage_brackets_and_variables_are_read_as_a_user_would():
         ("hgac.train", ("--data", "d", "--seed", "0", "--out", "o", "--limit", "2"), True),
         ("sim.assets", ("list",), False),
     ]
-    assert found[0].source == "docs/example.md:3"
+    assert found[0].source == "docs/example.md:7"
