@@ -364,6 +364,23 @@ def _dataset_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> dict
             "created_with": {"hgac": hgac.__version__}}
 
 
+def _differing_settings(there: dict, now: dict, prefix: str = "") -> list[tuple[str, str, str]]:
+    """``(dotted.key, value there, value now)`` for every leaf setting that differs; ``<absent>`` for a missing one."""
+    out = []
+    for key in sorted(set(there) | set(now)):
+        a, b = there.get(key, _ABSENT), now.get(key, _ABSENT)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differing_settings(a, b, f"{prefix}{key}.")
+        else:
+            out.append((prefix + key, "<absent>" if a is _ABSENT else repr(a), "<absent>" if b is _ABSENT else repr(b)))
+    return out
+
+
+_ABSENT = object()
+
+
 def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> None:
     """Write ``dataset.json``, or check that an existing one was made with the same settings and assets."""
     from sim.assets.cache import write_json_atomic
@@ -378,9 +395,9 @@ def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) 
             there, now = old.get(field_name), new[field_name]
             if there != now:
                 if isinstance(there, dict) and isinstance(now, dict):  # name the settings, not the whole dicts
-                    keys = sorted(k for k in set(there) | set(now) if there.get(k) != now.get(k))
-                    there = ", ".join(f"{k}={there.get(k)!r}" for k in keys)
-                    now = ", ".join(f"{k}={now.get(k)!r}" for k in keys)
+                    differ = _differing_settings(there, now)
+                    there = ", ".join(f"{k}={a}" for k, a, _ in differ)
+                    now = ", ".join(f"{k}={b}" for k, _, b in differ)
                 raise ValueError(
                     f"{config.out} holds a dataset made with other settings ({field_name} differs):\n"
                     f"  there: {there}\n  now:   {now}\n"
@@ -394,8 +411,10 @@ def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) 
             by_key[o["key"]] = o
         new["objects"] = sorted(by_key.values(), key=lambda o: o["class_index"])
         new["created_with"] = old.get("created_with", new["created_with"])
-        if new == old:
-            return  # a resumed or repeated run leaves the header's bytes (and every fingerprint of them) alone
+        if new == {**old, "objects": sorted(old["objects"], key=lambda o: o["class_index"])}:
+            # Nothing changed (older code listed objects in command-line order: that counts as no change): a
+            # resumed or repeated run leaves the header's bytes, and every fingerprint of them, alone.
+            return
     config.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, new)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -82,6 +83,16 @@ def test_rerun_is_a_no_op_and_extension_keeps_old_samples(reference, tmp_path):
     assert first.stat().st_mtime_ns == mtime
     # OBJECTS is not in catalog order: a rerun must not reorder (rewrite) the header that caches fingerprint.
     assert (reference / "dataset.json").read_bytes() == header
+    # Nor a header older code wrote in command-line order.
+    legacy = tmp_path / "legacy"
+    generate(config(legacy, n=1), progress=False)
+    old = json.loads((legacy / "dataset.json").read_text())
+    old["objects"] = old["objects"][::-1]
+    assert [o["key"] for o in old["objects"]] == list(OBJECTS)
+    (legacy / "dataset.json").write_text(json.dumps(old))
+    legacy_bytes = (legacy / "dataset.json").read_bytes()
+    generate(config(legacy, n=1), progress=False)
+    assert (legacy / "dataset.json").read_bytes() == legacy_bytes
     small = tmp_path / "small"
     generate(config(small, n=2), progress=False)
     generate(config(small, n=3), progress=False)
@@ -135,6 +146,10 @@ def test_other_settings_are_refused(reference):
     with pytest.raises(ValueError, match="other settings") as exc:
         generate(config(reference, n=5, seed=1), progress=False)
     assert "there: seed=0\n  now:   seed=1\n" in str(exc.value)  # the one setting that differs, by name
+    from sim.generate import _differing_settings
+
+    assert _differing_settings({"seed": 0, "view": {"a": 1, "b": [1, 2]}}, {"seed": 0, "view": {"b": [1, 3], "c": 4}}) \
+        == [("view.a", "1", "<absent>"), ("view.b", "[1, 2]", "[1, 3]"), ("view.c", "<absent>", "4")]
     as_text = GenerateConfig(out=str(reference), objects=list(OBJECTS), samples_per_object=5)
     assert as_text == config(reference, n=5) and isinstance(as_text.out, Path)  # str and list are taken too
 
