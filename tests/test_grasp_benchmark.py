@@ -327,6 +327,11 @@ def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(t
         err = capsys.readouterr().err
         assert rc == 1 and "holds a 'hgacnet-cpu' model" in err and "--model hgacnet" in err, err
         assert not out.exists()
+    from benchmarks.grasp.sources import check_checkpoint
+
+    assert check_checkpoint("hgacnet@retrained", shipped) == shipped  # a tagged variant of the same config
+    with pytest.raises(ValueError, match="pass --model hgacnet@a "):
+        check_checkpoint("xmfnet@a", shipped)
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(shipped.read_bytes()[:100_000])
     out = tmp_path / "bad"
@@ -377,6 +382,10 @@ def test_a_completion_model_condition(tmp_path, ycb_all):
     assert (config.out / "completion_vs_success.png").is_file()
     rec = json.loads((config.out / "trials.json").read_text())["trials"][0]
     assert rec["conditions"]["tiny/antipodal"]["cloud_metrics"]["cd_mm2"] == pytest.approx(metrics["cd_mm2"])
+    from benchmarks.grasp.compare import compare
+
+    with pytest.raises(ValueError, match="more than one run has tiny/antipodal"):  # not one column shown twice
+        compare([config.out, serial.out])
 
 
 @pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")

@@ -46,6 +46,11 @@ def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
     for summary, _, _ in runs:
         columns += [(summary, lab) for lab in summary["conditions"] if lab.split("/")[0] not in ("partial", "oracle")]
     columns += [(base_summary, lab) for lab in shared if lab.startswith("oracle/")]
+    labels = [lab for _, lab in columns]
+    repeated = sorted({lab for lab in labels if labels.count(lab) > 1})
+    if repeated:  # one column would silently show the other run's numbers
+        raise ValueError(f"more than one run has {', '.join(repeated)}: rerun one with a distinct label "
+                         "(--model CONFIG@TAG, e.g. hgacnet@seed1) to compare them")
     merged = {
         "conditions": [lab for _, lab in columns],
         "objects": {key: {"split": o["split"],

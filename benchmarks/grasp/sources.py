@@ -110,7 +110,9 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
 
     ``--model`` names the conditions' columns, so a checkpoint of another model would mislabel every result.
     A config and its CPU-sized variant count as the same model (``--model hgacnet`` takes an ``hgacnet-cpu``
-    checkpoint, as the shipped one is). Raises ``ValueError`` (``CheckpointError`` for an unreadable file).
+    checkpoint, as the shipped one is). ``CONFIG@TAG`` labels one of several checkpoints of a config
+    (``hgacnet@seed1``); only ``CONFIG`` is checked. Raises ``ValueError`` (``CheckpointError`` for an
+    unreadable file).
     """
     from hgac.checkpoint import read_checkpoint
 
@@ -123,9 +125,11 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
             raise ValueError(f"the shipped checkpoint {path} is damaged or was replaced: its SHA-256 {have} is not "
                              f"the {want} of {provenance.name}; restore it (git checkout, or reinstall)")
     name = read_checkpoint(path).get("model_name")  # None: saved without a config name, nothing to check
-    if name is not None and name.removesuffix("-cpu") != model.removesuffix("-cpu"):
-        raise ValueError(f"checkpoint {path} holds a {name!r} model, not {model!r}: pass --model "
-                         f"{name.removesuffix('-cpu')} so the results are labelled with the model that made them")
+    config, _, tag = model.partition("@")
+    if name is not None and name.removesuffix("-cpu") != config.removesuffix("-cpu"):
+        raise ValueError(f"checkpoint {path} holds a {name!r} model, not {config!r}: pass --model "
+                         f"{name.removesuffix('-cpu')}{'@' + tag if tag else ''} so the results are labelled with the "
+                         "model that made them")
     return path
 
 
