@@ -298,6 +298,23 @@ def test_cli_errors_are_clear(tmp_path, capsys):
         assert rc == 1 and err.startswith("error: ") and says in err, err
 
 
+def test_shipped_models_are_found_in_a_checkout_with_or_without_symlinks_and_in_a_wheel(tmp_path):
+    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR, _shipped_models_dir
+
+    assert (SHIPPED_MODELS_DIR / "hgacnet-cpu.pt").is_file()
+    repo, package = tmp_path / "repo", tmp_path / "repo" / "benchmarks" / "grasp"
+    (repo / "assets" / "models").mkdir(parents=True)
+    package.mkdir(parents=True)
+    (package / "models").write_text("../../assets/models")  # what git writes for a link with core.symlinks=false
+    assert _shipped_models_dir(package, repo) == repo / "assets" / "models"
+    (package / "models").unlink()
+    (package / "models").symlink_to("../../assets/models")
+    assert _shipped_models_dir(package, repo) == package / "models"
+    wheel = tmp_path / "site-packages" / "benchmarks" / "grasp"
+    (wheel / "models").mkdir(parents=True)  # a wheel: the files themselves, no checkout above
+    assert _shipped_models_dir(wheel, tmp_path / "site-packages") == wheel / "models"
+
+
 def test_a_damaged_shipped_checkpoint_is_refused(tmp_path, monkeypatch):
     import benchmarks.grasp.sources as sources
 

@@ -98,7 +98,8 @@ def main(argv=None) -> int:
         shutil.copyfileobj(src, fh)
     with atomic_write(a.out / f"{a.name}.json", "w") as fh:
         json.dump(prov, fh, indent=1)
-    print(f"shipped {a.out / a.name}.pt ({(a.out / f'{a.name}.pt').stat().st_size / 1e6:.1f} MB) with provenance")
+    shipped = (a.out / f"{a.name}.pt").resolve()  # through the package's symlink: the file git tracks
+    print(f"shipped {shipped} ({shipped.stat().st_size / 1e6:.1f} MB) with provenance")
     return 0
 
 

@@ -18,8 +18,18 @@ from sim.trials import TrialSetup
 
 BASELINE_SOURCES = ("partial", "oracle")
 REPO_ROOT = Path(__file__).resolve().parents[2]
-#: In a checkout a symlink to ``assets/models/``; an installed wheel carries the files themselves (package data).
-SHIPPED_MODELS_DIR = Path(__file__).parent / "models"
+
+
+def _shipped_models_dir(package_dir: Path = Path(__file__).parent, repo_root: Path = REPO_ROOT) -> Path:
+    """In a checkout ``models`` is a symlink to ``assets/models/``; an installed wheel carries the files themselves
+    (package data). A checkout made without symlinks (git's ``core.symlinks=false``) has a small text file there
+    instead, so the source folder is read directly."""
+    bundled = package_dir / "models"
+    source = repo_root / "assets" / "models"
+    return bundled if bundled.is_dir() or not source.is_dir() else source
+
+
+SHIPPED_MODELS_DIR = _shipped_models_dir()
 #: ``--model`` names and the checkpoint shipped for each (trained with hgac.train, provenance beside it)
 SHIPPED_CHECKPOINTS = {
     "hgacnet": "hgacnet-cpu.pt",
