@@ -4,6 +4,7 @@
 #   bash benchmarks/device_check.sh prepare        # here, with the project's venv active: makes .device/
 #   bash benchmarks/device_check.sh run OUT         # on the GPU machine, from the repository root
 #   DEVICE=cpu SPEED_ARGS="--models xmfnet-cpu --large-batch 2 --infer-runs 2 --train-steps 1" \
+#       PRECISION_ARGS="--latency-batches 1" \
 #       bash benchmarks/device_check.sh run OUT     # the same steps on the CPU, to try the script
 #
 # `prepare` writes what a bare GPU machine lacks into .device/ (git-ignored through .git/info/exclude):
@@ -87,9 +88,10 @@ torch.cuda.is_available(), torch.cuda.get_device_name() if torch.cuda.is_availab
     # shellcheck disable=SC2086
     step model_speed_bf16 80 python -m benchmarks.model_speed --device "$device" --precision bf16 \
         --infer-runs 11 --json "$out/model_speed_${device}_bf16.json" ${SPEED_ARGS:-}
+    # shellcheck disable=SC2086
     step precision 80 python -m benchmarks.precision --checkpoint assets/models/hgacnet-cpu.pt --data "$data" \
         --split test --device "$device" --batch-size 8 --repeats 5 --train-steps 3 --train-batch 4 \
-        --no-progress --json "$out/precision_${device}.json"
+        --no-progress --json "$out/precision_${device}.json" ${PRECISION_ARGS:-}
     step torchrun 60 python -m torch.distributed.run --standalone --nproc-per-node 1 -m hgac.train \
         --data "$HGAC_SMALL_DATASET" --config hgacnet-cpu --epochs 1 --batch-size 4 --max-steps 4 \
         --device "$device" --precision bf16 --out "$(mktemp -d)/train" --no-progress
