@@ -457,6 +457,10 @@ def generate(config: GenerateConfig, progress: bool = True) -> list[Path]:
 def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: bool) -> list[Path]:
     from tqdm import tqdm
 
+    if config.backend.name == "ray" and config.backend.address:
+        from sim.parallel import check_reachable
+
+        check_reachable(config.backend.address)  # before the header: a wrong address leaves nothing behind
     _check_or_write_header(config, tasks)
     remove_stale_temporaries(config.out)
     todo = [t for t in tasks if not sample_path(config.out, t.key, t.index).is_file()]

@@ -110,8 +110,28 @@ def ensure_ray(backend: BackendConfig, workers: int) -> None:
         # the local instance registers its node under the loopback address
         ray.init(num_cpus=max(1, workers), include_dashboard=False, runtime_env=runtime_env,
                  log_to_driver=False, _node_ip_address="127.0.0.1")
-    else:
+        return
+    check_reachable(backend.address)
+    try:
         ray.init(address=backend.address, runtime_env=runtime_env, log_to_driver=False)
+    except ConnectionError as exc:  # e.g. "auto" with no cluster on this machine
+        raise RuntimeError(f"cannot join the Ray cluster at --address {backend.address}: {exc}") from exc
+
+
+def check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail fast when nothing listens at a ``HOST:PORT`` or ``ray://HOST:PORT`` address: ``ray.init`` would
+    otherwise retry for as long as the job runs. ``auto`` is left to Ray (it reads the local cluster's file)."""
+    import socket
+
+    target = address.removeprefix("ray://")
+    host, sep, port = target.rpartition(":")
+    if address == "auto" or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise RuntimeError(f"no Ray cluster answers at --address {address} ({exc}); start one with "
+                           "`ray start --head` on that machine, or check the address") from None
 
 
 def ray_map_shards(fn: Callable[[Any, list], list], context: Any, shards: Sequence[list],

@@ -42,6 +42,34 @@ def test_backend_settings_are_checked():
         BackendConfig(name="local", address="auto")
 
 
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]  # free again once closed: nothing listens there
+
+
+def test_an_address_where_no_cluster_answers_fails_at_once_and_leaves_nothing(ycb_all, tmp_path, capsys):
+    import time
+
+    from benchmarks.grasp.__main__ import main as grasp_main
+    from sim.generate import GenerateConfig, generate
+    from sim.parallel import check_reachable
+
+    address = f"127.0.0.1:{_closed_port()}"
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match=f"no Ray cluster answers at --address {address}"):
+        generate(GenerateConfig(out=tmp_path / "data", objects=("061_foam_brick",), samples_per_object=1,
+                                backend=BackendConfig(name="ray", address=address)), progress=False)
+    assert time.perf_counter() - t0 < 30 and not (tmp_path / "data" / "dataset.json").exists()
+    rc = grasp_main(["--model", "partial", "--objects", "061_foam_brick", "--trials", "1", "--backend", "ray",
+                     "--address", f"ray://{address}", "--out", str(tmp_path / "grasp")])
+    assert rc == 1 and "no Ray cluster answers" in capsys.readouterr().err
+    assert not (tmp_path / "grasp" / "run.json").exists()
+    check_reachable("auto")  # left to Ray, which reads the local cluster's address file
+
+
 def _square_or_die_once(marker_dir: str, shard: list[int]) -> list[int]:
     """Kills its own worker process the first time it sees shard [2, 3] (a marker file remembers)."""
     marker = Path(marker_dir) / "died"
