@@ -160,7 +160,11 @@ class YCBGraspEnv(gym.Env):
         from sim.assets import load_catalog, require_installed
 
         config = TrialConfig() if config is None else config
+        if isinstance(objects, str):
+            objects = [objects]  # one key, not its characters
         if camera_size is not None:
+            if len(camera_size) != 2 or not all(isinstance(v, (int, np.integer)) and v >= 16 for v in camera_size):
+                raise ValueError(f"camera_size must be (height, width), two ints >= 16 pixels, got {camera_size!r}")
             h, w = (int(v) for v in camera_size)
             config = replace(config, camera_height=h, camera_width=w)
         if depth_noise is not None:
@@ -240,8 +244,9 @@ class YCBGraspEnv(gym.Env):
         else:
             key = self.objects[int(rng.integers(len(self.objects)))]
         pinned = options.get("trial_index")
-        if pinned is not None and int(pinned) < 0:
-            raise ValueError(f"trial_index must be >= 0, got {pinned}")
+        if pinned is not None and (isinstance(pinned, bool) or not isinstance(pinned, (int, np.integer))
+                                   or pinned < 0):
+            raise ValueError(f"trial_index must be an int >= 0, got {pinned!r}")
         world = self.world(key)
         self._done, self._world, self._setup, self._obs = True, world, None, None
         setup = None
@@ -292,13 +297,16 @@ class YCBGraspEnv(gym.Env):
         """Execute one grasp (see the class docstring); the episode always ends."""
         if self._done or self._setup is None or self._world is None:
             raise gym.error.ResetNeeded("call reset() before step(): each episode is a single grasp")
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"an action is 8 numbers (x, y, z, qw, qx, qy, qz, width), got {action!r}") from exc
+        if a.shape != (8,):  # checked before the episode is used up: a malformed call can be retried
+            raise ValueError(f"an action has shape (8,) (x, y, z, qw, qx, qy, qz, width), got {a.shape}")
         t0 = time.perf_counter()
         self._done = True
         world, setup = self._world, self._setup
         info: dict[str, Any] = {"object": setup.key, "trial_index": setup.index}
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (8,):
-            raise ValueError(f"the action has shape (8,), got {np.shape(action)}")
         grasp = None
         if np.isfinite(a).all() and np.linalg.norm(a[3:7]) >= MIN_QUAT_NORM:
             a = a.copy()

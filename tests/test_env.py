@@ -83,6 +83,10 @@ def test_constructor_arguments_are_checked():
         se.YCBGraspEnv(objects=[BRICK], occluder_probability=1.5)
     with pytest.raises(ValueError, match="depth_noise"):
         se.YCBGraspEnv(objects=[BRICK], depth_noise="kinect")
+    for size in ((0, 0), (-5, 10), (240,), (240.5, 320)):
+        with pytest.raises(ValueError, match="camera_size"):
+            se.YCBGraspEnv(objects=[BRICK], camera_size=size)
+    assert se.YCBGraspEnv(objects=BRICK).objects == (BRICK,)  # one key as a str, not its characters
 
 
 # ---------------------------------------------------------------------------------------------- with meshes
@@ -209,6 +213,16 @@ def test_invalid_actions_end_the_episode_without_an_exception(ycb):
         _, reward, terminated, truncated, info = env.step(bad)
         assert (reward, terminated, truncated) == (0.0, True, False)
         assert info["failure_mode"] == se.INVALID_ACTION and not info["success"] and info["outcome"] is None
+    # a malformed call raises before the episode is used up, so the same episode can still be stepped
+    env.reset(seed=0)
+    good = np.array([0, 0, 0.1, 1, 0, 0, 0, 0.05], np.float32)
+    for wrong in (good[:7], good.reshape(2, 4), good[None], "grasp"):
+        with pytest.raises(ValueError, match="an action"):
+            env.step(wrong)
+    _, _, terminated, _, info = env.step(good)
+    assert terminated and info["failure_mode"] != se.INVALID_ACTION
+    with pytest.raises(ValueError, match="trial_index must be an int"):
+        env.reset(seed=0, options={"trial_index": 2.7})
     # out-of-bounds values are clipped, not rejected: a huge position and width still run a grasp
     env.reset(seed=0)
     _, reward, _, _, info = env.step(np.array([5, -5, 9, 2, 0, 0, 0, 1.0], np.float32))
