@@ -27,7 +27,15 @@ def _scatter(ax, points: np.ndarray, azimuth_deg: float, elevation_deg: float, l
 
 
 def montage(data: Path, out: Path, n_samples: int = 6, seed: int = 0) -> Path:
-    """Write a PNG montage of ``n_samples`` samples (spread over objects) of dataset ``data``."""
+    """Write a PNG montage of ``n_samples`` samples of dataset ``data`` (or all of them, when it has fewer).
+
+    One sample per object first (objects drawn at random), then further samples object by object.
+    """
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise ValueError(f"the montage is a PNG: --out must end in .png, got {out}")
+    if n_samples < 1:
+        raise ValueError(f"--samples must be >= 1, got {n_samples}")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -49,6 +57,11 @@ def montage(data: Path, out: Path, n_samples: int = 6, seed: int = 0) -> Path:
         candidates = [by_object[k][i] for i in rng.permutation(len(by_object[k]))[:10]]
         occluded = [f for f in candidates if str(load_sample(f)["occluder"])]
         files.append(occluded[0] if (row % 2 and occluded) else candidates[0])
+    remaining = {k: [f for f in by_object[k] if f not in files] for k in keys}
+    while len(files) < n_samples and any(remaining.values()):  # more rows than objects
+        for k in keys:
+            if remaining[k] and len(files) < n_samples:
+                files.append(remaining[k].pop(int(rng.integers(len(remaining[k])))))
 
     fig = plt.figure(figsize=(7.5, 2.5 * len(files)), dpi=110)
     for row, f in enumerate(files):
@@ -85,7 +98,12 @@ def main(argv=None) -> int:
     m.add_argument("--samples", type=int, default=6)
     m.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
-    print(montage(a.data, a.out, a.samples, a.seed))
+    try:
+        out = montage(a.data, a.out, a.samples, a.seed)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(out)
     return 0
 
 

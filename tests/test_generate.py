@@ -194,6 +194,24 @@ def test_a_damaged_sample_is_named_in_a_clear_error(reference, tmp_path):
         load_sample(nan_path)
 
 
+def test_montage_draws_the_rows_asked_for_and_refuses_bad_input(reference, tmp_path, capsys):
+    from PIL import Image
+
+    from sim.visualize import main, montage
+
+    row_px = 2.5 * 110  # figsize 2.5 in per row at 110 dpi
+    for asked, rows in ((1, 1), (4, 4), (100, 10)):  # 2 objects x 5 samples: more rows than objects, then all
+        out = montage(reference, tmp_path / f"m{asked}.png", n_samples=asked)
+        assert Image.open(out).size[1] == pytest.approx(rows * row_px, abs=2)
+    assert main(["montage", "--data", str(reference), "--out", str(tmp_path / "m"), "--samples", "2"]) == 2
+    assert "must end in .png" in capsys.readouterr().err and not (tmp_path / "m.png").exists()
+    assert main(["montage", "--data", str(reference), "--out", str(tmp_path / "z.png"), "--samples", "0"]) == 2
+    assert "--samples must be >= 1" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["montage", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "e.png")]) == 2
+    assert "dataset.json" in capsys.readouterr().err
+
+
 def test_reader_splits_filters_and_changes_frame(reference):
     train = YCBCompleteDataset(reference, split="train")
     test = YCBCompleteDataset(reference, split="test")
