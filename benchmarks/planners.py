@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 CONDITIONS = ("oracle/antipodal", "partial/antipodal", "partial/one-sided", "oracle/one-sided")
@@ -26,7 +25,7 @@ def main(argv=None) -> int:
     from benchmarks.grasp.report import write_outputs
     from benchmarks.grasp.runner import run_trials
     from sim.assets import AssetError, load_catalog, require_installed
-    from sim.trials import TrialConfig
+    from sim.trials import TrialConfig, with_occluders
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.planners", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -44,7 +43,7 @@ def main(argv=None) -> int:
         objects = tuple(e.key for e in load_catalog().resolve(a.objects or None))
         require_installed(objects)
         trial = TrialConfig(seed=a.seed, depth_noise=a.depth_noise)
-        trial = replace(trial, view=replace(trial.view, occluder_probability=a.occluder_probability))
+        trial = with_occluders(trial, a.occluder_probability)
         config = BenchmarkConfig(conditions=tuple(Condition.parse(c) for c in a.conditions), objects=objects,
                                  trials_per_object=a.trials, trial=trial, out=a.out, workers=a.workers,
                                  progress=not a.no_progress)

@@ -204,8 +204,10 @@ class TrialWorld:
 
 
 def with_occluders(config: TrialConfig, probability: float) -> TrialConfig:
-    """``config`` with occluders placed in front of the object with ``probability``."""
-    return replace(config, view=replace(config.view, occluder_probability=probability))
+    """``config`` with occluders placed in front of the object with ``probability`` (in [0, 1])."""
+    if not 0.0 <= probability <= 1.0:
+        raise ValueError(f"occluder_probability must be in [0, 1], got {probability}")
+    return replace(config, view=replace(config.view, occluder_probability=float(probability)))
 
 
 def _from_dict(cls, data: dict):

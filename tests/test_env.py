@@ -83,6 +83,11 @@ def test_constructor_arguments_are_checked():
         se.YCBGraspEnv(objects=[BRICK], occluder_probability=1.5)
     with pytest.raises(ValueError, match="depth_noise"):
         se.YCBGraspEnv(objects=[BRICK], depth_noise="kinect")
+    from sim.trials import TrialConfig, with_occluders
+
+    for probability in (-0.1, 2.0):  # benchmarks.planners --occluder-probability goes through this too
+        with pytest.raises(ValueError, match="occluder_probability must be in"):
+            with_occluders(TrialConfig(), probability)
     for size in ((0, 0), (-5, 10), (240,), (240.5, 320)):
         with pytest.raises(ValueError, match="camera_size"):
             se.YCBGraspEnv(objects=[BRICK], camera_size=size)

@@ -220,7 +220,13 @@ def main(argv=None) -> int:
     from benchmarks.grasp.report import markdown
 
     print(markdown(summary))
-    print(f"outputs in {config.out}" + (f"; recording {config.rerun}" if config.rerun else ""))
+    recording = ""
+    if config.rerun is not None:  # a resumed run adds recording.1.rrd, ...: the parts open together
+        parts = [config.rerun, *sorted(config.rerun.parent.glob(f"{config.rerun.stem}.[0-9]*{config.rerun.suffix}"))]
+        recording = (f"; recording {config.rerun}" if len(parts) == 1 else
+                     f"; recording in {len(parts)} parts (open together: rerun "
+                     f"{config.rerun.parent / config.rerun.stem}*{config.rerun.suffix})")
+    print(f"outputs in {config.out}{recording}")
     return 0
 
 

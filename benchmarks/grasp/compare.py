@@ -87,6 +87,7 @@ def main(argv=None) -> int:
         return 1
     print(table)
     if a.out is not None:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(table)
     return 0
 
