@@ -102,6 +102,7 @@ class GenerateConfig:
             (0 <= self.occluder_probability <= 1,
              f"occluder_probability must be in [0, 1], got {self.occluder_probability}"),
             (self.n_ycb_occluders >= 0, f"n_ycb_occluders must be >= 0, got {self.n_ycb_occluders}"),
+            (self.workers >= 1, f"workers must be >= 1, got {self.workers}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -521,7 +522,7 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
     objects = tuple(load_catalog().get(k).key for k in a.objects)
     try:
         return GenerateConfig(out=a.out, objects=objects, samples_per_object=a.samples_per_object, seed=a.seed,
-                              workers=max(1, a.workers), n_points=a.n_points, rgb_size=a.rgb_size,
+                              workers=a.workers, n_points=a.n_points, rgb_size=a.rgb_size,
                               camera_height=a.camera_size[0], camera_width=a.camera_size[1],
                               camera_fovy_deg=a.camera_fovy, depth_noise=a.depth_noise,
                               occluder_probability=a.occluder_probability, n_ycb_occluders=a.ycb_occluders,

@@ -150,6 +150,8 @@ def test_other_settings_are_refused(reference):
 
     assert _differing_settings({"seed": 0, "view": {"a": 1, "b": [1, 2]}}, {"seed": 0, "view": {"b": [1, 3], "c": 4}}) \
         == [("view.a", "1", "<absent>"), ("view.b", "[1, 2]", "[1, 3]"), ("view.c", "<absent>", "4")]
+    with pytest.raises(ValueError, match="workers must be >= 1"):  # was silently 1 from the command line
+        GenerateConfig(out=reference, workers=-3)
     as_text = GenerateConfig(out=str(reference), objects=list(OBJECTS), samples_per_object=5)
     assert as_text == config(reference, n=5) and isinstance(as_text.out, Path)  # str and list are taken too
 

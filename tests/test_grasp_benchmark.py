@@ -292,7 +292,8 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--objects", "not_an_object", "--out", str(tmp_path / "z")])
     assert exc.value.code == 2 and "unknown YCB object 'not_an_object'" in capsys.readouterr().err
-    for bad, says in ((["--threads", "0"], "threads"), (["--address", "auto"], "--backend ray")):
+    for bad, says in ((["--threads", "0"], "threads"), (["--address", "auto"], "--backend ray"),
+                      (["--workers", "-3"], "workers must be >= 1")):
         rc = main([*bad, "--objects", KEY, "--out", str(tmp_path / "w")])
         err = capsys.readouterr().err
         assert rc == 1 and err.startswith("error: ") and says in err, err

@@ -413,6 +413,9 @@ def test_bad_input_is_a_clear_error(name, full_box):
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match="empty"):
         planner.plan(np.zeros((0, 3)), rng)
+    for not_a_generator in (None, 0, np.random.RandomState(0)):
+        with pytest.raises(ValueError, match="rng must be a numpy.random.Generator"):
+            planner.plan(pts, not_a_generator)
     with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
         planner.plan(pts[:, :2], rng)
     with pytest.raises(ValueError, match=r"shape \(N, 3\)"):

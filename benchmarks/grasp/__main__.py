@@ -72,7 +72,7 @@ def config_from_args(a: argparse.Namespace) -> BenchmarkConfig:
     trials = a.trials if a.trials is not None else proto["trials_per_object"]
     return BenchmarkConfig(conditions=conditions_for(a.model, a.planner), objects=objects,
                            trials_per_object=trials, trial=trial,
-                           checkpoint=a.checkpoint, out=out, workers=max(1, a.workers), device=a.device,
+                           checkpoint=a.checkpoint, out=out, workers=a.workers, device=a.device,
                            rerun=None if a.no_rerun else (a.rerun or out / "recording.rrd"),
                            progress=not a.no_progress, backend=backend_from_args(a),
                            threads=a.threads)

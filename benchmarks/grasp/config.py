@@ -72,6 +72,8 @@ class BenchmarkConfig:
         models = {c.source for c in self.conditions} - {"partial", "oracle"}
         if len(models) > 1:
             raise ValueError(f"one completion model per run, got {sorted(models)}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1 (or None for one per free core), got {self.threads}")
 

@@ -164,8 +164,12 @@ class PlannerBase:
             when none is found, including for a cloud of fewer than ``min_points`` distinct points.
 
         Raises:
-            ValueError: empty, non-finite or non-(N, 3) cloud; normals of another shape; bad viewpoint.
+            ValueError: empty, non-finite or non-(N, 3) cloud; normals of another shape; bad viewpoint;
+                ``rng`` not a ``numpy.random.Generator``.
         """
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError(f"rng must be a numpy.random.Generator (np.random.default_rng(seed)), got "
+                             f"{type(rng).__name__}")
         cfg = self.config
         prepared = prepare_cloud(cloud, normals, viewpoint, table_height, cfg)
         if prepared is None:
