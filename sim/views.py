@@ -256,7 +256,9 @@ def sample_view(scene: Scene, renderer: SceneRenderer, dist: ViewDistribution, r
             if occluder is not None:
                 key = occluder.asset.key if occluder.kind == "ycb" else occluder.kind
             return View(obs, camera, occluder.name if occluder else None, key, settle)
+    h, w = renderer.config.depth_hw
     raise SimulationError(
         f"no view of {scene.target_asset.key} with >= {dist.min_partial_points} partial points "
-        f"in {dist.view_attempts} attempts"
+        f"in {dist.view_attempts} attempts at a {h}x{w} depth image: a small object needs a larger camera "
+        "size (or a lower min_partial_points)"
     )
