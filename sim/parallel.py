@@ -128,7 +128,7 @@ def check_reachable(address: str, timeout_s: float = 5.0) -> None:
     if address == "auto" or not sep or not port.isdigit():
         return
     try:
-        socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout_s).close()
+        socket.create_connection((host.strip("[]") or "127.0.0.1", int(port)), timeout=timeout_s).close()  # [::1]
     except OSError as exc:
         raise RuntimeError(f"no Ray cluster answers at --address {address} ({exc}); start one with "
                            "`ray start --head` on that machine, or check the address") from None

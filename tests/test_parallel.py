@@ -68,6 +68,22 @@ def test_an_address_where_no_cluster_answers_fails_at_once_and_leaves_nothing(yc
     assert rc == 1 and "no Ray cluster answers" in capsys.readouterr().err
     assert not (tmp_path / "grasp" / "run.json").exists()
     check_reachable("auto")  # left to Ray, which reads the local cluster's address file
+    import socket
+
+    with socket.socket() as listening:  # something that answers, by IPv4 and (bracketed) by name
+        listening.bind(("127.0.0.1", 0))
+        listening.listen()
+        port = listening.getsockname()[1]
+        check_reachable(f"127.0.0.1:{port}")
+        check_reachable(f"ray://localhost:{port}")
+    if socket.has_ipv6:
+        try:
+            with socket.socket(socket.AF_INET6) as listening6:
+                listening6.bind(("::1", 0))
+                listening6.listen()
+                check_reachable(f"[::1]:{listening6.getsockname()[1]}")
+        except OSError:
+            pass  # no IPv6 loopback on this machine
 
 
 def _square_or_die_once(marker_dir: str, shard: list[int]) -> list[int]:
