@@ -170,9 +170,7 @@ class YCBGraspEnv(gym.Env):
         if depth_noise is not None:
             config = replace(config, depth_noise=depth_noise)
         if occluder_probability is not None:
-            if not 0.0 <= occluder_probability <= 1.0:
-                raise ValueError(f"occluder_probability must be in [0, 1], got {occluder_probability}")
-            config = with_occluders(config, float(occluder_probability))
+            config = with_occluders(config, float(occluder_probability))  # which checks it is in [0, 1]
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         if objects is not None and len(objects) == 0:

@@ -33,7 +33,7 @@ import numpy as np
 
 from hgac.io import atomic_write, config_identity, folder_lock
 from sim.noise import DepthNoiseConfig
-from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, ray_map_shards, shards_of
+from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, preflight, ray_map_shards, shards_of
 from sim.physics import PhysicsConfig
 from sim.views import SAMPLER_VERSION, ViewDistribution
 
@@ -360,6 +360,7 @@ def _dataset_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> dict
         objects.append({"key": key, "class_index": catalog.index(key), "split": e.split, "mass_kg": e.mass_kg,
                         "occluders": list(pool),
                         "assets_sha256": {k: asset_fingerprint(k) for k in (key, *pool)}})
+    objects.sort(key=lambda o: o["class_index"])  # catalog order: the same objects however they were listed
     return {"schema_version": SCHEMA_VERSION, "format": "hgac-ycb-complete-sim", "generator": config.identity(),
             "catalog": list(catalog.keys), "test_every": TEST_EVERY, "objects": objects,
             "created_with": {"hgac": hgac.__version__}}
@@ -388,8 +389,6 @@ def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) 
 
     path = config.out / "dataset.json"
     new = _dataset_header(config, tasks)
-    # Catalog order, not the command line's: the same objects give the same header however they were listed.
-    new["objects"] = sorted(new["objects"], key=lambda o: o["class_index"])
     if path.is_file():
         old = json.loads(path.read_text())
         for field_name in ("schema_version", "generator", "catalog"):
@@ -458,10 +457,7 @@ def generate(config: GenerateConfig, progress: bool = True) -> list[Path]:
 def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: bool) -> list[Path]:
     from tqdm import tqdm
 
-    if config.backend.name == "ray" and config.backend.address:
-        from sim.parallel import check_reachable
-
-        check_reachable(config.backend.address)  # before the header: a wrong address leaves nothing behind
+    preflight(config.backend)  # before the header: a wrong --address leaves nothing behind
     _check_or_write_header(config, tasks)
     remove_stale_temporaries(config.out)
     todo = [t for t in tasks if not sample_path(config.out, t.key, t.index).is_file()]

@@ -118,6 +118,12 @@ def ensure_ray(backend: BackendConfig, workers: int) -> None:
         raise RuntimeError(f"cannot join the Ray cluster at --address {backend.address}: {exc}") from exc
 
 
+def preflight(backend: BackendConfig) -> None:
+    """What can be checked of ``backend`` before a job writes anything: that its cluster address answers."""
+    if backend.name == "ray" and backend.address:
+        check_reachable(backend.address)
+
+
 def check_reachable(address: str, timeout_s: float = 5.0) -> None:
     """Fail fast when nothing listens at a ``HOST:PORT`` or ``ray://HOST:PORT`` address: ``ray.init`` would
     otherwise retry for as long as the job runs. ``auto`` is left to Ray (it reads the local cluster's file)."""

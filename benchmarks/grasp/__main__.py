@@ -86,10 +86,9 @@ def run(config: BenchmarkConfig) -> dict:
     from sim.assets import require_installed
 
     require_installed(config.objects)
-    if config.backend.name == "ray" and config.backend.address:
-        from sim.parallel import check_reachable
+    from sim.parallel import preflight
 
-        check_reachable(config.backend.address)  # before run.json: a wrong address leaves nothing behind
+    preflight(config.backend)  # before run.json: a wrong --address leaves nothing behind
     if config.model is not None:
         check_checkpoint(config.model, config.checkpoint)  # fail before run.json is written or a trial runs
     from benchmarks.grasp.runner import check_or_write_identity

@@ -125,12 +125,13 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
     unreadable file).
     """
     from hgac.checkpoint import read_checkpoint
+    from sim.assets.cache import sha256_file
 
     path = resolve_checkpoint(model, checkpoint)
     if checkpoint is None:  # a shipped model: its provenance records the file's hash
         provenance = path.with_suffix(".json")
         want = json.loads(provenance.read_text())["sha256"] if provenance.is_file() else None
-        have = checkpoint_fingerprint(model, None)
+        have = sha256_file(path)
         if want is not None and have != want:
             raise ValueError(f"the shipped checkpoint {path} is damaged or was replaced: its SHA-256 {have} is not "
                              f"the {want} of {provenance.name}; restore it (git checkout, or reinstall)")
@@ -145,17 +146,12 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
 
 def checkpoint_fingerprint(model: str, checkpoint: str | Path | None) -> str | None:
     """SHA-256 of the checkpoint ``--model`` resolves to (None when it cannot be resolved)."""
-    import hashlib
+    from sim.assets.cache import sha256_file
 
     try:
-        path = resolve_checkpoint(model, checkpoint)
+        return sha256_file(resolve_checkpoint(model, checkpoint))
     except ValueError:
         return None
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def make_source(name: str, checkpoint: str | Path | None = None, device: str = "cpu"):
