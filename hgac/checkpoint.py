@@ -12,20 +12,25 @@ Contents (a ``torch.save`` dict):
     image_encoder    None (no image branch) or a dict: ``included`` (bool), ``fingerprint``
                      (SwinImageEncoder.fingerprint() of the saved model), ``prefix`` of its state-dict
                      keys, and when left out, ``source``: how load_model rebuilds it, either
-                     {"kind": "seed", "seed": S} (the model was built by create_model(config, seed=S))
-                     or {"kind": "file", "path": P, "sha256": H, "size": N} (config.image_weights_path)
+                     {"kind": "portable-seed", "seed": S, "init": V} (CPU-independent random weights of
+                     hgac.models.portable_init version V, as create_model(config, seed=S) builds them),
+                     {"kind": "file", "path": P, "sha256": H, "size": N} (config.image_weights_path), or,
+                     read only, hgac 0.1's {"kind": "seed", "seed": S} (torch's RNG: CPU-dependent)
     training         optional dict: epoch, step, optimizer/scheduler state, RNG states,
                      data fingerprint, train arguments, metrics (trainer-defined)
     hgac_version     package version that wrote it
+    environment      hgac.environment.environment() of the writer: library versions, CPU capability
 
 Leaving out the frozen image encoder (``save_checkpoint(..., frozen_encoder="auto")``, the default): a frozen
-Swin-T is 27.5M parameters (~110 MB) that training never changes, so when its weights can be rebuilt exactly,
-from the weights file named in the config (its sha256 is stored) or from the seed the whole model was
-initialised with (``model_seed``), only that recipe and the encoder fingerprint are stored. ``load_model``
-rebuilds the encoder and refuses (:class:`CheckpointError`) when the file is missing or differs, or when the
-rebuilt encoder's fingerprint is not the saved one. An encoder that cannot be rebuilt (random weights without a
-seed, hub weights, a trainable encoder) stays in the file. Old checkpoints without ``image_encoder`` read as
-before (everything included).
+Swin-T is 27.5M parameters (~110 MB) that training never changes, so when its weights can be rebuilt exactly on
+any machine, from the weights file named in the config (its sha256 is stored) or from the seed of its portable
+random initialisation, only that recipe and the encoder fingerprint are stored. ``load_model`` rebuilds the
+encoder and refuses (:class:`CheckpointError`) when the file is missing or differs, or when the rebuilt
+encoder's fingerprint is not the saved one, naming what differs between the writer's environment and this one.
+An encoder that cannot be rebuilt everywhere (random weights from torch's RNG, hub weights, a trainable encoder)
+stays in the file. docs/portability.md says why seeds and not weights: 0 bytes instead of 110 MB per
+checkpoint, ~1 s to rebuild, and the fingerprint still proves the rebuild. Old checkpoints without
+``image_encoder`` read as before (everything included).
 
 RNG helpers for exact resumption: :func:`capture_rng_state` / :func:`restore_rng_state` (torch CPU, CUDA when
 initialised, numpy's global RNG, python's ``random``).
@@ -44,6 +49,7 @@ import torch
 from torch import nn
 
 import hgac
+from hgac.environment import describe_differences, environment
 from hgac.io import atomic_write
 
 FORMAT = "hgac-checkpoint"
@@ -56,7 +62,6 @@ class CheckpointError(ValueError):
 
 ENCODER_ATTR = "image_encoder"
 FROZEN_ENCODER_MODES = ("auto", "include", "exclude")
-_SEED_CHECKED: dict[tuple[str, int], str] = {}  # (config json, seed) -> fingerprint of the rebuilt encoder
 _FILE_HASHES: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha256
 
 
@@ -81,23 +86,7 @@ def _frozen_encoder(model: nn.Module) -> nn.Module | None:
     return enc
 
 
-def _seed_rebuilds_encoder(config_dict: dict, seed: int, fingerprint: str) -> bool:
-    """Whether ``create_model(config, seed=seed)`` gives an encoder with ``fingerprint`` (checked once per process)."""
-    import json
-
-    from hgac.models import create_model
-
-    key = (json.dumps(config_dict, sort_keys=True), int(seed))
-    if key not in _SEED_CHECKED:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            rebuilt = create_model(config_dict, seed=int(seed))
-        enc = _frozen_encoder(rebuilt)
-        _SEED_CHECKED[key] = enc.fingerprint() if enc is not None else ""
-    return _SEED_CHECKED[key] == fingerprint
-
-
-def _encoder_recipe(model: nn.Module, config_dict: dict, model_seed: int | None) -> tuple[dict | None, str]:
+def _encoder_recipe(model: nn.Module, config_dict: dict) -> tuple[dict | None, str]:
     """(source dict or None, why not) for rebuilding the model's frozen image encoder without its weights."""
     enc = _frozen_encoder(model)
     if enc is None:
@@ -109,23 +98,22 @@ def _encoder_recipe(model: nn.Module, config_dict: dict, model_seed: int | None)
             return None, f"its weights file {weights!r} is not readable"
         return {"kind": "file", "path": str(weights), "sha256": file_sha256(weights),
                 "size": Path(weights).stat().st_size}, ""
+    if source.startswith("portable:"):
+        _, init, seed = source.split(":")
+        return {"kind": "portable-seed", "seed": int(seed.removeprefix("seed=")), "init": init}, ""
     if source == "random":
-        if model_seed is None:
-            return None, "it has random weights and no model_seed was given"
-        if not _seed_rebuilds_encoder(config_dict, model_seed, enc.fingerprint()):
-            return None, f"create_model(config, seed={model_seed}) does not rebuild the same encoder"
-        return {"kind": "seed", "seed": int(model_seed)}, ""
+        return None, ("its random weights come from torch's RNG, whose CPU kernels differ by instruction set "
+                      "(build it with create_model(config, seed=S) for CPU-independent weights)")
     return None, f"its weights come from {source!r}, which this machine may not reach again"
 
 
 def save_checkpoint(path: str | Path, model: nn.Module, config_dict: dict, model_name: str | None = None,
-                    training: dict | None = None, *, model_seed: int | None = None,
-                    frozen_encoder: str = "auto") -> Path:
+                    training: dict | None = None, *, frozen_encoder: str = "auto") -> Path:
     """Write a checkpoint atomically; returns its path.
 
-    ``frozen_encoder``: ``"auto"`` leaves the frozen image encoder's weights out when they can be rebuilt (from
-    the config's weights file, or from ``model_seed``: the seed the model was built with,
-    ``create_model(config, seed=model_seed)``), ``"include"`` always stores them, ``"exclude"`` raises
+    ``frozen_encoder``: ``"auto"`` leaves the frozen image encoder's weights out when they can be rebuilt on any
+    machine (from the config's weights file, or from the seed of their portable random initialisation, as
+    ``create_model(config, seed=S)`` builds them), ``"include"`` always stores them, ``"exclude"`` raises
     :class:`CheckpointError` when they cannot be rebuilt. See the module docstring.
     """
     if frozen_encoder not in FROZEN_ENCODER_MODES:
@@ -139,7 +127,7 @@ def save_checkpoint(path: str | Path, model: nn.Module, config_dict: dict, model
         prefix = ENCODER_ATTR + "."
         encoder_info = {"included": True, "fingerprint": enc.fingerprint(), "prefix": prefix}
         if frozen_encoder != "include":
-            recipe, why = _encoder_recipe(model, config_dict, model_seed)
+            recipe, why = _encoder_recipe(model, config_dict)
             if recipe is None and frozen_encoder == "exclude":
                 raise CheckpointError(f"cannot leave the frozen image encoder out of {path}: {why}")
             if recipe is not None:
@@ -156,6 +144,7 @@ def save_checkpoint(path: str | Path, model: nn.Module, config_dict: dict, model
         "image_encoder": encoder_info,
         "training": training,
         "hgac_version": hgac.__version__,
+        "environment": environment(),
     }
     with atomic_write(path) as fh:
         torch.save(payload, fh)
@@ -195,8 +184,10 @@ def _build_for_checkpoint(path: Path, payload: dict, image_weights: str | Path |
             if config.get("image_pretrained") or config.get("image_weights_path"):
                 config.update(image_pretrained=None, image_weights_path=None, image_fallback="frozen-random")
             return create_model(config, seed=0)
-        if source.get("kind") == "seed":
+        if source.get("kind") == "portable-seed":
             return create_model(config, seed=int(source["seed"]))
+        if source.get("kind") == "seed":  # hgac 0.1: torch's RNG, reproducible only on the same kind of CPU
+            return create_model(config, seed=int(source["seed"]), portable_image_init=False)
         if source.get("kind") == "file":
             weights = Path(image_weights) if image_weights is not None else Path(source["path"])
             hint = (f"checkpoint {path} leaves out its frozen image encoder, whose weights come from the file "
@@ -267,8 +258,15 @@ def restore_model_state(model: nn.Module, payload: dict[str, Any], path: str | P
     enc = _frozen_encoder(model)
     if info.get("fingerprint") and (enc is None or enc.fingerprint() != info["fingerprint"]):
         got = enc.fingerprint() if enc is not None else None
+        why = "other weights or other model code"
+        if (info.get("source") or {}).get("kind") == "seed":
+            why = ("it was saved by hgac 0.1, which rebuilds a frozen random encoder from torch's RNG: its CPU "
+                   "kernels differ by instruction set, so the file loads only on the kind of CPU that wrote it; "
+                   "re-save it there with save_checkpoint(..., frozen_encoder='include'), or retrain")
+        diff = describe_differences(payload.get("environment"))
         raise CheckpointError(f"checkpoint {path}: the image encoder rebuilt here has fingerprint {got!r}, the "
-                              f"checkpoint was saved with {info['fingerprint']!r} (other weights or other model code)")
+                              f"checkpoint was saved with {info['fingerprint']!r} ({why})"
+                              + (f"; written with {diff}" if diff else ""))
 
 
 def capture_rng_state() -> dict[str, Any]:

@@ -42,6 +42,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from hgac.data.ycb_complete import YCBCompleteDataset
+from hgac.environment import environment, warn_if_different
 from hgac.io import atomic_write
 
 __all__ = [
@@ -135,9 +136,12 @@ def build_feature_cache(data: str | Path, encoder: nn.Module, cache_root: str | 
     header = dataset_header_sha256(data)
     manifest = {"format": CACHE_FORMAT, "version": CACHE_VERSION, "fingerprint": fingerprint,
                 "token_shapes": [list(s) for s in encoder.token_shapes], "dtype": dtype,
-                "dataset_json_sha256": header, "dataset_root_hint": str(Path(data).resolve())}
+                "dataset_json_sha256": header, "dataset_root_hint": str(Path(data).resolve()),
+                "environment": environment()}
     if (folder / MANIFEST).is_file():
         old = read_manifest(folder)
+        # same weights (fingerprint), other kernels: the added tokens agree with the cached ones to float rounding
+        warn_if_different(f"feature cache {folder}", old.get("environment"))
         if old.get("fingerprint") != fingerprint:  # a 64-bit folder-name collision
             raise FeatureCacheError(f"{folder} holds features of encoder {old.get('fingerprint')!r}, "
                                     f"not {fingerprint!r}")

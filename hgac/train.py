@@ -57,6 +57,7 @@ from hgac.checkpoint import (
 )
 from hgac.data.ycb_complete import OBJECT_SPLITS, YCBCompleteDataset
 from hgac.distributed import DistContext, global_batch_losses, init_distributed, shard, shard_sizes, wrap_model
+from hgac.environment import warn_if_different
 from hgac.features import CachedImageFeatures
 from hgac.io import atomic_write
 from hgac.losses import total_loss
@@ -455,8 +456,7 @@ class _Run:
             training = self._training_state(full)
             if rng_ranks is not None:
                 training["rng_ranks"] = rng_ranks
-            save_checkpoint(path, self.model, self.model_config.to_dict(), self.cfg.config, training=training,
-                            model_seed=self.cfg.seed)
+            save_checkpoint(path, self.model, self.model_config.to_dict(), self.cfg.config, training=training)
         if self.ctx is not None:
             self.ctx.barrier()
         if self.is_main and name == LAST and self.on_checkpoint is not None:
@@ -497,6 +497,8 @@ class _Run:
                                   + "; ".join(diffs) + " (use another --out to start a new run)")
         if "optimizer" not in training:
             raise CheckpointError(f"--resume: {path} holds no optimizer state (a weights-only checkpoint)")
+        # another machine or library version continues the run, but not bit for bit (docs/portability.md)
+        warn_if_different(f"--resume: {path}", payload.get("environment"))
         restore_model_state(self.model, payload, path)
         self.optimizer.load_state_dict(training["optimizer"])
         self.scheduler.load_state_dict(training["scheduler"])

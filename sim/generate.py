@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hgac.environment import environment, warn_if_different
 from hgac.io import atomic_write, config_identity, folder_lock
 from sim.noise import DepthNoiseConfig
 from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, preflight, ray_map_shards, shards_of
@@ -348,7 +349,6 @@ def asset_fingerprint(key: str) -> str:
 
 
 def _dataset_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> dict:
-    import hgac
     from hgac.data.ycb_complete import SCHEMA_VERSION  # here, not at the top: workers need no torch
     from sim.assets import load_catalog
 
@@ -363,7 +363,7 @@ def _dataset_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> dict
     objects.sort(key=lambda o: o["class_index"])  # catalog order: the same objects however they were listed
     return {"schema_version": SCHEMA_VERSION, "format": "hgac-ycb-complete-sim", "generator": config.identity(),
             "catalog": list(catalog.keys), "test_every": TEST_EVERY, "objects": objects,
-            "created_with": {"hgac": hgac.__version__}}
+            "created_with": environment()}
 
 
 def _differing_settings(there: dict, now: dict, prefix: str = "") -> list[tuple[str, str, str]]:
@@ -410,6 +410,8 @@ def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) 
                                  f"{config.out} was generated with; use another --out")
             by_key[o["key"]] = o
         new["objects"] = sorted(by_key.values(), key=lambda o: o["class_index"])
+        # samples were drawn with the creator's libraries: say so when this run's differ (docs/portability.md)
+        warn_if_different(f"dataset {config.out}", old.get("created_with"))
         new["created_with"] = old.get("created_with", new["created_with"])
         if new == {**old, "objects": sorted(old["objects"], key=lambda o: o["class_index"])}:
             # Nothing changed (older code listed objects in command-line order: that counts as no change): a

@@ -165,7 +165,8 @@ def test_named_model_untrained():
 
 
 def test_from_checkpoint_and_hgac_complete(tmp_path, model, completer):
-    path = save_checkpoint(tmp_path / "tiny.pt", model, model.config.to_dict(), model_name="tiny")
+    path = save_checkpoint(tmp_path / "tiny.pt", model, model.config.to_dict(), model_name="tiny",
+                           frozen_encoder="include")
     loaded = Completer.from_checkpoint(path)
     assert loaded.checkpoint == path and loaded.model_name == "tiny"
     x, rgb = object_cloud(), crop()
@@ -175,8 +176,8 @@ def test_from_checkpoint_and_hgac_complete(tmp_path, model, completer):
     np.testing.assert_array_equal(complete(x, rgb, model=model), want)
     np.testing.assert_array_equal(complete(x, rgb, model=loaded), want)
     assert hgac.Completer is Completer
-    # the trainer's checkpoints leave the frozen encoder out when it can be rebuilt from the model seed
-    slim = save_checkpoint(tmp_path / "slim.pt", model, model.config.to_dict(), model_name="tiny", model_seed=0)
+    # by default the frozen encoder is left out: its portable random weights are rebuilt from their seed
+    slim = save_checkpoint(tmp_path / "slim.pt", model, model.config.to_dict(), model_name="tiny")
     assert slim.stat().st_size < path.stat().st_size
     np.testing.assert_array_equal(Completer.from_checkpoint(slim)(x, rgb), want)
     with pytest.raises(ValueError, match="exactly one"):

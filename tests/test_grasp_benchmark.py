@@ -387,7 +387,7 @@ def test_a_completion_model_condition(tmp_path, ycb_all):
     from hgac.models import create_model
 
     model = create_model("hgacnet", seed=0, **TINY).eval()
-    ckpt = save_checkpoint(tmp_path / "tiny.pt", model, model.config.to_dict(), model_name="tiny", model_seed=0)
+    ckpt = save_checkpoint(tmp_path / "tiny.pt", model, model.config.to_dict(), model_name="tiny")
     config = _config(tmp_path / "out", trials=1, conditions=conditions_for("tiny", "antipodal"), checkpoint=str(ckpt),
                      threads=2)
     summary = run(config)
@@ -418,7 +418,7 @@ def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
     data.mkdir()
     (data / "dataset.json").write_text(json.dumps({"generator": {"seed": 7}, "objects": [{"key": "025_mug"}]}))
     model = create_model("hgacnet", seed=0, **TINY)
-    save_checkpoint(run / "best.pt", model, model.config.to_dict(), model_name="tiny", model_seed=0)
+    save_checkpoint(run / "best.pt", model, model.config.to_dict(), model_name="tiny")
     (run / "train_config.json").write_text(json.dumps({"data": str(data), "config": "hgacnet-cpu", "epochs": 2,
                                                        "per_object": False, "lr_milestones": [0.6, 0.85]}))
     (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in (

@@ -365,9 +365,14 @@ def test_outputs_and_gradients_equal_the_legacy_paths(name, overrides):
             total_loss(m(partial, rgb), gt, m.config)["loss"].backward()
         grads.append({n: p.grad for n, p in m.named_parameters() if p.grad is not None})
     assert grads[0].keys() == grads[1].keys()
+    # float32 rounding through GroupNorm, attention and the Chamfer backward reaches 1.3e-5 of the largest
+    # gradient for some seeds (measured over 6 seeds x 4 configs under ATEN_CPU_CAPABILITY=default and avx2;
+    # another CPU's kernels failed 1e-5), so the bound is 1e-4 of it; a wrong gather or index moves the
+    # largest gradients by O(1) of that scale. Per-tensor relative bounds cannot work: a bias before a
+    # GroupNorm has a zero true gradient, so its computed one is rounding noise on either path.
     scale = max(g.abs().max() for g in grads[1].values())
     for n in grads[1]:
-        torch.testing.assert_close(grads[0][n], grads[1][n], rtol=0, atol=1e-5 * float(scale), msg=n)
+        torch.testing.assert_close(grads[0][n], grads[1][n], rtol=0, atol=1e-4 * float(scale), msg=n)
     with legacy_paths():  # the context restores the current code
         pass
     assert "forward" in GraphDescriptor.__dict__ and GraphDescriptor.forward.__module__ == "hgac.models.hga_encoder"

@@ -115,7 +115,7 @@ def test_training_in_bf16(small_dataset, tmp_path):
 @pytest.mark.ycb
 def test_evaluate_bf16(small_dataset, tmp_path):
     model = create_model("hgacnet-cpu", seed=0, **TINY_TRAIN).eval()
-    ckpt = save_checkpoint(tmp_path / "tiny.pt", model, model.config.to_dict(), model_name="tiny", model_seed=0)
+    ckpt = save_checkpoint(tmp_path / "tiny.pt", model, model.config.to_dict(), model_name="tiny")
     common = dict(data=small_dataset, checkpoint=ckpt, batch_size=2, limit=2, progress=False)
     a = evaluate(EvaluateConfig(**common))
     b = evaluate(EvaluateConfig(**common, precision="bf16"))

@@ -29,6 +29,7 @@ from hgac.checkpoint import (
 )
 from hgac.data import YCBCompleteDataset
 from hgac.models import create_model
+from hgac.models.portable_init import PORTABLE_INIT_VERSION
 from hgac.normalize import partial_frame
 from hgac.ops import chamfer_distance, farthest_point_sample, gather_points
 from hgac.train import (
@@ -320,18 +321,19 @@ def test_checkpoint_leaves_out_the_frozen_swin_t(tmp_path):
     """hgacnet-cpu with its full Swin-T: the seeded random encoder is rebuilt, the file is ~11 MB, not ~120."""
     model = create_model("hgacnet-cpu", seed=5).eval()
     cfg = model.config.to_dict()
-    slim = save_checkpoint(tmp_path / "slim.pt", model, cfg, "hgacnet-cpu", model_seed=5)
+    slim = save_checkpoint(tmp_path / "slim.pt", model, cfg, "hgacnet-cpu")
     assert slim.stat().st_size < 15e6
     loaded, payload = load_model(slim, expected="hgacnet-cpu")
-    assert payload["image_encoder"]["source"] == {"kind": "seed", "seed": 5}
+    assert payload["image_encoder"]["source"] == {"kind": "portable-seed", "seed": 5, "init": PORTABLE_INIT_VERSION}
     x, rgb = _cloud(1), _image(1)
     with torch.no_grad():
         assert torch.equal(model(x, rgb)["completion"], loaded(x, rgb)["completion"])
-    # without the seed the random encoder cannot be rebuilt: it stays in the file
-    full = save_checkpoint(tmp_path / "full.pt", model, cfg, "hgacnet-cpu")
+    # built without a seed, the random encoder comes from torch's CPU-dependent RNG: it stays in the file
+    unseeded = create_model("hgacnet-cpu").eval()
+    full = save_checkpoint(tmp_path / "full.pt", unseeded, cfg, "hgacnet-cpu")
     assert full.stat().st_size > 100e6 and read_checkpoint(full)["image_encoder"]["included"] is True
-    with pytest.raises(CheckpointError, match="model_seed"):
-        save_checkpoint(tmp_path / "x.pt", model, cfg, frozen_encoder="exclude")
+    with pytest.raises(CheckpointError, match="torch's RNG"):
+        save_checkpoint(tmp_path / "x.pt", unseeded, cfg, frozen_encoder="exclude")
 
 
 def test_slim_checkpoint_round_trip_and_errors_tiny(tmp_path):
@@ -340,13 +342,14 @@ def test_slim_checkpoint_round_trip_and_errors_tiny(tmp_path):
     x, rgb = _cloud(), _image()
     with torch.no_grad():
         ref = model(x, rgb)["completion"]
-    # a wrong seed is caught when saving, not when loading
-    with pytest.raises(CheckpointError, match="does not rebuild"):
-        save_checkpoint(tmp_path / "bad.pt", model, cfg, model_seed=2, frozen_encoder="exclude")
-    auto = save_checkpoint(tmp_path / "auto.pt", model, cfg, model_seed=2)  # auto: kept in the file instead
+    # an encoder from torch's RNG (no seed) cannot be left out; auto keeps it in the file
+    unseeded = create_model("hgacnet-cpu", **TINY).eval()
+    with pytest.raises(CheckpointError, match="instruction set"):
+        save_checkpoint(tmp_path / "bad.pt", unseeded, cfg, frozen_encoder="exclude")
+    auto = save_checkpoint(tmp_path / "auto.pt", unseeded, cfg)
     assert read_checkpoint(auto)["image_encoder"]["included"] is True
     # a tampered fingerprint (other encoder weights / model code) fails clearly
-    path = save_checkpoint(tmp_path / "slim.pt", model, cfg, model_seed=1)
+    path = save_checkpoint(tmp_path / "slim.pt", model, cfg)
     payload = read_checkpoint(path)
     payload["image_encoder"]["fingerprint"] = "swin|other"
     torch.save(payload, tmp_path / "tampered.pt")

@@ -61,9 +61,29 @@ def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
     return merged, [summary for summary, _, _ in runs]
 
 
+def machine_notes(outs: list[Path]) -> list[str]:
+    """One line per run made in another environment than the first (versions, CPU capability: run.json)."""
+    from hgac.environment import describe_differences
+
+    def env(out: Path) -> dict | None:
+        path = Path(out) / "run.json"
+        return json.loads(path.read_text()).get("environment") if path.is_file() else None
+
+    base = env(outs[0])
+    notes = []
+    for out in outs[1:]:
+        there = env(out)
+        diff = describe_differences(base, there) if base and there else ""
+        if diff:  # trials agree bitwise only where docs/portability.md says so; partial/oracle were checked above
+            notes.append(f"* note: `{out}` ran in another environment than `{outs[0]}` "
+                         f"({diff.replace(' there', f' in {outs[0]}').replace(' here', f' in {out}')})")
+    return notes
+
+
 def compare(outs: list[Path]) -> str:
     merged, summaries = merge(outs)
     lines = [*success_table(merged), ""]
+    lines += machine_notes(outs)
     for summary in summaries:
         for planner, gaps in summary.get("gap_closed", {}).items():
             vals = ", ".join(f"{g} {v:.2f}" if v is not None else f"{g} n/a" for g, v in gaps.items())

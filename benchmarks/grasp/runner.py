@@ -240,13 +240,20 @@ class Journal:
 
 
 def check_or_write_identity(config: BenchmarkConfig) -> None:
-    """``OUT/run.json`` names what the results depend on; another config cannot resume into the folder."""
+    """``OUT/run.json`` names what the results depend on; another config cannot resume into the folder.
+
+    It also records the environment that started the run (``environment``: library versions, CPU capability);
+    resuming elsewhere is allowed with a warning, since trials of two machines agree only where
+    docs/portability.md says they are bitwise equal.
+    """
+    from hgac.environment import environment, warn_if_different
     from hgac.io import atomic_write
 
     path = config.out / "run.json"
     ident = config.identity()
     if path.is_file():
         old = json.loads(path.read_text())
+        warn_if_different(f"the run in {config.out}", old.pop("environment", None))
         if old != ident:
             diff = sorted(k for k in set(old) | set(ident) if old.get(k) != ident.get(k))
             raise ValueError(f"{config.out} holds results of another configuration (differs in: {', '.join(diff)});"
@@ -254,7 +261,7 @@ def check_or_write_identity(config: BenchmarkConfig) -> None:
         return
     config.out.mkdir(parents=True, exist_ok=True)
     with atomic_write(path, "w") as fh:
-        json.dump(ident, fh, indent=1, sort_keys=True)
+        json.dump({**ident, "environment": environment()}, fh, indent=1, sort_keys=True)
 
 
 # ---------------------------------------------------------------------------------------------- pool

@@ -34,14 +34,18 @@ def resolve_config(name_or_config: str | HGACNetConfig | dict[str, Any], **overr
     return config.replace(**overrides) if overrides else config
 
 
-def create_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int | None = None,
-                 **overrides: Any) -> nn.Module:
+def create_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int | None = None, *,
+                 portable_image_init: bool = True, **overrides: Any) -> nn.Module:
     """Build the model of a named config (see :func:`list_models`) or of a config / config dict.
 
     Args:
         name_or_config: registered name, :class:`HGACNetConfig`, or ``config.to_dict()`` output.
         seed: if given, the weights are initialised from ``torch.manual_seed(seed)`` inside a forked RNG
-            state, so the global RNG is left untouched and equal seeds give equal weights.
+            state, so the global RNG is left untouched and equal seeds give equal weights on one machine. A
+            frozen random image encoder gets CPU-independent weights from the same seed
+            (:mod:`hgac.models.portable_init`): equal on every machine, so checkpoints can store the seed.
+        portable_image_init: False rebuilds a frozen random encoder from torch's RNG instead, as hgac 0.1
+            checkpoints (recipe kind ``"seed"``) were made; those weights depend on the CPU's instruction set.
         **overrides: config fields to change, e.g. ``fusion="channels"``, ``use_image=False``.
 
     Returns: an :class:`~hgac.models.hgacnet.HGACNet` or :class:`~hgac.models.xmfnet.XMFNet` in train mode
@@ -53,4 +57,4 @@ def create_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int
         return cls(config)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return cls(config)
+        return cls(config, image_seed=int(seed) if portable_image_init else None)

@@ -72,9 +72,13 @@ class CompletionModel(nn.Module):
             raise ValueError(f"{type(self).__name__} needs a config with arch={arch!r}, got {config.arch!r}")
         self.config = config
 
-    def _build_image_encoder(self) -> tuple[int, ...] | None:
-        """``self.image_encoder`` (None when ``use_image=False``); returns its token widths (or None)."""
-        self.image_encoder = SwinImageEncoder.from_config(self.config) if self.config.use_image else None
+    def _build_image_encoder(self, image_seed: int | None) -> tuple[int, ...] | None:
+        """``self.image_encoder`` (None when ``use_image=False``); returns its token widths (or None).
+
+        ``image_seed``: seed of a frozen random encoder's CPU-independent weights (``SwinImageEncoder(seed=)``).
+        """
+        self.image_encoder = (SwinImageEncoder.from_config(self.config, seed=image_seed)
+                              if self.config.use_image else None)
         return self.image_encoder.token_dims if self.image_encoder is not None else None
 
     # ------------------------------------------------------------------ input checks
@@ -205,11 +209,11 @@ class HGACNet(CompletionModel):
             was expected.
     """
 
-    def __init__(self, config: HGACNetConfig) -> None:
+    def __init__(self, config: HGACNetConfig, image_seed: int | None = None) -> None:
         super().__init__()
         self._set_config(config, "hgacnet")
         self.point_encoder = HGAEncoder(config)
-        image_dims = self._build_image_encoder()
+        image_dims = self._build_image_encoder(image_seed)
         self.fusion = MSCF(config, self.point_encoder.global_dim, self.point_encoder.local_dim, image_dims)
         if config.closs_active:
             self.closs_point_head = ContrastiveHead(config.latent_dim, config.closs_dim)

@@ -11,8 +11,12 @@ Weights, in order of precedence:
 * neither: a :class:`RandomImageEncoderWarning` is emitted and ``fallback`` decides:
 
   - ``"frozen-random"`` (default for now): the randomly initialised Swin is kept frozen. Random frozen features
-    still carry image content (a random projection of it), cost no training time and stay cacheable; the
-    random weights are part of the model's ``state_dict`` so a checkpoint reproduces them.
+    still carry image content (a random projection of it), cost no training time and stay cacheable. With
+    ``seed=S`` the weights come from :mod:`hgac.models.portable_init`, bitwise equal on every CPU, thread
+    count and library version, so a checkpoint can store the seed instead of 110 MB of weights (this is what
+    ``create_model(config, seed=S)`` does). Without a seed they come from torch's global RNG, whose CPU kernels
+    differ by vector instruction set (``ATEN_CPU_CAPABILITY``): such weights are reproducible only on the same
+    kind of CPU, so a checkpoint keeps them in the file.
   - ``"trainable-small"``: a reduced Swin (``small_kwargs``: narrower, shallower) trained with the rest of the
     model; not cacheable.
 
@@ -40,6 +44,8 @@ from typing import Any
 import timm
 import torch
 from torch import Tensor, nn
+
+from .portable_init import PORTABLE_INIT_VERSION, reset_portable
 
 __all__ = ["RandomImageEncoderWarning", "SwinImageEncoder", "load_backbone_state_dict"]
 
@@ -106,12 +112,15 @@ class SwinImageEncoder(nn.Module):
         fallback: ``"frozen-random"`` | ``"trainable-small"``, used when no weights are given.
         timm_kwargs: extra ``timm.create_model`` kwargs (e.g. a tiny Swin for tests).
         small_kwargs: kwargs of the reduced Swin of ``fallback="trainable-small"``.
+        seed: seed of the CPU-independent weights of ``fallback="frozen-random"`` (module docstring); ignored
+            when weights are given or the encoder is trainable. None: torch's global RNG (CPU-dependent).
 
     Attributes:
         frozen: True unless the ``trainable-small`` fallback is active. A frozen encoder has
             ``requires_grad=False`` everywhere and stays in eval mode even when a parent calls ``.train()``.
         token_shapes: ``((N_s, C_s), ...)`` per stage.
-        weights_source: ``"hub"``, ``"file:PATH"`` or ``"random"``.
+        weights_source: ``"hub"``, ``"file:PATH"``, ``"portable:<init version>:seed=S"`` (frozen random,
+            CPU-independent) or ``"random"`` (torch's RNG: a trainable encoder, or a frozen one built without seed).
     """
 
     def __init__(
@@ -124,6 +133,7 @@ class SwinImageEncoder(nn.Module):
         fallback: str = "frozen-random",
         timm_kwargs: Mapping[str, Any] | None = None,
         small_kwargs: Mapping[str, Any] | None = None,
+        seed: int | None = None,
     ) -> None:
         super().__init__()
         if pretrained not in (None, "hub"):
@@ -163,6 +173,9 @@ class SwinImageEncoder(nn.Module):
             raise ValueError(f"{model_name!r} has {len(backbone.feature_info)} stages, asked for {self.stages}")
         info = [backbone.feature_info[s] for s in self.stages]
         backbone.prune_intermediate_layers(list(self.stages), prune_norm=False, prune_head=True)
+        if self.weights_source == "random" and self.frozen and seed is not None:
+            reset_portable(backbone, int(seed))  # after pruning: only the tensors that are kept are drawn
+            self.weights_source = f"portable:{PORTABLE_INIT_VERSION}:seed={int(seed)}"
         for module in backbone.modules():  # timm's SDPA attention path (off by default for Swin): same tokens to
             if hasattr(module, "fused_attn"):  # float rounding (~1e-6), ~20% faster on CPU at batch 1
                 module.fused_attn = True
@@ -176,11 +189,16 @@ class SwinImageEncoder(nn.Module):
             self.backbone.eval()
 
     @classmethod
-    def from_config(cls, config: Any) -> SwinImageEncoder:
-        """Build from an :class:`~hgac.models.config.HGACNetConfig`."""
+    def from_config(cls, config: Any, seed: int | None = None) -> SwinImageEncoder:
+        """Build from an :class:`~hgac.models.config.HGACNetConfig` (``seed``: see the class docstring)."""
         return cls(config.image_encoder, config.image_stages, config.image_size, config.image_pretrained,
                    config.image_weights_path, config.image_fallback, dict(config.image_kwargs),
-                   dict(config.image_small_kwargs))
+                   dict(config.image_small_kwargs), seed=seed)
+
+    @property
+    def portable(self) -> bool:
+        """The weights are rebuilt bitwise on any machine: a weights file, or the portable random init."""
+        return self.weights_source.startswith(("file:", "portable:"))
 
     @property
     def token_dims(self) -> tuple[int, ...]:

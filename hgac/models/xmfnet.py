@@ -101,11 +101,11 @@ class XMFNet(CompletionModel):
     """XMFNet-style baseline: same inputs, checks and outputs (``completion``, ``coarse``, ``fps_index``) as
     :class:`~hgac.models.hgacnet.HGACNet`, no C-Loss embeddings. Needs ``config.arch == "xmfnet"``."""
 
-    def __init__(self, config: HGACNetConfig) -> None:
+    def __init__(self, config: HGACNetConfig, image_seed: int | None = None) -> None:
         super().__init__()
         self._set_config(config, "xmfnet")
         self.point_encoder = EdgePoolingEncoder(config)
-        image_dims = self._build_image_encoder()
+        image_dims = self._build_image_encoder(image_seed)
         self.fusion = XMFFusion(config, self.point_encoder.out_dim, image_dims)
         self.decoder = AttentionDecoder(self.fusion.out_dim, config.decoder_branches, config.decoder_points,
                                         config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points)
