@@ -1,6 +1,6 @@
 """Wall time of grasp trials, phase by phase, with the grasp execution's old and new paths side by side.
 
-    python -m benchmarks.trial_speed [--protocol default] [--objects KEY ...] [--trials 4] [--sources oracle]
+    python -m benchmarks.trial_speed [--protocol clean] [--objects KEY ...] [--trials 4] [--sources oracle]
                                      [--planner antipodal] [--paths old,new,early] [--repeat 1] [--json FILE]
 
 Runs the protocol's seeded trials (:class:`sim.trials.TrialWorld`, objects and trial settings of
@@ -179,7 +179,7 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.trial_speed", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--protocol", choices=PROTOCOLS, default="default")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="clean")
     p.add_argument("--objects", nargs="*", default=None, help="catalog keys (default: the protocol's)")
     p.add_argument("--trials", type=int, default=None, help="trials per object (default: the protocol's)")
     p.add_argument("--sources", default="oracle", help="comma-separated: oracle, partial")

@@ -1,6 +1,6 @@
 """Wall time of whole grasp-benchmark trials with a trial's conditions run one after another or side by side.
 
-    python -m benchmarks.trial_threads [--model hgacnet] [--protocol default] [--objects KEY ...] [--trials N]
+    python -m benchmarks.trial_threads [--model hgacnet] [--protocol clean] [--objects KEY ...] [--trials N]
                                        [--threads 1,2] [--json FILE]
 
 Each trial of the protocol is run once per thread count by its own ``benchmarks.grasp.runner.TrialRunner``
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.trial_threads", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default="hgacnet")
-    p.add_argument("--protocol", default="default")
+    p.add_argument("--protocol", default="clean")
     p.add_argument("--objects", nargs="*", default=None)
     p.add_argument("--trials", type=int, default=None, help="trials per object (default: the protocol's)")
     p.add_argument("--threads", default="1,2", help="comma-separated thread counts, the first is the reference")

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 import hgac
+from hgac.environment import environment
 from hgac.metrics import METRICS, completion_metrics, mean_metrics
 from hgac.precision import PRECISIONS
 
@@ -308,6 +309,7 @@ def evaluate(config: EvaluateConfig, command: str | None = None) -> dict[str, An
             "command": command,
             "hgac_version": hgac.__version__,
             "torch_version": torch.__version__,
+            "environment": environment(),
             "python": platform.python_version(),
             "host": platform.node(),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(started)),

@@ -155,3 +155,40 @@ def test_every_shipped_checkpoint_loads_and_completes_alike_under_every_cpu_capa
             assert got["fingerprint"] == base[name]["fingerprint"], f"{name}: other encoder under {cap}"
             diff = np.abs(np.asarray(got["completion"]) - np.asarray(base[name]["completion"])).max()
             assert diff <= COMPLETION_ATOL_M, f"{name}: completion under {cap} differs from {base_cap} by {diff} m"
+
+
+def test_environment_differences_are_named_and_warned():
+    from hgac.environment import EnvironmentMismatchWarning, describe_differences, environment, warn_if_different
+
+    here = environment()
+    assert {"hgac", "torch", "timm", "numpy", "mujoco", "cpu_capability", "machine"} <= set(here)
+    assert describe_differences(here) == "" and describe_differences(None) == ""
+    there = {**here, "torch": "0.0.1", "cpu_capability": "AVX512"}
+    diff = describe_differences(there)
+    assert f"torch 0.0.1 there vs {here['torch']} here" in diff and "cpu_capability AVX512 there" in diff
+    with pytest.warns(EnvironmentMismatchWarning, match="torch 0.0.1 there"):
+        warn_if_different("dataset X", there)
+
+
+def test_hgac_01_seed_checkpoints_load_where_written_and_explain_elsewhere(tmp_path):
+    """hgac 0.1 rebuilt a frozen random encoder from torch's RNG ({"kind": "seed"}): still read, and a
+    fingerprint mismatch says it is the CPU's instruction set, naming the writer's environment."""
+    from tiny_config import TINY_TRAIN
+
+    from hgac.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
+
+    legacy = create_model("hgacnet-cpu", seed=2, portable_image_init=False, **TINY_TRAIN).eval()
+    assert legacy.image_encoder.weights_source == "random"
+    path = save_checkpoint(tmp_path / "full.pt", legacy, legacy.config.to_dict(), "hgacnet-cpu")
+    payload = read_checkpoint(path)
+    payload["model_state"] = {k: v for k, v in payload["model_state"].items() if not k.startswith("image_encoder.")}
+    payload["image_encoder"].update(included=False, source={"kind": "seed", "seed": 2})
+    payload.pop("environment")
+    torch.save(payload, tmp_path / "v01.pt")
+    loaded, _ = load_model(tmp_path / "v01.pt")  # this machine wrote it: torch rebuilds the same weights
+    assert loaded.image_encoder.fingerprint() == legacy.image_encoder.fingerprint()
+    payload["image_encoder"]["fingerprint"] = "swin|written on another CPU"
+    payload["environment"] = {"torch": "2.14.1", "cpu_capability": "AVX512-elsewhere"}
+    torch.save(payload, tmp_path / "elsewhere.pt")
+    with pytest.raises(CheckpointError, match=r"instruction set.*frozen_encoder='include'.*AVX512-elsewhere there"):
+        load_model(tmp_path / "elsewhere.pt")

@@ -1,7 +1,7 @@
 """``python -m benchmarks.grasp``: does completing the partial cloud make grasps succeed more often?
 
-    python -m benchmarks.grasp --model hgacnet [--protocol default|full] [--objects KEY ...] [--trials N]
-        [--seed S] [--planner antipodal|one-sided] [--checkpoint PATH] [--out DIR] [--workers W]
+    python -m benchmarks.grasp --model hgacnet [--protocol default|full|clean] [--objects KEY ...] [--trials N]
+        [--seed S] [--planner antipodal|one-sided ...] [--checkpoint PATH] [--out DIR] [--workers W]
         [--threads T] [--device cpu|cuda] [--rerun PATH | --no-rerun] [--backend local|ray [--address ADDR]]
     python -m benchmarks.grasp replay OUT --trial OBJECT:INDEX [--rrd PATH | --spawn]
 
@@ -29,9 +29,11 @@ from pathlib import Path
 from benchmarks.grasp.config import PROTOCOLS, BenchmarkConfig, Condition, protocol_settings
 
 
-def conditions_for(model: str, planner: str) -> tuple[Condition, ...]:
+def conditions_for(model: str, planners: str | tuple[str, ...] | list[str]) -> tuple[Condition, ...]:
+    """partial, ``model`` and oracle under each planner, planner by planner (every one on the same trials)."""
     sources = dict.fromkeys(["partial", model, "oracle"])
-    return tuple(Condition(s, planner) for s in sources)
+    planners = (planners,) if isinstance(planners, str) else tuple(dict.fromkeys(planners))
+    return tuple(Condition(s, planner) for planner in planners for s in sources)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,12 +41,14 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default="hgacnet", help="completion model (default: the shipped hgacnet)")
     p.add_argument("--protocol", choices=PROTOCOLS, default="default",
-                   help="default: 6 objects x 4 trials, clean views (minutes); full: 21 objects x 20 trials with "
-                        "occluders and depth noise")
+                   help="full: 21 objects x 20 trials with occluders and depth noise; default: the same settings, "
+                        "2 trials per object (minutes); clean: 6 objects x 4 trials, clean views")
     p.add_argument("--objects", nargs="*", default=None, help="catalog keys (default: the protocol's)")
     p.add_argument("--trials", type=int, default=None, help="trials per object (default: the protocol's)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--planner", choices=("antipodal", "one-sided"), default="antipodal")
+    p.add_argument("--planner", "--planners", dest="planner", nargs="+", choices=("antipodal", "one-sided"),
+                   default=["antipodal"], help="grasp planner(s); several run every cloud source with each "
+                   "planner on the same trials (e.g. --planner antipodal one-sided)")
     p.add_argument("--checkpoint", default=None, help="checkpoint of --model (default: the shipped one)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: runs/grasp/MODEL-PROTOCOL)")
     p.add_argument("--workers", type=int, default=1, help="processes (one core each)")

@@ -16,7 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from benchmarks.grasp.report import plot_success, success_table
+from benchmarks.grasp.report import gap_text, paired_comparisons, paired_table, plot_success, success_table
 
 
 def load(out: Path) -> tuple[dict, dict, dict]:
@@ -58,6 +58,11 @@ def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
                     for key, o in base_summary["objects"].items()},
         "overall": {group: {lab: s["overall"][group][lab] for s, lab in columns} for group in base_summary["overall"]},
     }
+    owner = {lab: trials for (summary, _, trials) in runs for lab in summary["conditions"]}
+    records = [{"object": key[0], "status": "ok" if all(owner[lab][key]["status"] == "ok" for lab in labels) else
+                "crashed", "conditions": {lab: owner[lab][key]["conditions"].get(lab) for lab in labels}}
+               for key in base_trials]
+    merged["paired"] = paired_comparisons(records, labels)
     return merged, [summary for summary, _, _ in runs]
 
 
@@ -84,9 +89,11 @@ def compare(outs: list[Path]) -> str:
     merged, summaries = merge(outs)
     lines = [*success_table(merged), ""]
     lines += machine_notes(outs)
+    lines += [*paired_table(merged["paired"]), ""]
     for summary in summaries:
         for planner, gaps in summary.get("gap_closed", {}).items():
-            vals = ", ".join(f"{g} {v:.2f}" if v is not None else f"{g} n/a" for g, v in gaps.items())
+            cis = summary.get("gap_closed_ci95", {}).get(planner, {})
+            vals = ", ".join(f"{g} {gap_text(v, cis.get(g))}" for g, v in gaps.items())
             lines.append(f"* gap closed by `{summary['model']}` ({planner}): {vals}")
     return "\n".join(lines) + "\n"
 

@@ -9,7 +9,7 @@ from sim.parallel import BackendConfig
 from sim.trials import TrialConfig
 from sim.views import ViewDistribution
 
-PROTOCOLS = ("default", "full")
+PROTOCOLS = ("default", "full", "clean")
 
 
 @dataclass(frozen=True)
@@ -109,19 +109,22 @@ class BenchmarkConfig:
 def protocol_settings(name: str) -> dict:
     """Objects, trials and trial settings of a named protocol.
 
-    * ``default``: 6 objects (5 known shapes, boxes, cans, a bottle, a mug, and the unknown sugar
-      box), 4 trials each, no occluders, noise-free depth: a few minutes on 2 CPU cores.
     * ``full``: all 21 objects (18 known, 3 unknown), 20 trials each, an occluder in front of the
       object half of the time (a box or a cylinder) and RealSense-like depth noise, as in the training data.
+    * ``default``: the full protocol's objects and settings with 2 trials each; its trials are the first two
+      of every object in ``full`` (a trial is seeded by seed, object and index), so its headline estimates
+      the full protocol's, with a wider interval. About 3 minutes on 2 CPU cores.
+    * ``clean``: 6 objects (5 known shapes, boxes, cans, a bottle, a mug, and the unknown sugar box), 4 trials
+      each, no occluders, noise-free depth (hgac 0.1's default; the performance benchmarks time it).
     """
-    if name == "default":
+    if name == "clean":
         return {"objects": ("003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle",
                             "025_mug", "061_foam_brick"),
                 "trials_per_object": 4, "trial": TrialConfig()}
-    if name == "full":
+    if name in ("full", "default"):
         from sim.assets import load_catalog
 
         view = replace(ViewDistribution(), occluder_probability=0.5)
-        return {"objects": load_catalog().keys, "trials_per_object": 20,
+        return {"objects": load_catalog().keys, "trials_per_object": 20 if name == "full" else 2,
                 "trial": TrialConfig(depth_noise="realsense", view=view)}
     raise ValueError(f"unknown protocol {name!r}; choose from {', '.join(PROTOCOLS)}")

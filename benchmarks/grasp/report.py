@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.grasp.config import BenchmarkConfig
+from benchmarks.grasp.stats import gap_closed_interval, paired_difference
 
 Z95 = 1.959963984540054
 
@@ -77,16 +78,58 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> dict:
         if sel:
             groups[name] = sel
     overall = {g: {lab: _rate(condition_rows(rows, lab)) for lab in labels} for g, rows in groups.items()}
-    gaps = {}
+    gaps, gap_cis = {}, {}
     if config.model is not None:
         for planner in dict.fromkeys(c.planner for c in config.conditions):
             trio = [f"{s}/{planner}" for s in ("partial", config.model, "oracle")]
             if all(t in labels for t in trio):
                 gaps[planner] = {g: gap_closed(*(overall[g][t]["rate"] for t in (trio[1], trio[0], trio[2])))
                                  for g in overall}
+                gap_cis[planner] = {g: gap_closed_interval(*(outcomes(rows, t) for t in trio),
+                                                           [r["object"] for r in rows])
+                                    for g, rows in groups.items()}
+    paired = paired_comparisons(records, labels)
     return {"conditions": labels, "model": config.model, "checkpoint": config.checkpoint,
-            "objects": by_object, "overall": overall, "gap_closed": gaps, "timings": timing_summary(records, labels),
+            "objects": by_object, "overall": overall, "gap_closed": gaps, "gap_closed_ci95": gap_cis,
+            "paired": paired, "headline": headline(config, overall, paired), "timings": timing_summary(records, labels),
             "n_trials": len(records), "crashed_setups": sum(r["status"] != "ok" for r in records)}
+
+
+def headline(config: BenchmarkConfig, overall: dict, paired: list[dict]) -> list[dict]:
+    """The practitioner's question, as paired comparisons: the completion under each planner against the best
+    partial-only pipeline (the partial cloud under whichever planner succeeds most) and against the partial
+    cloud under the same planner. Empty without a completion model."""
+    model = config.model
+    planners = list(dict.fromkeys(c.planner for c in config.conditions))
+    partials = [f"partial/{p}" for p in planners if f"partial/{p}" in overall["all"]]
+    if model is None or not partials:
+        return []
+    best = max(partials, key=lambda lab: overall["all"][lab]["rate"])
+    by_pair = {(q["a"], q["b"]): q for q in paired}
+    rows = []
+    for p in planners:
+        lab = f"{model}/{p}"
+        for base, what in ((best, "the best partial-only pipeline"), (f"partial/{p}", "the partial cloud")):
+            q = by_pair.get((base, lab)) or by_pair.get((lab, base))
+            if q is None or (what == "the partial cloud" and base == best):
+                continue
+            sign = 1 if q["a"] == base else -1  # report completion minus baseline
+            lo, hi = (sign * v for v in q["ci95"])
+            rows.append({"condition": lab, "baseline": base, "baseline_is": what, "n": q["n"],
+                         "diff": sign * q["diff"], "ci95": sorted([lo, hi]), "p": q["p"]})
+    return rows
+
+
+def outcomes(records: list[dict], label: str) -> list[bool]:
+    """Success of every trial under ``label`` (a crashed setup counts as a failure), in record order."""
+    return [bool(c["success"]) for c in condition_rows(records, label)]
+
+
+def paired_comparisons(records: list[dict], labels: list[str]) -> list[dict]:
+    """Every pair of conditions on the same trials: ``b - a`` with its paired bootstrap interval and McNemar p."""
+    groups = [r["object"] for r in records]
+    return [{"a": a, "b": b, **paired_difference(outcomes(records, a), outcomes(records, b), groups)}
+            for i, a in enumerate(labels) for b in labels[i + 1:]]
 
 
 def _mean_metrics(rows: list[dict]) -> dict:
@@ -154,6 +197,27 @@ def success_table(summary: dict) -> list[str]:
     return lines
 
 
+def gap_text(value: float | None, ci: dict | None) -> str:
+    """``0.71 [0.20, 1.05]``: gap closed with its bootstrap interval (``n/a`` without a gap)."""
+    text = f"{value:.2f}" if value is not None and np.isfinite(value) else "n/a"
+    if ci and np.isfinite(ci["ci95"][0]):
+        text += f" [{ci['ci95'][0]:.2f}, {ci['ci95'][1]:.2f}]"
+    return text
+
+
+def paired_table(pairs: list[dict]) -> list[str]:
+    """Markdown rows of :func:`paired_comparisons`: difference in success, its interval, discordant trials, p."""
+    lines = ["Paired differences on the same trials (`b` - `a`, percentage points; 95% interval from a bootstrap "
+             "over trials within objects; exact McNemar p on the discordant trials):", "",
+             "| `b` vs `a` | n | difference [95% CI] | a failed, b succeeded / a succeeded, b failed | McNemar p |",
+             "|---|---|---|---|---|"]
+    for q in pairs:
+        lo, hi = q["ci95"]
+        lines.append(f"| `{q['b']}` vs `{q['a']}` | {q['n']} | {100 * q['diff']:+.0f} [{100 * lo:+.0f}, "
+                     f"{100 * hi:+.0f}] | {q['n01']} / {q['n10']} | {q['p']:.3g} |")
+    return lines
+
+
 def markdown(summary: dict) -> str:
     labels = summary["conditions"]
     lines = success_table(summary)
@@ -165,9 +229,19 @@ def markdown(summary: dict) -> str:
         fm = summary["overall"]["all"][lab]["failure_modes"]
         lines.append(f"| `{lab}` | " + " | ".join(str(fm.get(m, 0)) for m in modes) + " |")
     if summary["gap_closed"]:
-        lines += ["", "Gap closed by the completion, (model - partial) / (oracle - partial):", ""]
+        lines += ["", "Gap closed by the completion, (model - partial) / (oracle - partial), with its paired "
+                  "bootstrap 95% interval (trials resampled within objects):", ""]
         for planner, g in summary["gap_closed"].items():
-            lines.append(f"* {planner}: " + ", ".join(f"{k} {v:.2f}" for k, v in g.items()))
+            cis = summary.get("gap_closed_ci95", {}).get(planner, {})
+            lines.append(f"* {planner}: " + ", ".join(f"{k} {gap_text(v, cis.get(k))}" for k, v in g.items()))
+    if summary.get("headline"):
+        lines += ["", "Does the completion pay off? (completion minus baseline, paired on the same trials):", ""]
+        for h in summary["headline"]:
+            lo, hi = h["ci95"]
+            lines.append(f"* `{h['condition']}` vs {h['baseline_is']} `{h['baseline']}`: {100 * h['diff']:+.0f} "
+                         f"points [{100 * lo:+.0f}, {100 * hi:+.0f}], McNemar p = {h['p']:.3g}")
+    if summary.get("paired"):
+        lines += ["", *paired_table(summary["paired"])]
     t = summary["timings"].get("median")
     if t:
         wall = t.get("wall_s", t["total_s"])
