@@ -50,7 +50,8 @@ __all__ = ["Completer", "complete"]
 ArrayLike = np.ndarray | Tensor
 
 
-def _resolve_device(device: str | torch.device) -> torch.device:
+def resolve_device(device: str | torch.device) -> torch.device:
+    """``device`` as a ``torch.device``; ``ValueError`` for a malformed one or CUDA on a machine without it."""
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
@@ -94,7 +95,7 @@ class Completer:
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
         self.precision = check_precision(precision)
-        self.device = _resolve_device(device)
+        self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.config = model.config
         self.seed = int(seed)
@@ -117,7 +118,7 @@ class Completer:
         """
         from hgac.checkpoint import load_model
 
-        dev = _resolve_device(device)
+        dev = resolve_device(device)
         model, payload = load_model(path, expected=expected, device=dev)
         completer = cls(model, device=dev, **kwargs)
         completer.checkpoint = Path(path)

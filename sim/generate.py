@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import sys
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -309,9 +310,11 @@ def write_sample(path: Path, data: bytes) -> None:
 _WORKER: SampleWriter | None = None
 
 
-def _worker_init(config: GenerateConfig) -> None:
+def _worker_init(config: GenerateConfig, parent_pid: int) -> None:
+    from sim.parallel import die_with_parent
     from sim.render import one_rasteriser_thread_per_worker
 
+    die_with_parent(parent_pid)  # no sample is written after the driver (and its folder lock) is gone
     global _WORKER
     one_rasteriser_thread_per_worker()
     _WORKER = SampleWriter(config)
@@ -483,7 +486,7 @@ def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: 
 
         ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch threads
         runs = shards_of(todo, lambda t: t.key, POOL_RUN)  # one object per run: a worker keeps its scene
-        with ctx.Pool(config.workers, initializer=_worker_init, initargs=(config,)) as pool:
+        with ctx.Pool(config.workers, initializer=_worker_init, initargs=(config, os.getpid())) as pool:
             for n in pool.imap_unordered(_worker_write, runs):
                 bar.update(n)
     bar.close()

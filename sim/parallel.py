@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 BACKENDS = ("local", "ray")
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 RAY_INSTALL_HINT = "the ray backend needs Ray: pip install 'hgac[ray]' (or pip install 'ray>=2.40')"
 
 Item = TypeVar("Item")
@@ -55,6 +56,27 @@ class BackendConfig:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
         if self.address is not None and self.name != "ray":
             raise ValueError(f"--address {self.address} is for the ray backend; add --backend ray")
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Make this local-pool worker exit when the process that started it does (call it first in the pool's
+    initializer, with the parent's ``os.getpid()``).
+
+    A killed driver (``kill -9``, an OOM kill, a closed terminal) cannot stop its workers, so they would go on
+    holding a GB each, and a data-generation worker would go on writing samples outside the driver's folder
+    lock. On Linux the kernel sends the worker SIGKILL when its parent exits (``prctl(PR_SET_PDEATHSIG)``);
+    a parent that died before that call is caught by its pid. Elsewhere only the pid check applies.
+    """
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent is already gone (the worker was re-parented)
+        os._exit(1)
 
 
 def add_backend_arguments(parser: argparse.ArgumentParser) -> None:

@@ -212,6 +212,15 @@ def test_a_folder_is_written_by_one_run_at_a_time(run_two, tmp_path):
     busy = replace(config, out=tmp_path / "busy", rerun=None)
     with output_lock(busy.out), pytest.raises(ValueError, match="another benchmark run"):
         run_trials(busy)
+    # the whole command, refused by the lock, leaves nothing in the folder the other run holds
+    from benchmarks.grasp.__main__ import run
+
+    held = replace(config, out=tmp_path / "held", rerun=tmp_path / "held" / "recording.rrd")
+    with output_lock(held.out):
+        before = sorted(p.name for p in held.out.iterdir())
+        with pytest.raises(ValueError, match="another benchmark run"):
+            run(held)
+        assert sorted(p.name for p in held.out.iterdir()) == before  # no run.json, no recording part
 
 
 def test_crashed_trials_are_retried_on_resume(run_two, tmp_path):

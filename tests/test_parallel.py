@@ -153,3 +153,57 @@ def test_ray_runs_the_same_grasp_trials_as_local_processes(local_ray, ycb_all, t
     assert len(seen) == 4
     assert (on_ray.out / "trials.json").read_bytes() == (local.out / "trials.json").read_bytes()
     assert (on_ray.out / "run.json").read_bytes() == (local.out / "run.json").read_bytes()
+
+
+_ORPHAN_DRIVER = """
+import os, sys, time
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
+from sim.parallel import die_with_parent
+
+def busy(folder):
+    open(os.path.join(folder, str(os.getpid())), "w").close()
+    time.sleep(60)  # a long item (a trial, a run of samples) that a dead driver's worker would finish
+
+if __name__ == "__main__":
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
+                             initargs=(os.getpid(),)) as pool:
+        for _ in range(2):
+            pool.submit(busy, sys.argv[1])
+        time.sleep(120)
+"""
+
+
+def test_local_pool_workers_die_with_a_killed_driver(tmp_path):
+    """kill -9 of the driver while its workers are busy: they are gone within seconds (they used to finish their
+    item, or live on under pid 1)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script, pids = tmp_path / "driver.py", tmp_path / "pids"
+    script.write_text(_ORPHAN_DRIVER)
+    pids.mkdir()
+    proc = subprocess.Popen([sys.executable, str(script), str(pids)], cwd=Path(__file__).resolve().parents[1])
+    deadline = time.monotonic() + 60
+    while len(list(pids.iterdir())) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    workers = [int(p.name) for p in pids.iterdir()]
+    assert len(workers) == 2 and proc.pid not in workers
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 10
+
+    def running(pid: int) -> bool:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0]
+        except (FileNotFoundError, ProcessLookupError):
+            return False
+        return state != "Z"  # a zombie has exited; only its parent (pid 1 now) has not reaped it yet
+
+    alive = workers
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.1)
+        alive = [p for p in workers if running(p)]
+    assert not alive, f"workers {alive} outlived their killed driver"

@@ -85,7 +85,6 @@ def config_from_args(a: argparse.Namespace) -> BenchmarkConfig:
 def run(config: BenchmarkConfig) -> dict:
     """Run (or resume) a benchmark and write its outputs; returns the summary."""
     from benchmarks.grasp.report import write_outputs
-    from benchmarks.grasp.runner import run_trials
     from benchmarks.grasp.sources import check_checkpoint
     from sim.assets import require_installed
 
@@ -94,28 +93,33 @@ def run(config: BenchmarkConfig) -> dict:
 
     preflight(config.backend)  # before run.json: a wrong --address leaves nothing behind
     if config.model is not None:
+        from hgac.completer import resolve_device
+
+        resolve_device(config.device)  # --device cuda without CUDA: refused before run.json pins the folder
         check_checkpoint(config.model, config.checkpoint)  # fail before run.json is written or a trial runs
-    from benchmarks.grasp.runner import check_or_write_identity
+    from benchmarks.grasp.runner import check_or_write_identity, output_lock, run_trials_holding_lock
 
-    check_or_write_identity(config)  # refuse another configuration before a recording is started
-    recorder = None
-    if config.rerun is not None:
-        from benchmarks.grasp.recording import TrialRecorder
+    # the lock first: a run refused by it writes nothing (no run.json, no recording part) in the folder
+    with output_lock(config.out):
+        check_or_write_identity(config)  # refuse another configuration before a recording is started
+        recorder = None
+        if config.rerun is not None:
+            from benchmarks.grasp.recording import TrialRecorder
 
-        recorder = TrialRecorder(config.rerun, config.identity(), config.trial.gripper)
-    order = {(k, i): n for n, (k, i) in enumerate((k, i) for k in config.objects
-                                                   for i in range(config.trials_per_object))}
+            recorder = TrialRecorder(config.rerun, config.identity(), config.trial.gripper)
+        order = {(k, i): n for n, (k, i) in enumerate((k, i) for k in config.objects
+                                                       for i in range(config.trials_per_object))}
 
-    def on_trial(record, trace):
-        if recorder is not None:
-            recorder.log_trial(record, trace, order[(record["object"], record["trial"])])
+        def on_trial(record, trace):
+            if recorder is not None:
+                recorder.log_trial(record, trace, order[(record["object"], record["trial"])])
 
-    try:
-        records = run_trials(config, on_trial=on_trial, record_motion=recorder is not None)
-    finally:
-        if recorder is not None:
-            recorder.close()
-    return write_outputs(config, records)
+        try:
+            records = run_trials_holding_lock(config, on_trial=on_trial, record_motion=recorder is not None)
+        finally:
+            if recorder is not None:
+                recorder.close()
+        return write_outputs(config, records)
 
 
 def load_run_config(out: Path) -> BenchmarkConfig:

@@ -268,9 +268,11 @@ def check_or_write_identity(config: BenchmarkConfig) -> None:
 _RUNNER: TrialRunner | None = None
 
 
-def _init_worker(config: BenchmarkConfig) -> None:
+def _init_worker(config: BenchmarkConfig, parent_pid: int) -> None:
+    from sim.parallel import die_with_parent
     from sim.render import one_rasteriser_thread_per_worker
 
+    die_with_parent(parent_pid)  # a killed benchmark leaves no worker behind
     global _RUNNER
     one_rasteriser_thread_per_worker()
     _RUNNER = TrialRunner(config)
@@ -321,10 +323,13 @@ def run_trials(config: BenchmarkConfig, on_trial: Callable[[dict, TrialTrace | N
     shard's records are journaled when the shard comes back (:mod:`sim.parallel`).
     """
     with output_lock(config.out):
-        return _run_trials_locked(config, on_trial, record_motion)
+        return run_trials_holding_lock(config, on_trial, record_motion)
 
 
-def _run_trials_locked(config, on_trial, record_motion) -> list[dict]:
+def run_trials_holding_lock(config: BenchmarkConfig,
+                            on_trial: Callable[[dict, TrialTrace | None], None] | None = None,
+                            record_motion: bool = False) -> list[dict]:
+    """:func:`run_trials` for a caller that already holds :func:`output_lock` of ``config.out``."""
     from tqdm import tqdm
 
     check_or_write_identity(config)
@@ -366,7 +371,7 @@ def _run_trials_locked(config, on_trial, record_motion) -> list[dict]:
         _validate_sources(config)  # a bad checkpoint fails here, not as workers that keep dying
         ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch thread pools
         with ProcessPoolExecutor(min(config.workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(config,)) as pool:
+                                 initargs=(config, os.getpid())) as pool:
             pending = {pool.submit(_run_one, (k, i, record_motion)) for k, i in todo}
             try:
                 while pending:
