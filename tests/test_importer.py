@@ -180,3 +180,53 @@ def test_download_fetches_unpacks_and_installs_from_a_mirror(tmp_path, cache, mo
     meta = json.loads((cache / "assets" / "ycb" / BOX.key / "meta.json").read_text())
     assert np.allclose(meta["com_m"], OFFSET)
     assert (cache / "downloads" / f"{BOX.key}_google_16k.tgz").is_file()
+
+
+def test_a_damaged_install_is_caught_naming_the_file_and_repaired_by_install(tmp_path, cache):
+    """A truncated or edited file of the asset cache used to change generated samples silently."""
+    from sim.assets.importer import verify_installed
+
+    write_object(tmp_path / "src")
+    meta = import_object(BOX, tmp_path / "src", FAST)
+    folder = cache / "assets" / "ycb" / BOX.key
+    assert set(meta["files_sha256"]) == {"visual.obj", "texture.png", "surface.npz", "collision.npz"}
+    assert verify_installed(BOX.key) == meta
+    for name in meta["files_sha256"]:
+        good = (folder / name).read_bytes()
+        (folder / name).write_bytes(good[: len(good) // 2])
+        with pytest.raises(AssetError, match=rf"{BOX.key}.*damaged.*{name}.*install --force"):
+            verify_installed(BOX.key)
+        (folder / name).write_bytes(good)
+    verify_installed(BOX.key)
+    (folder / "meta.json").write_text('{"key": "900_test_box", ')
+    with pytest.raises(AssetError, match=r"damaged.*meta.json"):
+        verify_installed(BOX.key)
+    # install (without --force) sees the damage and imports the object again
+    (folder / "visual.obj").write_text("v 0 0 0\n")
+    repaired = import_object(BOX, tmp_path / "src", FAST)
+    assert verify_installed(BOX.key) == repaired and repaired["files_sha256"] == meta["files_sha256"]
+
+
+@pytest.mark.ycb
+def test_list_and_load_name_a_damaged_catalog_object(tmp_path, monkeypatch, capsys):
+    import json
+    import shutil
+
+    from sim.assets import load_object
+    from sim.assets.cache import ycb_install_dir
+
+    real = ycb_install_dir() / "061_foam_brick"
+    json_meta = json.loads((real / "meta.json").read_text())
+    if "files_sha256" not in json_meta:
+        pytest.skip("the installed foam brick predates recorded hashes: run `python -m sim.assets install`")
+    monkeypatch.setenv("HGAC_CACHE_DIR", str(tmp_path / "cache"))
+    copy = ycb_install_dir() / "061_foam_brick"
+    shutil.copytree(real, copy)
+    assert json_meta["files_sha256"]["visual.obj"]
+    with open(copy / "visual.obj", "r+b") as fh:
+        fh.truncate(1000)
+    assert assets_main(["list"]) == 1
+    line = next(x for x in capsys.readouterr().out.splitlines() if "061_foam_brick" in x)
+    assert "DAMAGED" in line and "visual.obj" in line
+    with pytest.raises(AssetError, match=r"061_foam_brick.*damaged.*visual.obj"):
+        load_object("061_foam_brick")

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from sim.assets.cache import cache_root, ycb_install_dir
 from sim.assets.catalog import load_catalog
-from sim.assets.errors import AssetError, DownloadError
-from sim.assets.importer import ImportConfig, installed_meta
+from sim.assets.errors import AssetError, AssetNotInstalledError, DownloadError
+from sim.assets.importer import ImportConfig, verify_installed
 from sim.assets.install import install_objects
 
 
@@ -56,11 +56,19 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "list":
             root = ycb_install_dir()
             print(f"asset cache: {root}")
+            damaged = 0
             for e in catalog:
-                meta = installed_meta(e.key)
-                state = f"installed ({meta['n_hulls']} hulls)" if meta else "missing"
+                try:
+                    meta = verify_installed(e.key)
+                    state = f"installed ({meta['n_hulls']} hulls)" + ("" if "files_sha256" in meta else
+                                                                     ", unverified: `install` records its hashes")
+                except AssetNotInstalledError:
+                    state = "missing"
+                except AssetError as exc:
+                    damaged += 1
+                    state = f"DAMAGED: {exc}"
                 print(f"  {e.key:<26} {e.split:<8} {e.mass_kg:7.4f} kg  {state}")
-            return 0
+            return 1 if damaged else 0
         entries = catalog.resolve(args.objects)
         if args.command == "download":
             from sim.assets.download import YCB_BASE_URL, download_archive

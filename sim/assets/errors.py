@@ -11,3 +11,10 @@ class AssetNotInstalledError(AssetError):
 
 class DownloadError(AssetError):
     """The official YCB archives could not be fetched."""
+
+
+INSTALL_HINT = (
+    "Install the YCB meshes first:\n"
+    "    python -m sim.assets install --from DIR   (DIR holds <key>/google_16k/textured.obj, e.g. a YCB download)\n"
+    "    python -m sim.assets download             (when online)"
+)

@@ -35,7 +35,7 @@ import numpy as np
 
 from sim.assets.cache import cached_file, sha256_file, sha256_parts, ycb_install_dir
 from sim.assets.catalog import CatalogEntry
-from sim.assets.errors import AssetError
+from sim.assets.errors import INSTALL_HINT, AssetError
 
 IMPORTER_VERSION = 1
 TEXTURE_NAMES = ("texture_map.png", "texture_map.jpg", "texture_map.jpeg")
@@ -201,11 +201,60 @@ def save_hulls(path: Path, hulls: list[tuple[np.ndarray, np.ndarray]]) -> None:
         np.savez(fh, **arrays)
 
 
+INSTALLED_FILES = ("visual.obj", "texture.png", "surface.npz", "collision.npz")
+_VERIFIED: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha256, per process
+
+
 def installed_meta(key: str, install_root: Path | None = None) -> dict | None:
+    """``meta.json`` of an installed object, None when not installed; :class:`AssetError` naming the file when
+    it is not readable JSON."""
     meta = (install_root or ycb_install_dir()) / key / "meta.json"
     if not meta.is_file():
         return None
-    return json.loads(meta.read_text())
+    try:
+        data = json.loads(meta.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise AssetError(f"installed object {key!r} is damaged: {meta} is not readable ({exc}); re-run "
+                         "`python -m sim.assets install --force`") from exc
+    if not isinstance(data, dict):
+        raise AssetError(f"installed object {key!r} is damaged: {meta} does not hold an object's metadata")
+    return data
+
+
+def _file_sha256(path: Path) -> str:
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    if key not in _VERIFIED:
+        _VERIFIED[key] = sha256_file(path)
+    return _VERIFIED[key]
+
+
+def verify_installed(key: str, install_root: Path | None = None) -> dict:
+    """Check an installed object's files against the SHA-256s its import recorded; returns its meta.
+
+    Raises :class:`AssetNotInstalledError` when it is not installed and :class:`AssetError` naming the file
+    when one is missing or its bytes are not those the import wrote (a truncated or edited cache would
+    otherwise change samples silently). Installs made before the hashes were recorded (no ``files_sha256``)
+    are checked for presence only; ``python -m sim.assets install`` re-imports them (the CoACD hulls come
+    from the derived cache) and records the hashes. Hashes are computed once per file and process.
+    """
+    from sim.assets.errors import AssetNotInstalledError
+
+    folder = (install_root or ycb_install_dir()) / key
+    meta = installed_meta(key, install_root)
+    if meta is None:
+        raise AssetNotInstalledError(f"YCB object {key!r} is not installed in {folder.parent}.\n{INSTALL_HINT}")
+    recorded = meta.get("files_sha256") or {}
+    for name in INSTALLED_FILES:
+        path = folder / name
+        if not path.is_file():
+            raise AssetError(f"installed object {key!r} is incomplete: {path} is missing; re-run "
+                             "`python -m sim.assets install --force`")
+        if name in recorded and _file_sha256(path) != recorded[name]:
+            raise AssetError(f"installed object {key!r} is damaged: {path} is not the file its import wrote "
+                             f"(sha256 {_file_sha256(path)[:16]}..., recorded {recorded[name][:16]}...); re-run "
+                             "`python -m sim.assets install --force`")
+    return meta
 
 
 def import_object(
@@ -234,10 +283,14 @@ def import_object(
     texture_src = find_texture(src)
     obj_sha, tex_sha = sha256_file(obj_path), sha256_file(texture_src)
 
-    existing = installed_meta(entry.key, install_root)
+    try:
+        existing = verify_installed(entry.key, install_root)
+    except AssetError:  # not installed, damaged or incomplete: import it again
+        existing = None
     if (
         not force
         and existing is not None
+        and "files_sha256" in existing  # installs older than the hashes are re-imported to record them
         and existing.get("importer_version") == IMPORTER_VERSION
         and existing.get("source_sha256") == {"obj": obj_sha, "texture": tex_sha}
         and existing.get("config") == asdict(config)
@@ -276,6 +329,7 @@ def import_object(
             "n_hulls": len(hulls),
             "versions": {"trimesh": trimesh.__version__, "coacd": getattr(coacd, "__version__", "unknown")},
             "import_seconds": round(time.perf_counter() - t0, 2),
+            "files_sha256": {name: sha256_file(tmp / name) for name in INSTALLED_FILES},
         }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
         os.chmod(tmp, 0o755)  # mkdtemp makes 0700

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+import zipfile
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
@@ -11,14 +11,8 @@ import numpy as np
 
 from sim.assets.cache import ycb_install_dir
 from sim.assets.catalog import CatalogEntry, load_catalog
-from sim.assets.errors import AssetError, AssetNotInstalledError
-from sim.assets.importer import load_hulls
-
-INSTALL_HINT = (
-    "Install the YCB meshes first:\n"
-    "    python -m sim.assets install --from DIR   (DIR holds <key>/google_16k/textured.obj, e.g. a YCB download)\n"
-    "    python -m sim.assets download             (when online)"
-)
+from sim.assets.errors import INSTALL_HINT, AssetError, AssetNotInstalledError
+from sim.assets.importer import load_hulls, verify_installed
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,35 +69,24 @@ class ObjectAsset:
         return trimesh.Trimesh(self.surface_vertices, self.surface_faces, process=False)
 
 
-def _check_installed(folder: Path, key: str) -> None:
-    if not (folder / "meta.json").is_file():
-        raise AssetNotInstalledError(f"YCB object {key!r} is not installed in {folder.parent}.\n{INSTALL_HINT}")
-    for name in ("visual.obj", "texture.png", "surface.npz", "collision.npz"):
-        if not (folder / name).is_file():
-            raise AssetError(f"installed object {key!r} is incomplete: {folder / name} is missing; "
-                             "re-run `python -m sim.assets install --force`")
-
-
 @lru_cache(maxsize=64)
 def _load(key: str, root: str) -> ObjectAsset:
     entry = load_catalog().get(key)
     folder = Path(root) / entry.key
-    _check_installed(folder, entry.key)
-    meta = json.loads((folder / "meta.json").read_text())
-    with np.load(folder / "surface.npz") as z:
-        vertices, faces = z["vertices"], z["faces"]
+    meta = verify_installed(entry.key, Path(root))  # a damaged file is an error here, not a wrong sample later
+    try:
+        with np.load(folder / "surface.npz") as z:
+            vertices, faces = z["vertices"], z["faces"]
+        hulls = tuple(load_hulls(folder / "collision.npz"))
+        mass, com, inertia = meta["mass_kg"], meta["com_m"], meta["inertia_kgm2"]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:  # a truncated .npz: BadZipFile
+        raise AssetError(f"installed object {entry.key!r} is damaged: cannot read {folder} ({type(exc).__name__}: "
+                         f"{exc}); re-run `python -m sim.assets install --force`") from exc
     for a in (vertices, faces):
         a.setflags(write=False)
-    return ObjectAsset(
-        entry=entry,
-        folder=folder,
-        mass=float(meta["mass_kg"]),
-        com=np.asarray(meta["com_m"], dtype=np.float64),
-        inertia=np.asarray(meta["inertia_kgm2"], dtype=np.float64),
-        surface_vertices=vertices,
-        surface_faces=faces,
-        hulls=tuple(load_hulls(folder / "collision.npz")),
-    )
+    return ObjectAsset(entry=entry, folder=folder, mass=float(mass), com=np.asarray(com, dtype=np.float64),
+                       inertia=np.asarray(inertia, dtype=np.float64), surface_vertices=vertices,
+                       surface_faces=faces, hulls=hulls)
 
 
 def load_object(key: str, install_root: Path | None = None) -> ObjectAsset:
