@@ -434,7 +434,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         config = EvaluateConfig(**vars(args))
         result = evaluate(config, command=shlex.join(["python", "-m", "hgac.evaluate", *argv]))
-    except (CheckpointError, FileNotFoundError, ValueError) as exc:
+    except (CheckpointError, OSError, ValueError) as exc:  # OSError: missing files, a read-only or full --out
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(_describe(result))

@@ -296,7 +296,7 @@ def cli(argv: Sequence[str] | None = None) -> int:
     """``python -m hgac.features``: user errors as one ``error:`` line, exit code 2 (see ``hgac.train.cli``)."""
     try:
         main(argv)
-    except (FileNotFoundError, ValueError) as exc:  # FeatureCacheError is a ValueError
+    except (OSError, ValueError) as exc:  # FeatureCacheError is a ValueError; OSError: --out not writable
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -660,7 +660,7 @@ def cli(argv: Sequence[str] | None = None) -> int:
     ``error:`` line and exit code 2, as in ``hgac.evaluate``; a bug still shows its traceback."""
     try:
         main(argv)
-    except (FileNotFoundError, ValueError) as exc:  # CheckpointError and FeatureCacheError are ValueErrors
+    except (OSError, ValueError) as exc:  # CheckpointError, FeatureCacheError: ValueErrors; OSError: --out not writable
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

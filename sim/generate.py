@@ -544,7 +544,7 @@ def main(argv: Iterable[str] | None = None) -> int:
         return 2
     try:
         paths = generate(config)
-    except (AssetError, ValueError, SimulationError, RuntimeError) as exc:
+    except (AssetError, ValueError, SimulationError, RuntimeError, OSError) as exc:  # OSError: --out not writable
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

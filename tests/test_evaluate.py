@@ -246,6 +246,8 @@ def test_bad_inputs_exit_cleanly(small_dataset, tmp_path, capsys):
         (["--model", "oracle", "--data", str(tmp_path / "nodata")], "does not exist"),
         (["--model", "oracle", "--data", str(tmp_path)], "not a dataset"),
         (["--model", "oracle", "--data", str(small_dataset), "--objects", "025_mug"], "not in dataset"),
+        # an --out that cannot be written (here: under a file; read-only and full disks are OSErrors too)
+        (["--model", "partial", "--data", str(small_dataset), "--out", str(text / "eval")], "notes.pt"),
     ]
     for argv, message in cases:
         assert main([*argv, "--no-progress"]) == 2, argv

@@ -388,3 +388,16 @@ def test_slim_checkpoint_round_trip_and_errors_tiny(tmp_path):
     assert payload["image_encoder"] is None
     with torch.no_grad():
         assert torch.equal(loaded(x)["completion"], noimg(x)["completion"])
+
+
+def test_a_failed_checkpoint_write_is_an_oserror_naming_the_file(tmp_path, monkeypatch):
+    """torch's zip writer reports a full disk as RuntimeError('[enforce fail at inline_container.cc...]')."""
+    model = create_model("hgacnet-cpu", seed=0, **TINY)
+
+    def full_disk(*args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(OSError, match=r"cannot write checkpoint .*best.pt \(\d+ MiB free"):
+        save_checkpoint(tmp_path / "best.pt", model, model.config.to_dict())
+    assert not list(tmp_path.iterdir())  # nothing half-written is left

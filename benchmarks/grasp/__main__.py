@@ -212,12 +212,12 @@ def main(argv=None) -> int:
         config = config_from_args(a)
     except KeyError as exc:  # an unknown --objects key: the catalog's message lists the known ones
         p.error(exc.args[0])
-    except (AssetError, ValueError) as exc:  # e.g. --threads 0, --address without --backend ray
+    except (AssetError, ValueError, OSError) as exc:  # e.g. --threads 0, --address without --backend ray
         print(f"error: {exc}", file=sys.stderr)
         return 1
     try:
         summary = run(config)
-    except (AssetError, ValueError, RuntimeError) as exc:
+    except (AssetError, ValueError, RuntimeError, OSError) as exc:  # OSError: a read-only or full --out
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
