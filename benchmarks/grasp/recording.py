@@ -4,17 +4,24 @@ Layout (entity paths are reused by every trial, so the viewer's entity count sta
 many trials a run has):
 
 * ``world``: z-up world frame, metres. ``world/camera`` (pose + pinhole of the OpenCV camera frame,
-  RDF axes) with ``rgb``, ``depth`` and ``segmentation`` images at half the camera's resolution;
-  ``world/clouds/<source>`` the partial, completed and ground-truth clouds; ``world/object``
-  the object's pose over time with its (decimated) mesh; ``world/gripper`` the hand's pose, its
-  palm and fingers; ``world/grasps/<source>_<planner>`` each condition's planned grasp.
-* ``trial/info``: a text log line per condition with the object, trial, outcome and failure mode.
-* ``plots/lift``, ``plots/opening``: object height above its start and finger opening (metres).
+  RDF axes) with ``rgb``, ``depth`` and ``segmentation`` images at half the camera's resolution (each in
+  its own 2D view; the 3D view shows the RGB image plane only, not the depth as a cloud);
+  ``world/clouds/<source>`` the partial (orange, largest points), completed (green) and ground-truth
+  (blue, smallest) clouds, each an entity of its own to toggle; ``world/object`` the object's pose over
+  time with its (decimated) mesh, set to the trial's settled pose when the trial starts;
+  ``world/gripper`` the hand's pose, its palm and fingers, parked above the scene between executions;
+  ``world/grasps/<source>_<planner>`` each condition's planned grasp, cleared when a trial starts, so a
+  condition without a grasp shows none.
+* ``trial/info``: a text log line per condition that starts with the outcome (failure mode), then the
+  condition and the trial.
+* ``plots/<condition>/lift``, ``plots/<condition>/opening``: object height above its start and finger
+  opening (metres) while that condition executes; the series are cleared at the end of each execution, so
+  a line does not run across the gap to the next one.
 
-Timelines: ``trial`` (sequence: the trial's position in the run) selects a trial;
-``replay_time`` (seconds) plays every condition of every trial back to back, each in its own
-slot of ``SLOT_SECONDS`` placed by the trial's number (so the files of a resumed run line up);
-``sim_time`` is the simulated time inside the condition.
+Timelines: ``replay_time`` (seconds, the blueprint's default) plays every condition of every trial back
+to back, each in its own slot of ``SLOT_SECONDS`` placed by the trial's number (so the files of a resumed
+run line up); ``trial`` (sequence: the trial's position in the run) selects a trial; ``sim_time`` is the
+simulated time inside the condition.
 One recording id per run (from its configuration), so the files of a resumed run
 (``recording.rrd``, ``recording.1.rrd``, ...) open together as one recording.
 """
@@ -48,27 +55,36 @@ def next_free_path(path: Path) -> Path:
     return p
 
 
+PARKED_HAND = (0.0, 0.0, 0.6)
+"""Where the hand waits between executions (world, metres): above the scene, out of the clouds' way."""
+
+
 def blueprint():
     import rerun.blueprint as rrb
 
+    images = [rrb.Spatial2DView(origin="world/camera", name=name, contents=[f"+ world/camera/{name}"])
+              for name in ("rgb", "depth", "segmentation")]
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="world", name="scene", contents=["+ world/**"]),
+            rrb.Spatial3DView(origin="world", name="scene",
+                              contents=["+ world/**", "- world/camera/depth", "- world/camera/segmentation"]),
             rrb.Vertical(
-                rrb.Spatial2DView(origin="world/camera", name="camera", contents=["+ world/camera/**"]),
+                rrb.Tabs(*images, name="camera"),
                 rrb.TimeSeriesView(origin="plots", name="lift and opening (m)"),
                 rrb.TextLogView(origin="trial", name="outcomes"),
                 row_shares=[3, 2, 2],
             ),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(state="expanded"),
+        rrb.TimePanel(state="expanded", timeline="replay_time", loop_mode="off"),
         collapse_panels=False,
     )
 
 
 _COLORS = {"partial": [255, 140, 0], "oracle": [0, 160, 255]}
 _MODEL_COLOR = [60, 200, 90]
+_RADII = {"partial": 0.0022, "oracle": 0.0008}  # the sparse partial on top, the dense truth underneath
+_MODEL_RADIUS = 0.0014
 
 
 class TrialRecorder:
@@ -90,7 +106,8 @@ class TrialRecorder:
             self.stream.send_blueprint(blueprint())
         self.gripper = gripper_config
         self.slot = 0
-        self.conditions_per_trial = max(1, len(identity.get("conditions", [])))
+        self.labels = list(identity.get("conditions", []))
+        self.conditions_per_trial = max(1, len(self.labels))
         self._object = None
         self._meshes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -141,8 +158,15 @@ class TrialRecorder:
         s.set_time("replay_time", duration=self.slot * SLOT_SECONDS)
         s.set_time("sim_time", duration=0.0)
         header = f"{record['object']} trial {record['trial']} (seed {record['seed']})"
+        for label in self.labels:  # no grasp of an earlier trial stays on screen
+            entity = "world/grasps/" + label.replace("/", "_")
+            s.log(entity, rr.Clear(recursive=False))
+            s.log(f"{entity}/axes", rr.Clear(recursive=False))
+        self._park_hand()
         if record["status"] != "ok" or trace is None:
-            s.log("trial/info", rr.TextLog(f"{header}: {record.get('error', 'no trace')}", level="ERROR"))
+            s.log("trial/info", rr.TextLog(f"crashed | {header}: {record.get('error', 'no trace')}", level="ERROR"))
+            for source in dict.fromkeys(label.split("/")[0] for label in self.labels):
+                s.log(f"world/clouds/{source}", rr.Clear(recursive=False))
             self.slot += 1
             return
         self._log_observation(trace)
@@ -151,11 +175,20 @@ class TrialRecorder:
             s.log("world/object/mesh", rr.Mesh3D(vertex_positions=v, triangle_indices=f,
                                                  albedo_factor=[200, 200, 200, 140]))
             self._object = record["object"]
+        pose = record["object_pose"]  # the settled pose every condition starts from
+        s.log("world/object", rr.Transform3D(translation=pose["position"], mat3x3=np.array(pose["rotation"])))
         for source, cloud in trace.clouds.items():
             s.log(f"world/clouds/{source}", rr.Points3D(cloud, colors=_COLORS.get(source, _MODEL_COLOR),
-                                                        radii=0.0012))
+                                                        radii=_RADII.get(source, _MODEL_RADIUS)))
         for label, result in record["conditions"].items():
-            self._log_condition(header, label, result, trace)
+            self._log_condition(header, label, result, trace, pose)
+
+    def _park_hand(self) -> None:
+        rr, s = self.rr, self.stream
+        s.log("world/gripper", rr.Transform3D(translation=PARKED_HAND, mat3x3=np.eye(3)))
+        half = self.gripper.max_opening / 2
+        s.log("world/gripper/left", rr.Transform3D(translation=[half, 0, 0]))
+        s.log("world/gripper/right", rr.Transform3D(translation=[-half, 0, 0]))
 
     def _log_observation(self, trace: TrialTrace) -> None:
         rr, s = self.rr, self.stream
@@ -176,26 +209,28 @@ class TrialRecorder:
         s.log("world/camera/depth", rr.DepthImage(depth_mm, meter=1000.0))
         s.log("world/camera/segmentation", rr.SegmentationImage(trace.segmentation[::step, ::step].astype(np.uint8)))
 
-    def _log_condition(self, header: str, label: str, result: dict, trace: TrialTrace) -> None:
+    def _log_condition(self, header: str, label: str, result: dict, trace: TrialTrace, pose: dict) -> None:
         rr, s = self.rr, self.stream
         s.set_time("replay_time", duration=self.slot * SLOT_SECONDS)
         s.set_time("sim_time", duration=0.0)
         entity = "world/grasps/" + label.replace("/", "_")
         outcome = result["failure_mode"]
         level = "INFO" if result.get("success") else "WARN"
-        s.log("trial/info", rr.TextLog(f"{header} | {label}: {outcome} "
-                                       f"{result.get('outcome', {}).get('detail', result.get('error', ''))}",
+        detail = result.get("outcome", {}).get("detail", result.get("error", ""))
+        s.log("trial/info", rr.TextLog(f"{outcome} | {label} | {header}" + (f" | {detail}" if detail else ""),
                                        level=level))
+        # every condition starts from the settled state: the object back at its pose, the hand parked
+        s.log("world/object", rr.Transform3D(translation=pose["position"], mat3x3=np.array(pose["rotation"])))
+        self._park_hand()
         grasp = result.get("grasp")
         if grasp is not None:
             s.log(entity, rr.Transform3D(translation=grasp["position"], mat3x3=np.array(grasp["rotation"])))
             s.log(f"{entity}/axes", rr.TransformAxes3D(0.04))
-        else:
-            s.log(entity, rr.Clear(recursive=True))
         motion = trace.motion.get(label)
         if motion is None or len(motion["t"]) == 0:
             self.slot += 1
             return
+        plots = "plots/" + label.replace("/", "_")
         start = self.slot * SLOT_SECONDS
         z0 = float(motion["object_pos"][0, 2])
         t0 = float(motion["t"][0])
@@ -212,6 +247,10 @@ class TrialRecorder:
             s.log("world/gripper/right", rr.Transform3D(translation=[-half, 0, 0]))
             s.log("world/object", rr.Transform3D(translation=motion["object_pos"][k],
                                                  quaternion=rr.Quaternion(xyzw=[oq[1], oq[2], oq[3], oq[0]])))
-            s.log("plots/lift", rr.Scalars(float(motion["object_pos"][k, 2]) - z0))
-            s.log("plots/opening", rr.Scalars(2 * half))
+            s.log(f"{plots}/lift", rr.Scalars(float(motion["object_pos"][k, 2]) - z0))
+            s.log(f"{plots}/opening", rr.Scalars(2 * half))
+        s.set_time("replay_time", duration=start + t + 1e-3)
+        for series in ("lift", "opening"):  # the line ends with the execution
+            s.log(f"{plots}/{series}", rr.Clear(recursive=False))
+        self._park_hand()
         self.slot += 1
