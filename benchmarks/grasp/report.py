@@ -77,6 +77,14 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> dict:
         sel = [r for r in records if r.get("upright") is upright]
         if sel:
             groups[name] = sel
+    if any("feasibility" in r for r in records):  # trials some grasp of this gripper could win (sim.feasibility)
+        groups["feasible trials"] = [r for r in records if (r.get("feasibility") or {}).get("feasible")]
+    for key in config.objects:
+        rows = [r for r in records if r["object"] == key and "feasibility" in r]
+        if rows:
+            by_object[key]["feasibility"] = {
+                "n": len(rows), "feasible": sum(bool(r["feasibility"]["feasible"]) for r in rows),
+                "reasons": dict(sorted(Counter(r["feasibility"]["reason"] for r in rows).items()))}
     overall = {g: {lab: _rate(condition_rows(rows, lab)) for lab in labels} for g, rows in groups.items()}
     gaps, gap_cis = {}, {}
     if config.model is not None:
@@ -89,9 +97,16 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> dict:
                                                            [r["object"] for r in rows])
                                     for g, rows in groups.items()}
     paired = paired_comparisons(records, labels)
+    retention = {}
+    for c in config.conditions:  # P(success | the oracle succeeded with the same planner)
+        won = [r for r in records if r["status"] == "ok"
+               and (r["conditions"].get(f"oracle/{c.planner}") or {}).get("success")]
+        if won and f"oracle/{c.planner}" in labels:
+            retention[c.label] = _rate(condition_rows(won, c.label))
     return {"conditions": labels, "model": config.model, "checkpoint": config.checkpoint,
             "objects": by_object, "overall": overall, "gap_closed": gaps, "gap_closed_ci95": gap_cis,
-            "paired": paired, "headline": headline(config, overall, paired), "timings": timing_summary(records, labels),
+            "paired": paired, "headline": headline(config, overall, paired), "retention": retention,
+            "timings": timing_summary(records, labels),
             "n_trials": len(records), "crashed_setups": sum(r["status"] != "ok" for r in records)}
 
 
@@ -234,6 +249,20 @@ def markdown(summary: dict) -> str:
         for planner, g in summary["gap_closed"].items():
             cis = summary.get("gap_closed_ci95", {}).get(planner, {})
             lines.append(f"* {planner}: " + ", ".join(f"{k} {gap_text(v, cis.get(k))}" for k, v in g.items()))
+    unreachable = {k: o["feasibility"] for k, o in summary["objects"].items()
+                   if "feasibility" in o and o["feasibility"]["feasible"] == 0}
+    if any("feasibility" in o for o in summary["objects"].values()):
+        from sim.feasibility import REASONS
+
+        n_feasible = sum(o["feasibility"]["feasible"] for o in summary["objects"].values() if "feasibility" in o)
+        lines += ["", f"Feasible trials (some grasp of this gripper passes the geometric checks on the true mesh at "
+                  f"the settled pose, `sim/feasibility.py`): {n_feasible} of {summary['n_trials']}."]
+        for key, f in unreachable.items():
+            why = ", ".join(f"{REASONS[r]} ({n})" for r, n in f["reasons"].items())
+            lines.append(f"* out of reach in all {f['n']} trials: `{key}`: {why}")
+    if summary.get("retention"):
+        lines += ["", "Retention, P(success | the oracle succeeded with the same planner): " + ", ".join(
+            f"`{lab}` {_pct(r)}" for lab, r in summary["retention"].items())]
     if summary.get("headline"):
         lines += ["", "Does the completion pay off? (completion minus baseline, paired on the same trials):", ""]
         for h in summary["headline"]:

@@ -117,8 +117,14 @@ class TrialRunner:
                                    "rotation": obs.T_world_object[:3, :3].tolist()},
                       camera={"distance": setup.view.camera.distance, "azimuth_deg": setup.view.camera.azimuth_deg,
                               "elevation_deg": setup.view.camera.elevation_deg})
+        from sim.feasibility import grasp_feasibility
+
+        t_feasible = time.perf_counter()  # from the true mesh at the settled pose: what no planner here sees
+        asset = world.scene.target_asset
+        record["feasibility"] = grasp_feasibility(asset.surface_vertices, asset.surface_faces, obs.T_world_object,
+                                                  self.config.trial.gripper, seed=index).to_dict()
         record["timings"] = {"setup_s": setup.setup_seconds, "render_s": setup.render_seconds,
-                             "settle_s": setup.settle_seconds}
+                             "settle_s": setup.settle_seconds, "feasibility_s": time.perf_counter() - t_feasible}
         trace = None
         if record_motion:
             trace = TrialTrace(obs.rgb, obs.depth, obs.segmentation, obs.K_depth, obs.T_world_camera,
