@@ -1,9 +1,11 @@
 """``python -m sim.visualize``: pictures of generated data.
 
-    python -m sim.visualize montage --data DIR --out montage.png [--samples 6] [--seed 0]
+    python -m sim.visualize montage --data DIR --out montage.png [--samples 6] [--seed 0] [--split all|train|test]
+        [--checkpoints A.pt B.pt ...]
 
-A montage row per sample: the RGB image, the partial cloud and the complete cloud, both
-clouds drawn from the sample's camera azimuth so they compare with the image.
+A montage row per sample: the RGB image, the partial cloud, each ``--checkpoints`` model's completion of it
+(titled with the model and its CD in mm^2 and F-Score at 5 mm against the ground truth) and the complete
+cloud, every cloud drawn from the sample's camera azimuth so they compare with the image.
 """
 
 from __future__ import annotations
@@ -26,10 +28,12 @@ def _scatter(ax, points: np.ndarray, azimuth_deg: float, elevation_deg: float, l
     ax.set_title(title, fontsize=8)
 
 
-def montage(data: Path, out: Path, n_samples: int = 6, seed: int = 0) -> Path:
+def montage(data: Path, out: Path, n_samples: int = 6, seed: int = 0, checkpoints=(), split: str = "all") -> Path:
     """Write a PNG montage of ``n_samples`` samples of dataset ``data`` (or all of them, when it has fewer).
 
-    One sample per object first (objects drawn at random), then further samples object by object.
+    One sample per object first (objects drawn at random), then further samples object by object, from
+    ``split``. ``checkpoints``: models whose completions get a column each (``hgac.Completer``; the samples'
+    world-frame clouds go in as the shipped models were trained).
     """
     out = Path(out)
     if out.suffix.lower() != ".png":
@@ -41,9 +45,12 @@ def montage(data: Path, out: Path, n_samples: int = 6, seed: int = 0) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from hgac.completer import Completer
     from hgac.data import YCBCompleteDataset, load_sample
+    from hgac.metrics import completion_metrics
 
-    ds = YCBCompleteDataset(data, split="all")
+    completers = [Completer.from_checkpoint(c) for c in checkpoints]
+    ds = YCBCompleteDataset(data, split=split)
     if len(ds) == 0:
         raise ValueError(f"dataset {data} has no samples")
     rng = np.random.default_rng(seed)
@@ -63,7 +70,8 @@ def montage(data: Path, out: Path, n_samples: int = 6, seed: int = 0) -> Path:
             if remaining[k] and len(files) < n_samples:
                 files.append(remaining[k].pop(int(rng.integers(len(remaining[k])))))
 
-    fig = plt.figure(figsize=(7.5, 2.5 * len(files)), dpi=110)
+    cols = 3 + len(completers)
+    fig = plt.figure(figsize=(2.5 * cols, 2.5 * len(files)), dpi=110)
     for row, f in enumerate(files):
         s = load_sample(f)
         complete, partial = s["complete"], s["partial"][: int(s["partial_unique"])]
@@ -71,15 +79,23 @@ def montage(data: Path, out: Path, n_samples: int = 6, seed: int = 0) -> Path:
         half = np.abs(complete - centre).max() * 1.05
         limits = [(c - half, c + half) for c in centre]
         az, el = float(s["camera_azimuth_deg"]), float(s["camera_elevation_deg"])
-        ax = fig.add_subplot(len(files), 3, 3 * row + 1)
+        ax = fig.add_subplot(len(files), cols, cols * row + 1)
         ax.imshow(s["rgb"])
         occ = str(s["occluder"]) or "none"
         ax.set_title(f"{s['object_key']} #{int(s['sample_index'])}\noccluder: {occ}, "
                      f"{float(s['occlusion_ratio']):.0%} hidden", fontsize=8)
         ax.set_axis_off()
-        _scatter(fig.add_subplot(len(files), 3, 3 * row + 2, projection="3d"), partial, az, el, limits,
-                 f"partial ({len(partial)} unique pts)", "tab:orange")
-        _scatter(fig.add_subplot(len(files), 3, 3 * row + 3, projection="3d"), complete, az, el, limits,
+        def score(cloud, truth=complete):
+            m = completion_metrics(np.asarray(cloud, dtype=np.float64), truth.astype(np.float64))
+            return f"CD {float(m['cd_mm2']):.0f} mm$^2$, F@5mm {float(m['fscore@5mm']):.2f}"
+
+        _scatter(fig.add_subplot(len(files), cols, cols * row + 2, projection="3d"), partial, az, el, limits,
+                 f"partial ({len(partial)} pts)\n{score(partial)}", "tab:orange")
+        for j, c in enumerate(completers):
+            done = c(partial, s["rgb"] if c.uses_image else None)  # the observed points, without the padding
+            _scatter(fig.add_subplot(len(files), cols, cols * row + 3 + j, projection="3d"), done, az, el, limits,
+                     f"{c.model_name}\n{score(done)}", "tab:green")
+        _scatter(fig.add_subplot(len(files), cols, cols * row + cols, projection="3d"), complete, az, el, limits,
                  "complete (ground truth)", "tab:blue")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -97,10 +113,13 @@ def main(argv=None) -> int:
     m.add_argument("--out", type=Path, required=True)
     m.add_argument("--samples", type=int, default=6)
     m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--split", choices=("all", "train", "test"), default="all")
+    m.add_argument("--checkpoints", type=Path, nargs="*", default=[],
+                   help="completion checkpoints: one column of completions each")
     a = p.parse_args(argv)
     try:
-        out = montage(a.data, a.out, a.samples, a.seed)
-    except (FileNotFoundError, ValueError) as exc:
+        out = montage(a.data, a.out, a.samples, a.seed, a.checkpoints, a.split)
+    except (OSError, ValueError) as exc:  # CheckpointError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(out)

@@ -60,7 +60,8 @@ def test_summary_reports_feasible_trials_retention_and_out_of_reach_objects():
                 "conditions": {f"{s}/antipodal": {"success": ok[j], "failure_mode": "x"}
                                for j, s in enumerate(("partial", "tiny", "oracle"))}}
 
-    records = [rec("box", 0, (False, True, True), True, "feasible"), rec("box", 1, (True, False, True), True, "feasible"),
+    records = [rec("box", 0, (False, True, True), True, "feasible"),
+               rec("box", 1, (True, False, True), True, "feasible"),
                rec("plate", 0, (False, False, False), False, "table_blocks"),
                rec("plate", 1, (False, False, False), False, "table_blocks")]
     summary = summarize(config, records)

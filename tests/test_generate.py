@@ -205,6 +205,15 @@ def test_montage_draws_the_rows_asked_for_and_refuses_bad_input(reference, tmp_p
     for asked, rows in ((1, 1), (4, 4), (100, 10)):  # 2 objects x 5 samples: more rows than objects, then all
         out = montage(reference, tmp_path / f"m{asked}.png", n_samples=asked)
         assert Image.open(out).size[1] == pytest.approx(rows * row_px, abs=2)
+    # a completion column per checkpoint (the shipped no-image model needs no image encoder: quick)
+    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
+
+    wide = montage(reference, tmp_path / "models.png", n_samples=1,
+                   checkpoints=[SHIPPED_MODELS_DIR / "hgacnet-no-image-cpu.pt"])
+    assert Image.open(wide).size[0] == pytest.approx(4 * row_px, abs=2)
+    assert main(["montage", "--data", str(reference), "--out", str(tmp_path / "x.png"), "--checkpoints",
+                 str(tmp_path / "missing.pt")]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
     assert main(["montage", "--data", str(reference), "--out", str(tmp_path / "m"), "--samples", "2"]) == 2
     assert "must end in .png" in capsys.readouterr().err and not (tmp_path / "m.png").exists()
     assert main(["montage", "--data", str(reference), "--out", str(tmp_path / "z.png"), "--samples", "0"]) == 2

@@ -31,7 +31,8 @@ class SpyStream:
 
 
 def _trace(labels):
-    motion = {lab: {"t": np.linspace(0, 1, 5), "hand_pos": np.zeros((5, 3)), "hand_quat_wxyz": np.tile([1, 0, 0, 0], (5, 1)),
+    motion = {lab: {"t": np.linspace(0, 1, 5), "hand_pos": np.zeros((5, 3)),
+                    "hand_quat_wxyz": np.tile([1, 0, 0, 0], (5, 1)),
                     "opening": np.full(5, 0.05), "object_pos": np.tile([0.01, 0.02, 0.03], (5, 1)),
                     "object_quat_wxyz": np.tile([1, 0, 0, 0], (5, 1))} for lab in labels}
     return TrialTrace(rgb=np.zeros((8, 8, 3), np.uint8), depth=np.ones((8, 8)), segmentation=np.zeros((8, 8), np.int32),
@@ -60,7 +61,8 @@ def test_each_trial_starts_from_its_own_state_and_shows_only_its_grasps(monkeypa
     start = 2 * SLOT_SECONDS  # trial 1's first slot
     # the object is placed at the trial's settled pose when the trial starts (not left where trial 0 lifted it)
     poses = spy.at("world/object", rr.Transform3D, start)
-    assert poses and np.allclose(poses[-1].translation.as_arrow_array().to_pylist()[0], second["object_pose"]["position"])
+    settled = second["object_pose"]["position"]
+    assert poses and np.allclose(poses[-1].translation.as_arrow_array().to_pylist()[0], settled)
     # every grasp of trial 0 is cleared then; a condition without a grasp logs no axes at all
     assert spy.at("world/grasps/oracle_antipodal/axes", rr.Clear, start)
     assert spy.at("world/grasps/oracle_antipodal/axes", rr.TransformAxes3D, 1 * SLOT_SECONDS)
