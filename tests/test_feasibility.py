@@ -71,3 +71,18 @@ def test_summary_reports_feasible_trials_retention_and_out_of_reach_objects():
     assert summary["objects"]["plate"]["feasibility"] == {"n": 2, "feasible": 0, "reasons": {"table_blocks": 2}}
     text = markdown(summary)
     assert "out of reach in all 2 trials: `plate`" in text and REASONS["table_blocks"] in text
+
+
+def test_headline_plot_is_written(tmp_path):
+    from PIL import Image
+
+    from benchmarks.grasp.report import plot_headline
+
+    rate = {"n": 4, "successes": 2, "rate": 0.5, "ci95": [0.15, 0.85], "failure_modes": {}}
+    labels = ["partial/antipodal", "tiny/antipodal", "oracle/antipodal"]
+    summary = {"conditions": labels, "model": "tiny",
+               "overall": {"all": dict.fromkeys(labels, rate), "feasible trials": dict.fromkeys(labels, rate)},
+               "gap_closed": {"antipodal": {"all": 0.5, "feasible trials": 0.4}},
+               "gap_closed_ci95": {"antipodal": {"all": {"ci95": [0.1, 0.9]}, "feasible trials": {"ci95": [0.0, 0.8]}}}}
+    plot_headline(summary, tmp_path / "headline.png")
+    assert Image.open(tmp_path / "headline.png").size[0] > 1000

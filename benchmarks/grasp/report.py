@@ -318,6 +318,7 @@ def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
     with atomic_write(out / "summary.md", "w") as fh:
         fh.write(markdown(summary))
     plot_success(summary, out / "success_per_object.png")
+    plot_headline(summary, out / "headline.png")
     if config.model is not None:
         plot_completion_vs_success(config, records, out / "completion_vs_success.png")
     return summary
@@ -348,6 +349,59 @@ def plot_success(summary: dict, path: Path) -> None:
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("grasp success (95% CI)")
     ax.legend(fontsize=8, ncol=min(4, len(labels)), loc="upper center", bbox_to_anchor=(0.5, 1.15))
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def plot_headline(summary: dict, path: Path) -> None:
+    """One figure: success per condition with 95% intervals over all and over feasible trials (left), and gap
+    closed per planner with its bootstrap interval (right, when a completion model ran)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = summary["conditions"]
+    groups = [g for g in ("all", "feasible trials") if g in summary["overall"]]
+    gaps = summary.get("gap_closed") or {}
+    fig, axes = plt.subplots(1, 2 if gaps else 1, figsize=(10 if gaps else 6.5, 3.8),
+                             gridspec_kw={"width_ratios": [3, 1.4]} if gaps else None, squeeze=False)
+    ax = axes[0, 0]
+    width = 0.8 / len(groups)
+    x = np.arange(len(labels))
+    for j, g in enumerate(groups):
+        rates = [summary["overall"][g][lab] for lab in labels]
+        r = np.array([q["rate"] for q in rates])
+        lo, hi = np.array([q["ci95"][0] for q in rates]), np.array([q["ci95"][1] for q in rates])
+        n = rates[0]["n"]
+        ax.bar(x + (j - (len(groups) - 1) / 2) * width, r, width, label=f"{g} ({n} trials)",
+               yerr=np.clip(np.stack([r - lo, hi - r]), 0, None), capsize=3, error_kw={"lw": 0.8})
+    ax.set_xticks(x, labels, rotation=20, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("grasp success (95% Wilson CI)")
+    ax.legend(fontsize=8, loc="upper left")
+    if gaps:
+        ax = axes[0, 1]
+        cis = summary.get("gap_closed_ci95") or {}
+        names, vals, err = [], [], []
+        for planner, by_group in gaps.items():
+            for g in groups:
+                v = by_group.get(g)
+                ci = (cis.get(planner) or {}).get(g, {}).get("ci95", [float("nan")] * 2)
+                names.append(f"{planner}\n{g}")
+                vals.append(v if v is not None else float("nan"))
+                err.append([v - ci[0], ci[1] - v] if v is not None and np.isfinite(ci).all() else [0, 0])
+        xs = np.arange(len(names))
+        ax.bar(xs, np.nan_to_num(vals), 0.6, color="tab:green", yerr=np.array(err).T, capsize=3)
+        ax.axhline(0, color="k", lw=0.6)
+        ax.axhline(1, color="k", lw=0.6, ls=":")
+        ax.set_xticks(xs, names, fontsize=7)
+        ax.set_ylabel("gap closed (95% bootstrap CI)")
+        ax.set_title(f"{summary.get('model')}: 0 = no better than partial, 1 = oracle", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.png")
