@@ -401,3 +401,17 @@ def test_a_failed_checkpoint_write_is_an_oserror_naming_the_file(tmp_path, monke
     with pytest.raises(OSError, match=r"cannot write checkpoint .*best.pt \(\d+ MiB free"):
         save_checkpoint(tmp_path / "best.pt", model, model.config.to_dict())
     assert not list(tmp_path.iterdir())  # nothing half-written is left
+
+
+def test_learning_curves_plot_reads_metrics_and_names_a_bad_run(tmp_path, capsys):
+    from benchmarks.learning_curves import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [{"kind": "train", "epoch": s // 4, "step": s + 1, "loss": 1.0 / (s + 1), "cd": 0.1 / (s + 1)}
+            for s in range(12)] + [{"kind": "val", "epoch": e, "step": 4 * (e + 1), "cd_mm2": 500.0 - 50 * e}
+                                   for e in range(3)]
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    assert main([str(run), "--out", str(tmp_path / "c.png")]) == 0 and (tmp_path / "c.png").stat().st_size > 0
+    assert main([str(tmp_path), "--out", str(tmp_path / "d.png")]) == 2
+    assert "no metrics.jsonl" in capsys.readouterr().err
