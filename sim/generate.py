@@ -37,7 +37,7 @@ from hgac.io import atomic_write, config_identity, folder_lock
 from sim.noise import DepthNoiseConfig
 from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, preflight, ray_map_shards, shards_of
 from sim.physics import PhysicsConfig
-from sim.views import SAMPLER_VERSION, ViewDistribution
+from sim.views import SAMPLER_VERSION, ViewDistribution, ycb_occluder_pool
 
 POOL_RUN = 8
 """Samples per task of the local process pool (one object's, in index order): long enough for the
@@ -125,10 +125,7 @@ class SampleTask:
 
 def occluder_pool(config: GenerateConfig, class_index: int, keys: Sequence[str]) -> tuple[str, ...]:
     """YCB occluders of one object's scene, drawn from the seed (not from which objects are generated)."""
-    rng = np.random.default_rng([config.seed, class_index, 1_000_003])
-    others = [k for k in keys if k != keys[class_index]]
-    n = min(config.n_ycb_occluders, len(others))
-    return tuple(others[i] for i in sorted(rng.choice(len(others), size=n, replace=False))) if n else ()
+    return ycb_occluder_pool(config.seed, class_index, keys, config.n_ycb_occluders)
 
 
 def sample_path(out: Path, key: str, index: int) -> Path:

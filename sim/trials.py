@@ -23,7 +23,7 @@ from sim.gripper import GripperConfig
 from sim.noise import DepthNoiseConfig
 from sim.physics import PhysicsConfig
 from sim.planning.grasp import Grasp
-from sim.views import View, ViewDistribution
+from sim.views import View, ViewDistribution, ycb_occluder_pool
 
 if TYPE_CHECKING:
     from sim.scene import Scene
@@ -48,6 +48,10 @@ class TrialConfig:
     random orientation. Random drops mostly leave boxes lying flat, which an 8 cm gripper cannot grasp at all;
     upright drops are the poses a person sets objects down in. Each trial records which it drew."""
     view: ViewDistribution = field(default_factory=lambda: ViewDistribution(occluder_probability=0.0))
+    n_ycb_occluders: int = 0
+    """Other YCB objects compiled into each object's scene as possible occluders (drawn as ``sim.generate``
+    draws them: :func:`sim.views.ycb_occluder_pool`); the view distribution picks one of them instead of a
+    box or cylinder with probability ``view.ycb_occluder_fraction``."""
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     gripper: GripperConfig = field(default_factory=GripperConfig)
@@ -58,6 +62,8 @@ class TrialConfig:
             raise ValueError(f"depth_noise must be none or realsense, got {self.depth_noise!r}")
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if self.n_ycb_occluders < 0:
+            raise ValueError(f"n_ycb_occluders must be >= 0, got {self.n_ycb_occluders}")
         if not 0.0 <= self.upright_probability <= 1.0:
             raise ValueError(f"upright_probability must be in [0, 1], got {self.upright_probability}")
 
@@ -124,7 +130,9 @@ class TrialWorld:
 
         self.key, self.config = key, config
         self.class_index = load_catalog().index(key)
-        self.scene = Scene(SceneConfig(key, physics=config.physics, gripper=config.gripper,
+        self.occluders = trial_occluders(config, key)
+        self.scene = Scene(SceneConfig(key, occluder_objects=self.occluders, physics=config.physics,
+                                       gripper=config.gripper,
                                        camera_fovy_deg=config.camera_fovy_deg,
                                        max_image_size=max(config.camera_height, config.camera_width)))
         size = (config.camera_height, config.camera_width)
@@ -201,6 +209,14 @@ class TrialWorld:
         scene = self.scene if scene is None else scene
         scene.set_state(setup.state)
         return execute_grasp(scene, grasp, execution or self.config.execution, callback)
+
+
+def trial_occluders(config: TrialConfig, key: str) -> tuple[str, ...]:
+    """The YCB objects in ``key``'s trial scene as possible occluders (``config.n_ycb_occluders`` of them)."""
+    from sim.assets import load_catalog
+
+    catalog = load_catalog()
+    return ycb_occluder_pool(config.seed, catalog.index(key), catalog.keys, config.n_ycb_occluders)
 
 
 def with_occluders(config: TrialConfig, probability: float) -> TrialConfig:

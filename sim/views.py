@@ -45,6 +45,16 @@ class ViewDistribution:
     configurations replay as they were drawn)."""
 
 
+def ycb_occluder_pool(seed: int, class_index: int, keys: list[str] | tuple[str, ...], n: int) -> tuple[str, ...]:
+    """The ``n`` other YCB objects compiled into the scene of object ``keys[class_index]`` as possible occluders,
+    drawn from ``seed`` and the object's class index alone (not from which other objects a run uses), in
+    catalog order. Data generation and grasp trials draw their pools alike."""
+    rng = np.random.default_rng([seed, class_index, 1_000_003])
+    others = [k for k in keys if k != keys[class_index]]
+    n = min(n, len(others))
+    return tuple(others[i] for i in sorted(rng.choice(len(others), size=n, replace=False))) if n else ()
+
+
 SAMPLER_VERSION = 2
 """Revision of :func:`sample_view`'s algorithm: bumped when the same seed and :class:`ViewDistribution`
 give other views. 2 added ``search_downscale`` (its default, 1, draws the views of version 1)."""

@@ -87,8 +87,10 @@ def run(config: BenchmarkConfig) -> dict:
     from benchmarks.grasp.report import write_outputs
     from benchmarks.grasp.sources import check_checkpoint
     from sim.assets import require_installed
+    from sim.trials import trial_occluders
 
-    require_installed(config.objects)
+    require_installed(sorted({*config.objects, *(k for key in config.objects
+                                                  for k in trial_occluders(config.trial, key))}))
     from sim.parallel import preflight
 
     preflight(config.backend)  # before run.json: a wrong --address leaves nothing behind

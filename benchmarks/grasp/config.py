@@ -110,7 +110,8 @@ def protocol_settings(name: str) -> dict:
     """Objects, trials and trial settings of a named protocol.
 
     * ``full``: all 21 objects (18 known, 3 unknown), 20 trials each, an occluder in front of the
-      object half of the time (a box or a cylinder) and RealSense-like depth noise, as in the training data.
+      object half of the time (a box, a cylinder or one of two other YCB objects, as ``sim.generate``
+      draws them) and RealSense-like depth noise, as in the training data.
     * ``default``: the full protocol's objects and settings with 2 trials each; its trials are the first two
       of every object in ``full`` (a trial is seeded by seed, object and index), so its headline estimates
       the full protocol's, with a wider interval. About 3 minutes on 2 CPU cores.
@@ -126,5 +127,5 @@ def protocol_settings(name: str) -> dict:
 
         view = replace(ViewDistribution(), occluder_probability=0.5)
         return {"objects": load_catalog().keys, "trials_per_object": 20 if name == "full" else 2,
-                "trial": TrialConfig(depth_noise="realsense", view=view)}
+                "trial": TrialConfig(depth_noise="realsense", view=view, n_ycb_occluders=2)}
     raise ValueError(f"unknown protocol {name!r}; choose from {', '.join(PROTOCOLS)}")
