@@ -276,13 +276,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
-    from hgac.train import build_model, model_config_for
+    from hgac.models import create_model, model_config_for  # the trainer builds its model the same way
 
     args = build_parser().parse_args(argv)
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     config = model_config_for(args.config, args.model_overrides, args.image_weights)
-    model = build_model(config, args.seed)
+    model = create_model(config, seed=args.seed)
     if model.image_encoder is None:
         raise ValueError(f"config {args.config!r} has no image branch (use_image=False): nothing to cache")
     out = args.out if args.out is not None else Path(args.data) / "image_features"

@@ -61,7 +61,7 @@ from hgac.environment import warn_if_different
 from hgac.features import CachedImageFeatures
 from hgac.io import atomic_write
 from hgac.losses import total_loss
-from hgac.models import HGACNetConfig, create_model, resample_partial, resolve_config
+from hgac.models import create_model, model_config_for, resample_partial
 from hgac.normalize import partial_frame
 from hgac.ops import chamfer_distance
 from hgac.precision import PRECISIONS, autocast, outputs_to_float32
@@ -72,14 +72,12 @@ __all__ = [
     "TRAJECTORY_FIELDS",
     "RunSummary",
     "TrainConfig",
-    "build_model",
     "build_parser",
     "config_from_args",
     "data_fingerprint",
     "epoch_batches",
     "evaluate",
     "main",
-    "model_config_for",
     "read_metrics",
     "train",
 ]
@@ -238,20 +236,6 @@ def config_from_args(argv: Sequence[str] | None = None) -> TrainConfig:
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def model_config_for(name: str, overrides: dict[str, Any] | None = None,
-                     image_weights: str | Path | None = None) -> HGACNetConfig:
-    """The model config of a run: a named config, field overrides, and the image-encoder weights file."""
-    overrides = dict(overrides or {})
-    if image_weights is not None:
-        overrides["image_weights_path"] = str(image_weights)
-    return resolve_config(name, **overrides)
-
-
-def build_model(config: HGACNetConfig, seed: int) -> nn.Module:
-    """``create_model(config, seed=seed)``: the seed fixes every initial weight (a random frozen Swin's too)."""
-    return create_model(config, seed=seed)
-
-
 def data_fingerprint(dataset: YCBCompleteDataset) -> str:
     """sha256 of the dataset's ``dataset.json`` and the sorted relative paths of the dataset's files."""
     h = hashlib.sha256((dataset.root / "dataset.json").read_bytes())
@@ -398,7 +382,8 @@ class _Run:
             raise ValueError(f"no training samples for {name} in {cfg.data}")
         self.data_fingerprint = data_fingerprint(self.train_set)
         self.cached = cfg.image_features is not None
-        self.model = build_model(self.model_config, cfg.seed).to(self.device)
+        # the seed fixes every initial weight (a random frozen Swin's too, CPU-independently)
+        self.model = create_model(self.model_config, seed=cfg.seed).to(self.device)
         train_data: Dataset = self.train_set
         val_data: Dataset = self.val_set
         if self.cached:

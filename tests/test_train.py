@@ -28,7 +28,7 @@ from hgac.checkpoint import (
     save_checkpoint,
 )
 from hgac.data import YCBCompleteDataset
-from hgac.models import create_model
+from hgac.models import create_model, model_config_for
 from hgac.models.portable_init import PORTABLE_INIT_VERSION
 from hgac.normalize import partial_frame
 from hgac.ops import chamfer_distance, farthest_point_sample, gather_points
@@ -40,7 +40,6 @@ from hgac.train import (
     epoch_batches,
     evaluate,
     main,
-    model_config_for,
     read_metrics,
     train,
 )

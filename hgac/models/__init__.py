@@ -9,7 +9,7 @@
 
 from .config import HGACNetConfig, get_config, list_configs, register_config
 from .decoder import AttentionDecoder, DecoderBranch
-from .factory import create_model, list_models, resolve_config
+from .factory import create_model, list_models, model_config_for, resolve_config
 from .hga_encoder import GraphAttentionDownsampling, GraphDescriptor, HGAEncoder, PositionalEncoding, SharedMLP
 from .hgacnet import CompletionModel, HGACNet, resample_partial
 from .image_encoder import RandomImageEncoderWarning, SwinImageEncoder
@@ -38,6 +38,7 @@ __all__ = [
     "get_config",
     "list_configs",
     "list_models",
+    "model_config_for",
     "register_config",
     "resample_partial",
     "resolve_config",

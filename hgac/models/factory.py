@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -11,7 +12,7 @@ from .config import HGACNetConfig, get_config, list_configs
 from .hgacnet import HGACNet
 from .xmfnet import XMFNet
 
-__all__ = ["create_model", "list_models", "resolve_config"]
+__all__ = ["create_model", "list_models", "model_config_for", "resolve_config"]
 
 _ARCH_CLASSES: dict[str, type[nn.Module]] = {"hgacnet": HGACNet, "xmfnet": XMFNet}
 
@@ -32,6 +33,16 @@ def resolve_config(name_or_config: str | HGACNetConfig | dict[str, Any], **overr
     else:
         raise ValueError(f"expected a model name, HGACNetConfig or config dict, got {type(name_or_config).__name__}")
     return config.replace(**overrides) if overrides else config
+
+
+def model_config_for(name: str, overrides: dict[str, Any] | None = None,
+                     image_weights: str | Path | None = None) -> HGACNetConfig:
+    """The model config of a training run or feature cache: a named config, field overrides, and the
+    image-encoder weights file (``image_weights_path``)."""
+    overrides = dict(overrides or {})
+    if image_weights is not None:
+        overrides["image_weights_path"] = str(image_weights)
+    return resolve_config(name, **overrides)
 
 
 def create_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int | None = None, *,
