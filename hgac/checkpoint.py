@@ -161,6 +161,10 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     """Load and validate a checkpoint file's dict (does not build the model)."""
     path = Path(path)
     if not path.is_file():
+        if path.is_dir():  # a run folder: say which file in it is meant
+            found = [p.name for p in (path / "best.pt", path / "last.pt") if p.is_file()]
+            raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file"
+                                  + (f"; it holds {' and '.join(found)}: pass {path / found[0]}" if found else ""))
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=False)

@@ -495,7 +495,7 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
     p = argparse.ArgumentParser(prog="python -m sim.generate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="dataset folder (created; resumed if it exists)")
-    p.add_argument("--objects", nargs="*", default=[], help="catalog keys (default: all 21 YCB-Video objects)")
+    p.add_argument("--objects", nargs="+", default=[], help="catalog keys (default: all 21 YCB-Video objects)")
     p.add_argument("--samples-per-object", type=int, default=d.samples_per_object)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--workers", type=int, default=d.workers,

@@ -209,3 +209,10 @@ def test_checkpoint_of_a_hub_pretrained_config_loads_offline(tmp_path, model):
     assert payload["model_config"]["image_pretrained"] == "hub"
     x, rgb = object_cloud(), crop()
     np.testing.assert_array_equal(Completer(loaded)(x, rgb), Completer(model)(x, rgb))
+
+
+def test_a_run_folder_given_as_checkpoint_names_its_best_pt(tmp_path, model):
+    run = tmp_path / "run"
+    save_checkpoint(run / "best.pt", model, model.config.to_dict(), model_name="tiny")
+    with pytest.raises(CheckpointError, match=r"is a folder.*pass .*best.pt"):
+        Completer.from_checkpoint(run)
