@@ -44,7 +44,9 @@ from hgac.precision import PRECISIONS
 
 __all__ = ["BASELINES", "EvaluateConfig", "evaluate", "format_table", "main", "write_outputs"]
 
-BASELINES = ("partial", "oracle")
+BASELINES = ("partial", "oracle", "resample")
+"""``resample`` (the ceiling: the true surface sampled again) needs the meshes, which hgac does not read:
+``python -m sim.ceiling`` runs it, passing its predictor to :func:`evaluate`."""
 FRAMES = ("auto", "world", "camera")
 RESULTS_FORMAT = "hgac-evaluation"
 RESULTS_VERSION = 1
@@ -225,9 +227,12 @@ def _aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------- main API
-def evaluate(config: EvaluateConfig, command: str | None = None) -> dict[str, Any]:
+def evaluate(config: EvaluateConfig, command: str | None = None,
+             predictor: tuple[Predictor, dict[str, Any]] | None = None) -> dict[str, Any]:
     """Run one evaluation; returns the ``metrics.json`` dict (and writes the files when ``config.out`` is set).
-    ``command``: the command line to record in the provenance (the CLI passes its own).
+    ``command``: the command line to record in the provenance (the CLI passes its own). ``predictor``:
+    ``(predict(batch) -> completion [B, n, 3] in the batch's frame, provenance dict)`` of a baseline that
+    lives outside hgac (``resample``: :mod:`sim.ceiling`).
 
     Raises:
         hgac.checkpoint.CheckpointError: missing / unreadable / foreign checkpoint (a ``ValueError``).
@@ -247,7 +252,13 @@ def evaluate(config: EvaluateConfig, command: str | None = None) -> dict[str, An
         from hgac.checkpoint import CheckpointError
 
         raise CheckpointError(f"checkpoint not found: {config.checkpoint}")
-    predict, model_info, trained_frame = _load_predictor(config)
+    if predictor is not None:
+        (predict, model_info), trained_frame = predictor, None
+    elif config.model == "resample":
+        raise ValueError("--model resample samples the object meshes again, which hgac does not read: run "
+                         "`python -m sim.ceiling --data DATA [--split test] [--out DIR]`")
+    else:
+        predict, model_info, trained_frame = _load_predictor(config)
     frame = config.frame if config.frame != "auto" else (trained_frame or "world")
     dataset = YCBCompleteDataset(config.data, split=config.split, objects=config.objects, frame=frame)
     splits = {o["key"]: o["split"] for o in dataset.info["objects"]}

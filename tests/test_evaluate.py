@@ -276,3 +276,22 @@ def test_model_label_names_the_overrides_of_a_run():
     assert _model_label("hgacnet-cpu", {"train_config": {"model_overrides": {}}}) == "hgacnet-cpu"
     label = _model_label("hgacnet-cpu", {"train_config": {"model_overrides": {"use_local": False, "k": 8}}})
     assert label == "hgacnet-cpu + k=8, use_local=False"
+
+
+def test_resample_ceiling_scores_a_perfect_completion_below_one(small_dataset, tmp_path, capsys):
+    """The true surface drawn again scores near, but not at, the ideal: the ceiling models are read against."""
+    import json
+
+    from sim.ceiling import main as ceiling
+
+    assert ceiling(["--data", str(small_dataset), "--split", "all", "--out", str(tmp_path / "c"), "--no-progress"]) == 0
+    result = json.loads((tmp_path / "c" / "metrics.json").read_text())
+    assert result["model"]["baseline"] == "resample"
+    mean = result["aggregates"]["overall"]["mean"]
+    assert mean["fscore@5mm"] > 0.95 and 0.5 < mean["cd_mm2"] < 50  # a 2048-point draw is mm apart, not 0
+    assert mean["fscore_ref@0.001"] < 0.99 and mean["cd_ref_x1e3"] > 0.1
+    partial = evaluate(EvaluateConfig(data=small_dataset, model="partial", split="all", progress=False))
+    assert mean["cd_mm2"] < partial["aggregates"]["overall"]["mean"]["cd_mm2"] / 5
+    # hgac.evaluate itself points to the command, since hgac does not read meshes
+    assert main(["--model", "resample", "--data", str(small_dataset), "--no-progress"]) == 2
+    assert "python -m sim.ceiling" in capsys.readouterr().err

@@ -1,0 +1,88 @@
+"""``python -m sim.ceiling``: what a perfect completion scores, the ``resample`` baseline of ``hgac.evaluate``.
+
+    python -m sim.ceiling --data DATA [--split test] [--objects KEY ...] [--out DIR] [--seed 0] [--limit N]
+
+A sample's ground truth is one random draw of the true surface: ``8 x 2048`` area-uniform points on the mesh
+thinned to 2048 by farthest point sampling (:func:`sim.observe.complete_cloud`). A perfect completion is
+another, independent draw of the same surface at the same pose, and it does not score CD 0 or F-Score 1:
+two 2048-point draws of a 10 cm object are ~3 mm apart point to point, more than the reference frame's
+F@0.001 threshold of ~2 mm. This command draws that second cloud for every sample (the generator's recipe,
+with a generator seeded by ``(seed, class index, sample index)``), at the sample's ``T_world_object``,
+and scores it with ``hgac.evaluate``: its metrics are the ceiling a model's are read against. Output and
+schema as ``hgac.evaluate`` (``metrics.json``, ``metrics.md``), with ``model.baseline = "resample"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+RESAMPLE_SALT = 7_777_777  # keeps the ceiling's draws apart from any generator stream of the same seed
+
+
+def resample_predictor(seed: int = 0, oversample: int = 8):
+    """``(predict, info)`` for :func:`hgac.evaluate.evaluate`: each batch's true surfaces drawn again."""
+    import torch
+
+    from hgac.data import load_sample
+    from sim.assets import load_catalog, load_object
+    from sim.camera import transform_points
+    from sim.observe import sample_surface, spread_indices
+
+    catalog = load_catalog()
+
+    def predict(batch: dict) -> torch.Tensor:
+        """World-frame clouds (the evaluation runs in the world frame)."""
+        n = batch["complete"].shape[1]
+        clouds = []
+        for path, key in zip(batch["path"], batch["object_key"], strict=True):
+            s = load_sample(Path(path))
+            asset = load_object(key)
+            rng = np.random.default_rng([seed, catalog.index(key), int(s["sample_index"]), RESAMPLE_SALT])
+            dense = sample_surface(asset.surface_vertices, asset.surface_faces, n * oversample, rng,
+                                   asset.cumulative_face_area)
+            clouds.append(transform_points(s["T_world_object"], dense[spread_indices(dense, n)]))
+        return torch.from_numpy(np.stack(clouds)).to(batch["complete"].dtype)
+
+    info = {"baseline": "resample", "seed": seed, "oversample": oversample,
+            "recipe": "area-uniform samples of the mesh thinned by FPS, as sim.observe.complete_cloud"}
+    return predict, info
+
+
+def main(argv=None) -> int:
+    from hgac.evaluate import EvaluateConfig, evaluate, format_table
+
+    p = argparse.ArgumentParser(prog="python -m sim.ceiling", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--split", choices=("train", "test", "all"), default="test")
+    p.add_argument("--objects", nargs="+", default=None)
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--limit", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    a = p.parse_args(argv)
+    try:
+        config = EvaluateConfig(data=a.data, model="resample", split=a.split, objects=a.objects, out=a.out,
+                                seed=a.seed, limit=a.limit, frame="world", progress=not a.no_progress)
+        result = evaluate(config, command=shlex.join(["python", "-m", "sim.ceiling", *argv]),
+                          predictor=resample_predictor(a.seed))
+    except (OSError, ValueError) as exc:  # AssetError is a RuntimeError: below
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(format_table(result))
+    if a.out is not None:
+        print(f"wrote {a.out / 'metrics.json'} and {a.out / 'metrics.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
