@@ -1,6 +1,7 @@
 """Which outputs are bitwise equal across CPUs, thread counts and rasteriser widths, and which only to rounding.
 
-    python -m benchmarks.portability [--work DIR] [--objects KEY ...] [--data DATA [--limit N]] [--json FILE]
+    python -m benchmarks.portability [--work DIR] [--objects KEY ...] [--variants NAME ...]
+        [--data DATA [--limit N] [--data-variants NAME ...]] [--json FILE]
 
 One machine stands in for others: torch picks its CPU kernels by instruction set, and
 ``ATEN_CPU_CAPABILITY=default|avx2|avx512`` forces a narrower one, which is what a CPU without the wider
@@ -13,8 +14,9 @@ runs in its own process, side by side with the native one, and does the same job
 * ``benchmarks.grasp`` on the same objects, 1 trial each, with the shipped ``hgacnet``: every trial record
   compared (timings aside);
 * each shipped model's completion of a fixed cloud and image, and its image-encoder fingerprint;
-* with ``--data``: ``hgac.evaluate`` of every shipped model on that dataset's test split (``--limit`` samples),
-  its mean metrics compared with the native run and with the metrics its provenance JSON records.
+* with ``--data`` (in ``--data-variants``): ``hgac.evaluate`` of every shipped model on that dataset's test
+  split (``--limit`` samples), its mean metrics compared with the native run and with the metrics its
+  provenance JSON records.
 
 Prints one table (output, variant: bitwise equal, or the largest difference) and writes it with ``--json``.
 Results are recorded in ``docs/portability.md``.
@@ -131,6 +133,8 @@ def compare(base: Path, other: Path, base_out: dict, other_out: dict) -> dict[st
     same_fp = base_out["fingerprints"] == other_out["fingerprints"]
     rows["encoder fingerprints"] = "equal" if same_fp else "DIFFER"
     for name, m in (base_out.get("evaluate") or {}).items():
+        if name not in (other_out.get("evaluate") or {}):
+            continue
         o = other_out["evaluate"][name]
         rel = max(abs(o[k] - m[k]) / max(abs(m[k]), 1e-12) for k in METRICS)
         rows[f"evaluate {name}"] = "bitwise" if all(o[k] == m[k] for k in METRICS) else f"max rel. diff {rel:.1e}"
@@ -165,6 +169,8 @@ def main(argv=None) -> int:
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--data", type=Path, default=None, help="also evaluate the shipped models on this dataset")
     p.add_argument("--limit", type=int, default=None, help="samples of --data's test split (default: all)")
+    p.add_argument("--data-variants", nargs="+", default=["native", "aten-default"], choices=list(VARIANTS),
+                   help="variants that also evaluate on --data (the evaluation takes minutes per model)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -176,8 +182,9 @@ def main(argv=None) -> int:
     for name in dict.fromkeys(["native", *a.variants]):
         env = {**os.environ, **VARIANTS[name]}
         cmd = [sys.executable, "-m", "benchmarks.portability", "--child", "--work", str(work / name),
-               "--objects", *a.objects] + (["--data", str(a.data)] if a.data else []) \
-            + (["--limit", str(a.limit)] if a.limit else [])
+               "--objects", *a.objects]
+        if a.data and name in a.data_variants:
+            cmd += ["--data", str(a.data)] + (["--limit", str(a.limit)] if a.limit else [])
         print(f"[{name}] {' '.join(f'{k}={v}' for k, v in VARIANTS[name].items()) or '(as installed)'}",
               file=sys.stderr, flush=True)
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
