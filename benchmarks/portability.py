@@ -150,8 +150,8 @@ def provenance_check(native_out: dict, data: Path) -> dict[str, str]:
         info = json.loads((SHIPPED_MODELS_DIR / f"{name}.json").read_text())
         recorded = None
         for ev in info.get("evaluations", {}).values():
-            if Path(ev.get("command", "").split("--data ")[-1].split()[0]).name == data.name \
-                    and "--model" not in ev.get("command", ""):
+            command = ev.get("command") or ""
+            if "--checkpoint" in command and Path(command.split("--data ")[-1].split()[0]).name == data.name:
                 recorded = ev["overall"]["mean"] if "overall" in ev else None
         if recorded is None:
             rows[f"provenance {name}"] = f"no evaluation on {data.name} recorded"
