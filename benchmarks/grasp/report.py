@@ -401,7 +401,7 @@ def plot_headline(summary: dict, path: Path) -> None:
         ax.axhline(1, color="k", lw=0.6, ls=":")
         ax.set_xticks(xs, names, fontsize=7)
         ax.set_ylabel("gap closed (95% bootstrap CI)")
-        ax.set_title(f"{summary.get('model')}: 0 = no better than partial, 1 = oracle", fontsize=8)
+        ax.set_title(f"{summary.get('model')}\n0: partial, 1: oracle", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.png")
