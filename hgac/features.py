@@ -282,6 +282,11 @@ def main(argv: Sequence[str] | None = None) -> Path:
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     config = model_config_for(args.config, args.model_overrides, args.image_weights)
+    if not config.use_image:
+        raise ValueError(f"config {args.config!r} has no image branch (use_image=False): nothing to cache")
+    if not (Path(args.data) / "dataset.json").is_file():  # before building a 27.5M-parameter encoder
+        raise FileNotFoundError(f"{args.data} is not a dataset folder (no dataset.json): make one with "
+                                f"`python -m sim.generate --out {args.data}`")
     model = create_model(config, seed=args.seed)
     if model.image_encoder is None:
         raise ValueError(f"config {args.config!r} has no image branch (use_image=False): nothing to cache")

@@ -138,3 +138,17 @@ def test_cache_refuses_other_dataset_missing_and_stale_samples(small_dataset, ca
     gel = CachedImageFeatures(YCBCompleteDataset(small_dataset, "train", objects=["009_gelatin_box"]), broken, fp)
     with pytest.raises(FeatureCacheError, match="another image"):
         gel[0]
+
+
+def test_cli_checks_the_config_and_data_before_building_the_encoder(tmp_path, capsys, monkeypatch):
+    import hgac.models
+    from hgac.features import cli
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("the encoder was built before the arguments were checked")
+
+    monkeypatch.setattr(hgac.models, "create_model", no_build)
+    assert cli(["--data", str(tmp_path), "--config", "hgacnet-cpu"]) == 2
+    assert "not a dataset folder" in capsys.readouterr().err
+    assert cli(["--data", str(tmp_path), "--config", "hgacnet-no-image-cpu"]) == 2
+    assert "no image branch" in capsys.readouterr().err
