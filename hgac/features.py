@@ -288,8 +288,6 @@ def main(argv: Sequence[str] | None = None) -> Path:
         raise FileNotFoundError(f"{args.data} is not a dataset folder (no dataset.json): make one with "
                                 f"`python -m sim.generate --out {args.data}`")
     model = create_model(config, seed=args.seed)
-    if model.image_encoder is None:
-        raise ValueError(f"config {args.config!r} has no image branch (use_image=False): nothing to cache")
     out = args.out if args.out is not None else Path(args.data) / "image_features"
     folder = build_feature_cache(args.data, model.image_encoder, out, batch_size=args.batch_size, objects=args.objects,
                                  dtype=args.dtype, device=args.device, progress=args.progress)
