@@ -142,7 +142,8 @@ def compare(base: Path, other: Path, base_out: dict, other_out: dict) -> dict[st
 
 
 def provenance_check(native_out: dict, data: Path) -> dict[str, str]:
-    """Each shipped model's mean metrics here vs its provenance JSON's, where it was evaluated on ``data``."""
+    """Each shipped model's mean metrics in one variant vs its provenance JSON's, where it was evaluated on
+    ``data`` (the shipping evaluation ran natively on the machine that trained it)."""
     from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
 
     rows = {}
@@ -169,7 +170,7 @@ def main(argv=None) -> int:
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--data", type=Path, default=None, help="also evaluate the shipped models on this dataset")
     p.add_argument("--limit", type=int, default=None, help="samples of --data's test split (default: all)")
-    p.add_argument("--data-variants", nargs="+", default=["native", "aten-default"], choices=list(VARIANTS),
+    p.add_argument("--data-variants", nargs="+", default=["aten-default"], choices=list(VARIANTS),
                    help="variants that also evaluate on --data (the evaluation takes minutes per model)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -195,7 +196,9 @@ def main(argv=None) -> int:
     table = {name: compare(work / "native", work / name, outs["native"], outs[name])
              for name in outs if name != "native"}
     if a.data:
-        table["native"] = provenance_check(outs["native"], a.data)
+        for name in outs:
+            if outs[name].get("evaluate"):
+                table.setdefault(name, {}).update(provenance_check(outs[name], a.data))
     print("| output | " + " | ".join(f"{n} ({outs[n]['capability']}, {outs[n]['threads']} thr)" for n in table)
           + " |")
     print("|---|" + "---|" * len(table))
