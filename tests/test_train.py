@@ -148,7 +148,7 @@ def test_training_steps_lower_the_loss_and_checkpoint_contents(small_dataset, tm
     assert {"torch", "numpy", "python"} <= set(t["rng"])
     # the frozen random Swin is left out and rebuilt from the seed
     assert payload["image_encoder"]["included"] is False
-    assert payload["image_encoder"]["source"] == {"kind": "seed", "seed": 0}
+    assert payload["image_encoder"]["source"] == {"kind": "portable-seed", "seed": 0, "init": PORTABLE_INIT_VERSION}
     assert not any(k.startswith("image_encoder.") for k in payload["model_state"])
     best = read_checkpoint(cfg.out / "best.pt")
     assert best["training"]["val_cd"] == min(v["cd"] for v in vals) and "optimizer" not in best["training"]
