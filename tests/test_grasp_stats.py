@@ -43,15 +43,21 @@ def test_paired_bootstrap_interval_matches_scipy_on_one_stratum():
 
 def test_bootstrap_resamples_within_objects_and_is_seeded():
     groups = ["mug"] * 3 + ["can"] * 5
-    idx = bootstrap_indices(groups, n_boot=500, seed=7)
+    idx = bootstrap_indices(groups, n_boot=500, seed=7, min_stratum=3)
     assert idx.shape == (500, 8)
     assert set(idx[:, :3].ravel()) <= {0, 1, 2} and set(idx[:, 3:].ravel()) <= {3, 4, 5, 6, 7}
-    assert np.array_equal(idx, bootstrap_indices(groups, n_boot=500, seed=7))
+    assert np.array_equal(idx, bootstrap_indices(groups, n_boot=500, seed=7, min_stratum=3))
+    # objects with fewer trials than min_stratum: resampled across objects (a 2-trial stratum's bootstrap
+    # variance is half the true one)
+    mixed = bootstrap_indices(groups, n_boot=500, seed=7)
+    assert set(mixed[:, :3].ravel()) & {3, 4, 5, 6, 7}
     # an object where both conditions always agree adds no variance: the interval is that of the other object
     a = np.array([1, 1, 1, 0, 0, 1, 0, 1], dtype=bool)
     b = np.array([1, 1, 1, 1, 1, 1, 0, 0], dtype=bool)
     q = paired_difference(a, b, groups, seed=0)
     assert q["diff"] == pytest.approx(1 / 8) and q["ci95"][0] <= q["diff"] <= q["ci95"][1]
+    wide = paired_difference(np.tile(a, 2), np.tile(b, 2), groups * 2, seed=0)  # 6 and 10 trials per object
+    assert wide["ci95"][0] <= wide["diff"] <= wide["ci95"][1]
     same = paired_difference(a, a, groups)
     assert same["ci95"] == [0.0, 0.0] and same["p"] == 1.0
 

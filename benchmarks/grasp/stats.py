@@ -3,7 +3,9 @@
 * :func:`paired_difference`: the difference in success rate between two conditions (``b - a``) with a paired,
   stratified bootstrap 95% interval: each replicate resamples trials with replacement *within each object*
   (the same number per object as the run has), and takes both conditions' outcomes of the same resampled
-  trials, so the object mix stays fixed and the pairing is kept.
+  trials, so the object mix stays fixed and the pairing is kept; with fewer than :data:`MIN_STRATUM` trials
+  in some object (the default protocol's 2), trials are resampled across objects, since a tiny stratum's
+  bootstrap understates its variance.
 * :func:`mcnemar_exact`: the exact McNemar test of "same success rate" on the discordant trials (one condition
   succeeds, the other fails): a two-sided binomial test of the discordant split against 1/2.
 * :func:`gap_closed_interval`: the same bootstrap for gap closed, ``(model - partial) / (oracle - partial)``,
@@ -21,6 +23,10 @@ from collections.abc import Sequence
 import numpy as np
 
 N_BOOTSTRAP = 10_000
+MIN_STRATUM = 10
+"""Fewest trials per object for the within-object resampling. A bootstrap of a stratum of n trials estimates
+its variance (n - 1) / n too small (half of it with the default protocol's 2 trials per object), so with
+fewer trials than this in some object the trials are resampled across objects instead."""
 
 
 def _strata_indices(groups: Sequence[str]) -> list[np.ndarray]:
@@ -28,10 +34,14 @@ def _strata_indices(groups: Sequence[str]) -> list[np.ndarray]:
     return [np.flatnonzero(keys == g) for g in dict.fromkeys(groups)]
 
 
-def bootstrap_indices(groups: Sequence[str], n_boot: int = N_BOOTSTRAP, seed: int = 0) -> np.ndarray:
-    """``[n_boot, n]`` trial indices: each row resamples every group's trials with replacement, within it."""
+def bootstrap_indices(groups: Sequence[str], n_boot: int = N_BOOTSTRAP, seed: int = 0,
+                      min_stratum: int = MIN_STRATUM) -> np.ndarray:
+    """``[n_boot, n]`` trial indices: each row resamples every group's trials with replacement, within it, or
+    all trials together when a group has fewer than ``min_stratum`` (see :data:`MIN_STRATUM`)."""
     rng = np.random.default_rng(seed)
     strata = _strata_indices(groups)
+    if min(len(s) for s in strata) < min_stratum:
+        strata = [np.arange(len(groups))]
     return np.concatenate([s[rng.integers(0, len(s), size=(n_boot, len(s)))] for s in strata], axis=1)
 
 
