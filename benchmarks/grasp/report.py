@@ -324,6 +324,18 @@ def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
     return summary
 
 
+def _save_figure(fig, path: Path) -> None:
+    """Lay out, write atomically (a temporary PNG renamed into place) and close a figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
 def plot_success(summary: dict, path: Path) -> None:
     """Grouped bars: success rate per object per condition, with 95% intervals."""
     import matplotlib
@@ -349,12 +361,7 @@ def plot_success(summary: dict, path: Path) -> None:
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("grasp success (95% CI)")
     ax.legend(fontsize=8, ncol=min(4, len(labels)), loc="upper center", bbox_to_anchor=(0.5, 1.15))
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_figure(fig, path)
 
 
 def plot_headline(summary: dict, path: Path) -> None:
@@ -402,12 +409,7 @@ def plot_headline(summary: dict, path: Path) -> None:
         ax.set_xticks(xs, names, fontsize=7)
         ax.set_ylabel("gap closed (95% bootstrap CI)")
         ax.set_title(f"{summary.get('model')}\n0: partial, 1: oracle", fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_figure(fig, path)
 
 
 def plot_completion_vs_success(config: BenchmarkConfig, records: list[dict], path: Path) -> None:
@@ -435,8 +437,4 @@ def plot_completion_vs_success(config: BenchmarkConfig, records: list[dict], pat
         ax.set_yscale("log")
         ax.set_ylabel("completion CD (mm^2)")
         ax.set_title(cond.label, fontsize=9)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    _save_figure(fig, path)
