@@ -51,6 +51,7 @@ from torch import nn
 import hgac
 from hgac.environment import describe_differences, environment
 from hgac.io import atomic_write
+from hgac.models.portable_init import PORTABLE_INIT_VERSION
 
 FORMAT = "hgac-checkpoint"
 FORMAT_VERSION = 1
@@ -98,9 +99,8 @@ def _encoder_recipe(model: nn.Module, config_dict: dict) -> tuple[dict | None, s
             return None, f"its weights file {weights!r} is not readable"
         return {"kind": "file", "path": str(weights), "sha256": file_sha256(weights),
                 "size": Path(weights).stat().st_size}, ""
-    if source.startswith("portable:"):
-        _, init, seed = source.split(":")
-        return {"kind": "portable-seed", "seed": int(seed.removeprefix("seed=")), "init": init}, ""
+    if getattr(enc, "portable_seed", None) is not None:
+        return {"kind": "portable-seed", "seed": enc.portable_seed, "init": PORTABLE_INIT_VERSION}, ""
     if source == "random":
         return None, ("its random weights come from torch's RNG, whose CPU kernels differ by instruction set "
                       "(build it with create_model(config, seed=S) for CPU-independent weights)")

@@ -173,9 +173,11 @@ class SwinImageEncoder(nn.Module):
             raise ValueError(f"{model_name!r} has {len(backbone.feature_info)} stages, asked for {self.stages}")
         info = [backbone.feature_info[s] for s in self.stages]
         backbone.prune_intermediate_layers(list(self.stages), prune_norm=False, prune_head=True)
+        self.portable_seed: int | None = None  # the seed of portable random weights, when they are
         if self.weights_source == "random" and self.frozen and seed is not None:
             reset_portable(backbone, int(seed))  # after pruning: only the tensors that are kept are drawn
             self.weights_source = f"portable:{PORTABLE_INIT_VERSION}:seed={int(seed)}"
+            self.portable_seed = int(seed)
         for module in backbone.modules():  # timm's SDPA attention path (off by default for Swin): same tokens to
             if hasattr(module, "fused_attn"):  # float rounding (~1e-6), ~20% faster on CPU at batch 1
                 module.fused_attn = True
