@@ -35,7 +35,7 @@ import numpy as np
 
 from sim.assets.cache import cached_file, sha256_file, sha256_parts, ycb_install_dir
 from sim.assets.catalog import CatalogEntry
-from sim.assets.errors import INSTALL_HINT, AssetError
+from sim.assets.errors import INSTALL_HINT, AssetError, AssetNotInstalledError
 
 IMPORTER_VERSION = 1
 TEXTURE_NAMES = ("texture_map.png", "texture_map.jpg", "texture_map.jpeg")
@@ -238,8 +238,6 @@ def verify_installed(key: str, install_root: Path | None = None) -> dict:
     are checked for presence only; ``python -m sim.assets install`` re-imports them (the CoACD hulls come
     from the derived cache) and records the hashes. Hashes are computed once per file and process.
     """
-    from sim.assets.errors import AssetNotInstalledError
-
     folder = (install_root or ycb_install_dir()) / key
     meta = installed_meta(key, install_root)
     if meta is None:
