@@ -47,6 +47,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
+from hgac.augment import yaw_augment
 from hgac.checkpoint import (
     CheckpointError,
     capture_rng_state,
@@ -110,6 +111,9 @@ class TrainConfig:
     frame: str = _opt("world", "frame the clouds are given to the model in: the dataset's z-up 'world' or the "
                                 "OpenCV 'camera' frame (partial_frame removes translation and scale, not rotation)",
                       choices=("world", "camera"))
+    yaw_augmentation: bool = _opt(False, "turn each training sample's clouds by a random angle about the world's "
+                                         "vertical axis, a new angle every epoch (needs --frame world; the image "
+                                         "stays valid, see hgac.augment)")
     per_object: bool = _opt(False, "train one model per object (class-specific, as the paper) into OUT/<key>/")
     epochs: int = _opt(20, "epochs (the paper's YCB-Complete protocol: 20)")
     batch_size: int = _opt(32, "batch size (paper: 32)")
@@ -164,6 +168,8 @@ class TrainConfig:
         need(self.num_threads is None or self.num_threads >= 1, f"num_threads must be >= 1, got {self.num_threads}")
         need(self.object_split in (None, *OBJECT_SPLITS), f"object_split must be one of {OBJECT_SPLITS} or None")
         need(self.frame in ("world", "camera"), f"frame must be 'world' or 'camera', got {self.frame!r}")
+        need(not self.yaw_augmentation or self.frame == "world",
+             "yaw_augmentation turns the clouds about the world's vertical axis: it needs frame 'world'")
         need(self.precision in PRECISIONS, f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
     def to_dict(self) -> dict[str, Any]:
@@ -178,9 +184,9 @@ class TrainConfig:
 # settings that determine the optimisation trajectory: a resumed run must have the same ones
 # (not the number of processes: N processes follow the single-process trajectory, so a resume may change it)
 TRAJECTORY_FIELDS = ("frame", "epochs", "batch_size", "lr", "lr_schedule", "lr_milestones", "lr_gamma", "weight_decay",
-                     "seed", "precision")
+                     "seed", "precision", "yaw_augmentation")
 # what a checkpoint written before a field existed ran with
-_TRAJECTORY_DEFAULTS = {"precision": "fp32"}
+_TRAJECTORY_DEFAULTS = {"precision": "fp32", "yaw_augmentation": False}
 
 
 @dataclass
@@ -572,6 +578,8 @@ class _Run:
                        leave=False, desc=f"{self.name} epoch {self.epoch + 1}/{cfg.epochs}", dynamic_ncols=True)
             for batch, batch_sizes in zip(loader, sizes, strict=True):
                 lr = self.optimizer.param_groups[0]["lr"]
+                if cfg.yaw_augmentation:
+                    batch = yaw_augment(batch, cfg.seed, self.epoch)
                 out, gt, _ = _forward(self.model, batch, self.device, self.cached, self.net, cfg.precision)
                 if self.ctx is None:
                     losses = total_loss(out, gt, self.model_config)

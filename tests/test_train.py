@@ -292,6 +292,21 @@ def test_resume_refuses_other_config_data_or_settings(small_dataset, tmp_path):
     assert s.step == 3
 
 
+def test_yaw_augmentation_changes_the_run_and_resumes_exactly(small_dataset, tmp_path):
+    n = 5  # 3 steps per epoch: the stop at step 2 is mid-epoch 0, the run goes on into epoch 1 (new angles)
+    straight = config(small_dataset, tmp_path / "straight", max_steps=n, yaw_augmentation=True)
+    train(straight)
+    train(config(small_dataset, tmp_path / "split", max_steps=2, yaw_augmentation=True))
+    with pytest.raises(CheckpointError, match="other settings.*yaw_augmentation"):
+        train(config(small_dataset, tmp_path / "split", max_steps=n, resume=True))
+    train(config(small_dataset, tmp_path / "split", max_steps=n, yaw_augmentation=True, resume=True))
+    _assert_same_run(straight.out, tmp_path / "split")
+    plain = config(small_dataset, tmp_path / "plain", max_steps=n)
+    train(plain)
+    yawed, unturned = train_records(straight.out), train_records(plain.out)
+    assert yawed[0]["loss"] != unturned[0]["loss"]  # the first batch already sees turned clouds
+
+
 # ---------------------------------------------------------------------------------------------- CLI end to end
 def test_cli_per_object_end_to_end(small_dataset, tmp_path, capsys):
     out = tmp_path / "per_object"
