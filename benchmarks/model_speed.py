@@ -25,7 +25,8 @@ larger clouds) and ``fps_index = arange(num_fps_points)`` is passed in, so the d
 ``--compare-legacy``: the same measurements for the current code and for the pre-optimisation code paths
 (:func:`legacy_paths`, kept here verbatim as the reference), INTERLEAVED call by call on the same model, weights
 and inputs (the machine is noisy: medians of alternating calls are comparable, separate runs are not), with the
-largest difference between the two outputs. ``tests/test_model.py`` checks the same equivalence at tiny sizes.
+largest difference between the two outputs. ``tests/test_model.py`` checks the same equivalence at tiny sizes, against
+what these paths returned (``tests/golden/model.pt``, written by ``tests/golden/make_golden.py``).
 """
 
 from __future__ import annotations
@@ -48,8 +49,8 @@ DEFAULT_MODELS = ("hgacnet-cpu", "hgacnet", "xmfnet-cpu")
 
 
 # ----------------------------------------------------------------------------------- the pre-optimisation paths
-# Verbatim copies of the code before the CPU-latency work (issue 6), patched in by legacy_paths(): the reference
-# for tests/test_model.py's equivalence tests and for --compare-legacy. They use the same parameters (state dict
+# Verbatim copies of the code before the CPU-latency rewrite, patched in by legacy_paths(): the reference of
+# --compare-legacy and of the golden outputs the model tests compare with. They use the same parameters (state dict
 # keys unchanged), so one model runs both ways.
 
 

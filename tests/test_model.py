@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
+from golden.make_golden import MODEL_CASES, model_rgb
 from tiny_config import N_OUT, TINY, TINY_SWIN
 from torch import nn
 
-from benchmarks.model_speed import legacy_paths
 from hgac.losses import completion_loss, contrastive_loss, total_loss
 from hgac.models import (
     MSCF,
@@ -339,43 +339,42 @@ def test_frozen_swin_stays_frozen_and_in_eval():
     assert m.parameter_counts()["frozen"] == sum(p.numel() for p in enc.parameters())
 
 
-@pytest.mark.parametrize("name, overrides", [
-    ("hgacnet", {}), ("hgacnet", {"fusion": "channels"}), ("hgacnet-cpu", {}), ("hgacnet-no-local-cpu", {}),
-    ("hgacnet-no-mscf-cpu", {}), ("hgacnet-no-image-cpu", {}), ("xmfnet-cpu", {}),
-])
-def test_outputs_and_gradients_equal_the_legacy_paths(name, overrides):
+@pytest.fixture(scope="module")
+def golden_models() -> dict:
+    return torch.load(Path(__file__).parent / "golden" / "model.pt", weights_only=True)
+
+
+@pytest.mark.parametrize("case", range(len(MODEL_CASES)), ids=[n for n, _ in MODEL_CASES])
+def test_outputs_and_gradients_equal_the_legacy_paths(golden_models, case):
     """The CPU-latency rewrites (one gather for sum + max, knn_indices, query-row subsets in the channel layout,
-    attention through scaled_dot_product_attention) change no output beyond float rounding: compared with the
-    verbatim pre-rewrite code kept in benchmarks.model_speed.legacy_paths, on the same weights and inputs."""
-    m = tiny(name, **overrides)
-    partial, gt, rgb = cloud(), cloud(seed=9), image()
+    attention through scaled_dot_product_attention) change no output beyond float rounding: compared with what
+    the pre-rewrite code (kept in benchmarks/model_speed.py) returned on the same weights and inputs, recorded in
+    tests/golden/model.pt."""
+    g = golden_models["cases"][case]
+    assert (g["name"], g["overrides"]) == MODEL_CASES[case]
+    m = tiny(g["name"], **g["overrides"])
+    missing, unexpected = m.load_state_dict(g["state_dict"], strict=False)
+    assert not unexpected and all(k.startswith("image_encoder.") for k in missing)
+    partial, gt, rgb = golden_models["partial"], golden_models["gt"], model_rgb()
     m.eval()
     with torch.no_grad():
         new = m(partial, rgb)
-        with legacy_paths():
-            old = m(partial, rgb)
-    assert new.keys() == old.keys()
+    assert new.keys() == g["outputs"].keys()
     for key in new:
-        torch.testing.assert_close(new[key], old[key], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(new[key], g["outputs"][key], rtol=1e-5, atol=1e-6, msg=key)
     m.train()
-    grads = []
-    for ctx in (contextlib.nullcontext, legacy_paths):
-        m.zero_grad(set_to_none=True)
-        with ctx():
-            total_loss(m(partial, rgb), gt, m.config)["loss"].backward()
-        grads.append({n: p.grad for n, p in m.named_parameters() if p.grad is not None})
-    assert grads[0].keys() == grads[1].keys()
+    m.zero_grad(set_to_none=True)
+    total_loss(m(partial, rgb), gt, m.config)["loss"].backward()
+    grads = {n: p.grad for n, p in m.named_parameters() if p.grad is not None}
+    assert grads.keys() == g["grads"].keys()
     # float32 rounding through GroupNorm, attention and the Chamfer backward reaches 1.3e-5 of the largest
     # gradient for some seeds (measured over 6 seeds x 4 configs under ATEN_CPU_CAPABILITY=default and avx2;
     # another CPU's kernels failed 1e-5), so the bound is 1e-4 of it; a wrong gather or index moves the
     # largest gradients by O(1) of that scale. Per-tensor relative bounds cannot work: a bias before a
     # GroupNorm has a zero true gradient, so its computed one is rounding noise on either path.
-    scale = max(g.abs().max() for g in grads[1].values())
-    for n in grads[1]:
-        torch.testing.assert_close(grads[0][n], grads[1][n], rtol=0, atol=1e-4 * float(scale), msg=n)
-    with legacy_paths():  # the context restores the current code
-        pass
-    assert "forward" in GraphDescriptor.__dict__ and GraphDescriptor.forward.__module__ == "hgac.models.hga_encoder"
+    scale = max(v.abs().max() for v in g["grads"].values())
+    for n, v in g["grads"].items():
+        torch.testing.assert_close(grads[n], v, rtol=0, atol=1e-4 * float(scale), msg=n)
 
 
 def test_xmfnet_baseline():

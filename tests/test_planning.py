@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -493,11 +494,30 @@ def test_thin_wall_rim_grasps_need_unsigned_normals():
         assert g.contact_width <= 0.012 and g.position[2] > 0.09 - 0.05  # the wall, reached from the rim
 
 
-# ------------------------------------------------------------ fast path == pre-issue-6 reference
-def grasp_bytes(grasps: list[Grasp]) -> list:
-    """Everything a grasp holds, exactly (bytes of the pose, floats of the rest)."""
-    return [(g.position.tobytes(), g.rotation.tobytes(), g.width, g.score, g.contact_width, g.planner,
-             sorted(g.details.items())) for g in grasps]
+# ------------------------------------------------------------ fast path == the reference, via golden grasps
+GOLDEN = json.loads((Path(__file__).parent / "golden" / "planning.json").read_text())
+
+
+def assert_same_grasps(grasps: list[Grasp], golden: list[dict], what: str) -> None:
+    """``grasps`` are the golden ones: same count, order and planner, poses to 1e-9 m, scalars to 1e-9 relative.
+
+    On the machine that wrote the file they are bit-for-bit equal; the tolerance is for another CPU's numpy
+    kernels (last-ulp differences), far below any change of candidate, score or order."""
+    assert len(grasps) == len(golden), f"{what}: {len(grasps)} grasps, golden {len(golden)}"
+    for n, (g, ref) in enumerate(zip(grasps, golden, strict=True)):
+        where = f"{what}, grasp {n}"
+        assert g.planner == ref["planner"], where
+        np.testing.assert_allclose(g.position, ref["position"], rtol=0, atol=1e-9, err_msg=where)
+        np.testing.assert_allclose(g.rotation, ref["rotation"], rtol=0, atol=1e-9, err_msg=where)
+        np.testing.assert_allclose([g.width, g.score, g.contact_width],
+                                   [ref["width"], ref["score"], ref["contact_width"]], rtol=1e-9, atol=1e-12,
+                                   err_msg=where)
+        assert sorted(g.details) == sorted(ref["details"]), where
+        for k, v in ref["details"].items():
+            if isinstance(v, float):
+                np.testing.assert_allclose(g.details[k], v, rtol=1e-9, atol=1e-12, err_msg=f"{where}: {k}")
+            else:
+                assert g.details[k] == v, f"{where}: {k}"
 
 
 def _benchmark_cloud(name):
@@ -531,35 +551,27 @@ REFERENCE_CASES = ("box/complete", "box/partial", "cylinder/complete", "cylinder
 @pytest.mark.parametrize("name", PLANNERS)
 @pytest.mark.parametrize("case", REFERENCE_CASES)
 def test_planners_return_the_reference_grasps(name, case):
-    """The optimised planners return exactly the grasps of the implementation the published benchmark tables
-    were made with (sim.planning.reference): same candidates, scores, order, bit for bit."""
-    from sim.planning.reference import plan_reference
-
+    """The optimised planners return the grasps of the implementation the hgac 0.1 tables were made with
+    (``benchmarks/planning_reference.py``, recorded in ``tests/golden/planning.json``): same candidates, scores
+    and order."""
     cloud, kwargs = _reference_case(case)
     planner = make_planner(name)
     for seed in (0, 1) if case.startswith(("box/", "cylinder/")) else (0,):
         new = planner.plan(cloud, np.random.default_rng(seed), **kwargs)
-        old = plan_reference(planner, cloud, np.random.default_rng(seed), **kwargs)
-        assert grasp_bytes(new) == grasp_bytes(old), f"{case}, seed {seed}"
+        assert_same_grasps(new, GOLDEN["grasps"][f"{name}/{case}@{seed}"], f"{name}, {case}, seed {seed}")
 
 
 @pytest.mark.parametrize("key", ["025_mug", "024_bowl", "051_large_clamp"])
 def test_planners_return_the_reference_grasps_on_ycb_meshes(ycb, key):
     """The same on 2048 points sampled on YCB meshes (thin walls, a handle), standing on the table."""
-    from sim.assets import load_object
-    from sim.observe import sample_surface
-    from sim.planning.reference import plan_reference
+    from golden.make_golden import ycb_cloud
 
     ycb([key])
-    a = load_object(key)
-    cloud = sample_surface(a.surface_vertices, a.surface_faces, 2048, np.random.default_rng(1))
-    cloud -= [cloud[:, 0].mean(), cloud[:, 1].mean(), cloud[:, 2].min()]
+    cloud = ycb_cloud(key)
     found = 0
     for name in PLANNERS:
-        planner = make_planner(name)
-        new = planner.plan(cloud, np.random.default_rng(0))
-        old = plan_reference(planner, cloud, np.random.default_rng(0))
-        assert grasp_bytes(new) == grasp_bytes(old), name
+        new = make_planner(name).plan(cloud, np.random.default_rng(0))
+        assert_same_grasps(new, GOLDEN["grasps"][f"{name}/ycb:{key}@0"], f"{name}, {key}")
         found += len(new)
     assert found > 0
 
@@ -567,25 +579,12 @@ def test_planners_return_the_reference_grasps_on_ycb_meshes(ycb, key):
 def test_corridor_check_matches_the_reference_per_pair(antipodal):
     """The pad-corridor test of the fast path (per distinct contact, bounded) gives the per-pair reference's
     verdict for every pair, on a mug (thin walls: many pairs blocked) and a dense box (the 128-nearest rule)."""
-    from sim.planning.base import prepare_cloud
-    from sim.planning.reference import _corridors_free
+    from golden.make_golden import corridor_cases
 
-    for cloud in (mug_surface(np.random.default_rng(0), 2048), box_surface(np.random.default_rng(3), 16384)[0]):
-        prep = prepare_cloud(cloud, None, None, 0.0, antipodal.config)
-        pts, nrm = prep.points, prep.normals
-        rng = np.random.default_rng(0)
-        i = rng.integers(0, len(pts), 3000)
-        j = rng.integers(0, len(pts), 3000)
-        keep = np.linalg.norm(pts[j] - pts[i], axis=1) > 1e-3
-        i, j = i[keep], j[keep]
-        u = (pts[j] - pts[i]) / np.linalg.norm(pts[j] - pts[i], axis=1)[:, None]
-        # pairs inside both friction cones (what the planner passes), the bound relies on it
-        cone = math.cos(math.radians(antipodal.config.friction_cone_deg))
-        ok = (np.abs(np.einsum("ij,ij->i", u, nrm[i])) >= cone) & (np.abs(np.einsum("ij,ij->i", u, nrm[j])) >= cone)
-        i, j, u = i[ok], j[ok], u[ok]
-        expected = _corridors_free(antipodal, pts, pts[i], pts[j], u)
-        assert 0 < expected.sum() < len(expected)
-        assert np.array_equal(antipodal._corridors_free(pts, nrm, i, j, u)[0], expected)
+    for case, pts, nrm, i, j, u in corridor_cases(antipodal.config):
+        expected = np.array(GOLDEN["corridors_free"][case], dtype=bool)
+        assert len(expected) == len(i) and 0 < expected.sum() < len(expected), case
+        assert np.array_equal(antipodal._corridors_free(pts, nrm, i, j, u)[0], expected), case
 
 
 def test_best_per_run_selects_what_best_per_group_selects():

@@ -1,18 +1,17 @@
-"""The grasp planners as they were before the speed work of issue 6: a frozen, slow copy for comparison.
+"""The grasp planners as they were before their speed rewrite: a frozen, slow copy for side-by-side timing.
 
-``plan_reference(planner, cloud, rng, ...)`` runs the pipeline of commit 865c51c (the one the published
-benchmark tables were made with) for an :class:`~sim.planning.AntipodalPlanner` or
-:class:`~sim.planning.OneSidedPlanner` and its config. Every stage that the fast path rewrote is copied
-here verbatim: cloud preparation with the normals (PCA, MST orientation), the antipodal pair search, pad
-corridor check and candidate expansion, the one-sided axis neighbourhoods and slab extents, the flat
-``Candidates`` arrays, the table test, the swept-hand collision check and the ranking. What it imports
-from the planners' modules was not changed by that work (input checks and voxel reduction,
-``PreparedCloud``, ``ApproachFrames``, ``seed_offsets``, ``_best_per_group``, the ``HandModel``'s compiled
-boxes, ``Grasp``); an edit there changes both paths alike.
+``plan_reference(planner, cloud, rng, ...)`` runs the pipeline the hgac 0.1 benchmark tables were made with, for
+an :class:`~sim.planning.AntipodalPlanner` or :class:`~sim.planning.OneSidedPlanner` and its config. Every stage
+that the fast path rewrote is copied here verbatim: cloud preparation with the normals (PCA, MST orientation),
+the antipodal pair search, pad corridor check (per pair) and candidate expansion, the one-sided axis
+neighbourhoods and slab extents, the flat ``Candidates`` arrays, the table test, the swept-hand collision check
+and the ranking. What it imports from the planners' modules was not changed by that rewrite (input checks and
+voxel reduction, ``PreparedCloud``, ``ApproachFrames``, ``seed_offsets``, ``_best_per_group``, the
+``HandModel``'s compiled boxes, ``Grasp``); an edit there changes both paths alike.
 
-``tests/test_planning.py`` asserts that ``planner.plan`` returns exactly these grasps, and
-``python -m benchmarks.planning_speed --compare`` times both side by side. Nothing in the planners' hot
-path imports this module.
+It is not part of the package's behaviour: ``tests/golden/planning.json`` holds what it returned (written by
+``tests/golden/make_golden.py``, bit-for-bit equal to the fast planners there), and the planner tests compare
+with that file. ``python -m benchmarks.planning_speed --compare`` times both side by side.
 """
 
 from __future__ import annotations
