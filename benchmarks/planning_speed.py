@@ -12,7 +12,7 @@ median and the 90th percentile are printed with the number of grasps found. The 
 the load average before and after is printed with the table.
 
 ``--compare`` also times the planners as they were before the speed work of issue 6
-(:func:`benchmarks.planning_reference.plan_reference`), interleaved with the current code call by call (same
+(:func:`benchmarks.legacy.planner.plan_reference`), interleaved with the current code call by call (same
 cloud, same seed, alternating which goes first), and prints both medians, their ratio (old / new) and
 whether every call returned the same grasps (bitwise: pose, width, score and details). Both wall-clock
 and CPU-time (``time.process_time``) medians are printed: on a shared machine the CPU time is the steadier.
@@ -84,8 +84,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="also write the rows here")
     a = p.parse_args(argv)
 
+    from benchmarks.legacy.planner import plan_reference
     from sim.planning import PLANNERS, make_planner
-    from benchmarks.planning_reference import plan_reference
 
     load0 = os.getloadavg()
     rows = []

@@ -5,11 +5,11 @@ their fast paths replaced the code the published tables were made with.
     python tests/golden/make_golden.py model
 
 ``planning.json``: every grasp (pose, width, score, contact width, details) of both planners on the synthetic
-and YCB cases of ``tests/test_planning.py``, computed by ``benchmarks/planning_reference.py``, the slow
+and YCB cases of ``tests/test_planning.py``, computed by ``benchmarks/legacy/planner.py``, the slow
 per-pair implementation (bit-for-bit equal to today's planners on the machine that wrote the file).
 ``model.pt``: weights (but the frozen image encoder's, which the seed rebuilds), inputs, outputs and gradients
 of tiny configs, computed through the pre-rewrite model code
-kept in ``benchmarks/model_speed.py`` (``legacy_paths``). Weights and inputs are stored rather than rebuilt
+kept in ``benchmarks/legacy/model_paths.py`` (``legacy_paths``). Weights and inputs are stored rather than rebuilt
 from a seed because torch's random kernels differ between CPUs (docs/portability.md).
 
 Regenerate only when a change of results is intended, and say so in the commit.
@@ -89,7 +89,7 @@ def corridor_cases(config):
 
 
 def make_planning() -> None:
-    from benchmarks.planning_reference import _corridors_free, plan_reference
+    from benchmarks.legacy.planner import _corridors_free, plan_reference
     from sim.planning import PLANNERS, make_planner
 
     grasps_out = {}
@@ -117,7 +117,7 @@ def make_model() -> None:
     import torch
     from test_model import cloud, tiny
 
-    from benchmarks.model_speed import legacy_paths
+    from benchmarks.legacy.model_paths import legacy_paths
     from hgac.losses import total_loss
 
     cases = []
