@@ -65,7 +65,7 @@ def _floor(renderer) -> tuple[float, float]:
 def run(objects: list[str], samples: int, search_downscale: int = 4) -> dict:
     from sim.assets import load_catalog
     from sim.generate import GenerateConfig, SampleTask, SampleWriter, occluder_pool
-    from sim.views import ViewDistribution
+    from sim.sensors.views import ViewDistribution
 
     catalog = load_catalog()
     views = {"old": ViewDistribution(), "new": ViewDistribution(search_downscale=search_downscale)}

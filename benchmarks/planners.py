@@ -6,7 +6,7 @@ Paired trials: each seeded trial settles one object in a random pose and observe
 antipodal planner then plans on the ground-truth complete cloud (``oracle/antipodal``) and on the
 noise-free partial cloud (``partial/antipodal``), the one-sided planner on both
 (``partial/one-sided``, ``oracle/one-sided``), and every grasp is executed from the same physics
-state (protocol: ``sim.grasp_task``). Writes the grasp benchmark's outputs into ``--out``
+state (protocol: ``sim.tasks.execution``). Writes the grasp benchmark's outputs into ``--out``
 (summary.md, summary.json, trials.json/csv, timings.csv, success_per_object.png) and prints the
 table; ``docs/grasping.md`` records a run of it. Resumes an interrupted run in the same ``--out``.
 """
@@ -25,7 +25,7 @@ def main(argv=None) -> int:
     from benchmarks.grasp.report import write_outputs
     from benchmarks.grasp.runner import run_trials
     from sim.assets import AssetError, load_catalog, require_installed
-    from sim.trials import TrialConfig, with_occluders
+    from sim.tasks.trials import TrialConfig, with_occluders
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.planners", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -50,7 +50,7 @@ def ycb_clouds(keys, n: int) -> dict[str, tuple[np.ndarray, None]]:
     """Name -> complete cloud of ``n`` points uniform on each installed YCB mesh (OBJ frame, moved so that it
     stands on z = 0 centred on the z axis), normals estimated: what an oracle trial plans on."""
     from sim.assets import load_object
-    from sim.observe import sample_surface
+    from sim.sensors.observe import sample_surface
 
     out = {}
     for key in keys:

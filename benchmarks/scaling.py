@@ -66,7 +66,7 @@ def workers_scaling(tmp: Path) -> dict:
     from benchmarks.grasp.runner import run_trials
     from sim.generate import GenerateConfig, generate
     from sim.parallel import BackendConfig, ensure_ray
-    from sim.trials import TrialConfig
+    from sim.tasks.trials import TrialConfig
 
     t0 = time.perf_counter()
     ensure_ray(BackendConfig(name="ray"), workers=2)

@@ -3,7 +3,7 @@
     python -m benchmarks.trial_speed [--protocol clean] [--objects KEY ...] [--trials 4] [--sources oracle]
                                      [--planner antipodal] [--paths old,new,early] [--repeat 1] [--json FILE]
 
-Runs the protocol's seeded trials (:class:`sim.trials.TrialWorld`, objects and trial settings of
+Runs the protocol's seeded trials (:class:`sim.tasks.trials.TrialWorld`, objects and trial settings of
 ``benchmarks.grasp.config.protocol_settings``): each trial is set up once (drop, settle, render, clouds),
 each source's cloud is planned on once (``sim.planning.make_planner``), and the planned grasp is executed
 from the trial's saved state once per *path*, the paths interleaved grasp by grasp (which one goes first
@@ -52,7 +52,7 @@ def run(objects, trials: int, trial_config, sources, planner_name: str, paths, r
 
     from benchmarks.grasp.sources import make_source
     from sim.planning import make_planner
-    from sim.trials import TrialWorld
+    from sim.tasks.trials import TrialWorld
 
     planner = make_planner(planner_name, gripper=trial_config.gripper,
                            pregrasp_distance=trial_config.execution.pregrasp_distance)

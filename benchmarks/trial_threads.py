@@ -6,7 +6,7 @@
 Each trial of the protocol is run once per thread count by its own ``benchmarks.grasp.runner.TrialRunner``
 (``BenchmarkConfig(threads=T)``), the counts interleaved trial by trial (which goes first alternates) so that
 the shared machine's load falls on all alike. With T > 1 the trial's cloud sources (partial, the completion,
-the oracle) run in T threads, each source's conditions on its own fork of the scene (``sim.scene.Scene.fork``).
+the oracle) run in T threads, each source's conditions on its own fork of the scene (``sim.physics.scene.Scene.fork``).
 Every record must be the same as the first count's, timings aside; the exit status is 1 when one differs.
 
 Printed per thread count, medians over trials: the trial's wall clock (building each object's scene is left

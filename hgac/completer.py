@@ -15,7 +15,7 @@ What one call does (:meth:`Completer.complete_batch`, per cloud):
    a cloud's completion depends neither on earlier calls nor on its position in a batch
    (``completer(x, rgb)`` equals ``completer.complete_batch([x], [rgb])[0]``).
 3. **RGB**: ``uint8`` -> float in ``[0, 1]`` (``/ 255``); an image of another size than 224 x 224 is resized to
-   224 x 224 with PIL's bilinear filter, the filter :func:`sim.camera.object_crop` uses for the dataset's crops
+   224 x 224 with PIL's bilinear filter, the filter :func:`sim.geometry.camera.object_crop` uses for the dataset's crops
    (a non-square image is stretched: crop it square around the object first, as ``object_crop`` does).
 4. **Network frame** (:func:`hgac.normalize.partial_frame`, the rule training uses): the resampled cloud is
    centred on its centroid and divided by its largest distance from it (computed in float64).

@@ -3,7 +3,7 @@
     python -m sim.ceiling --data DATA [--split test] [--objects KEY ...] [--out DIR] [--seed 0] [--limit N]
 
 A sample's ground truth is one random draw of the true surface: ``8 x 2048`` area-uniform points on the mesh
-thinned to 2048 by farthest point sampling (:func:`sim.observe.complete_cloud`). A perfect completion is
+thinned to 2048 by farthest point sampling (:func:`sim.sensors.observe.complete_cloud`). A perfect completion is
 another, independent draw of the same surface at the same pose, and it does not score CD 0 or F-Score 1:
 two 2048-point draws of a 10 cm object are ~3 mm apart point to point, more than the reference frame's
 F@0.001 threshold of ~2 mm. This command draws that second cloud for every sample (the generator's recipe,
@@ -30,8 +30,8 @@ def resample_predictor(seed: int = 0, oversample: int = 8):
 
     from hgac.data import load_sample
     from sim.assets import load_catalog, load_object
-    from sim.camera import transform_points
-    from sim.observe import sample_surface, spread_indices
+    from sim.geometry.camera import transform_points
+    from sim.sensors.observe import sample_surface, spread_indices
 
     catalog = load_catalog()
 
@@ -49,7 +49,7 @@ def resample_predictor(seed: int = 0, oversample: int = 8):
         return torch.from_numpy(np.stack(clouds)).to(batch["complete"].dtype)
 
     info = {"baseline": "resample", "seed": seed, "oversample": oversample,
-            "recipe": "area-uniform samples of the mesh thinned by FPS, as sim.observe.complete_cloud"}
+            "recipe": "area-uniform samples of the mesh thinned by FPS, as sim.sensors.observe.complete_cloud"}
     return predict, info
 
 

@@ -34,10 +34,10 @@ import numpy as np
 
 from hgac.environment import environment, warn_if_different
 from hgac.io import atomic_write, config_identity, folder_lock
-from sim.noise import DepthNoiseConfig
 from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, preflight, ray_map_shards, shards_of
-from sim.physics import PhysicsConfig
-from sim.views import SAMPLER_VERSION, ViewDistribution, ycb_occluder_pool
+from sim.physics.settings import PhysicsConfig
+from sim.sensors.noise import DepthNoiseConfig
+from sim.sensors.views import SAMPLER_VERSION, ViewDistribution, ycb_occluder_pool
 
 POOL_RUN = 8
 """Samples per task of the local process pool (one object's, in index order): long enough for the
@@ -65,13 +65,13 @@ class GenerateConfig:
     n_points: int = 2048
     """Points in each partial and complete cloud."""
     rgb_size: int = 224
-    """Side of the stored RGB image: a square crop around the object, resized (see sim.camera.object_crop)."""
+    """Side of the stored RGB image: a square crop around the object, resized (see sim.geometry.camera.object_crop)."""
     camera_height: int = 480
     camera_width: int = 640
     """Resolution of the simulated camera (RGB, depth and segmentation), VGA like a RealSense."""
     camera_fovy_deg: float = 45.0
     depth_noise: str = "realsense"
-    """``realsense`` (see sim.noise) or ``none``."""
+    """``realsense`` (see sim.sensors.noise) or ``none``."""
     occluder_probability: float = 0.5
     n_ycb_occluders: int = 2
     """YCB objects compiled into each object's scene as possible occluders."""
@@ -143,8 +143,8 @@ class SampleWriter:
 
     def scene_for(self, task: SampleTask):
         """The scene and renderer of ``task``'s object (built on first use, reused after)."""
-        from sim.render import RenderConfig, SceneRenderer
-        from sim.scene import Scene, SceneConfig
+        from sim.physics.scene import Scene, SceneConfig
+        from sim.sensors.render import RenderConfig, SceneRenderer
 
         if self._key != task.key:
             self.close()
@@ -168,8 +168,8 @@ class SampleWriter:
 
     def observe(self, task: SampleTask) -> _Observed:
         """The part of a sample that needs the scene: drop, settle, view search, observation."""
-        from sim.scene import SimulationError
-        from sim.views import sample_view
+        from sim.physics.scene import SimulationError
+        from sim.sensors.views import sample_view
 
         c = self.config
         scene, renderer = self.scene_for(task)
@@ -187,8 +187,8 @@ class SampleWriter:
         """The rest of a sample, from what :meth:`observe` kept: it reads no scene state (only the target's
         mesh), so it may run while the scene already sets up the next sample."""
         from sim.assets import load_catalog
-        from sim.camera import object_crop
-        from sim.observe import complete_cloud, resample_to
+        from sim.geometry.camera import object_crop
+        from sim.sensors.observe import complete_cloud, resample_to
 
         c = self.config
         task, view, rng, pos, quat = observed.task, observed.view, observed.rng, observed.pos, observed.quat
@@ -285,7 +285,7 @@ class _Observed:
     scene: object
     """The object's scene (only its target mesh is read later)."""
     view: object
-    """The :class:`sim.views.View` (its observation's images and cloud are owned copies)."""
+    """The :class:`sim.sensors.views.View` (its observation's images and cloud are owned copies)."""
     rng: np.random.Generator
     """The sample's generator, where the view sampling left it."""
     T_world_object: np.ndarray
@@ -309,7 +309,7 @@ _WORKER: SampleWriter | None = None
 
 def _worker_init(config: GenerateConfig, parent_pid: int) -> None:
     from sim.parallel import die_with_parent
-    from sim.render import one_rasteriser_thread_per_worker
+    from sim.sensors.render import one_rasteriser_thread_per_worker
 
     die_with_parent(parent_pid)  # no sample is written after the driver (and its folder lock) is gone
     global _WORKER
@@ -326,7 +326,7 @@ def _worker_write(tasks: list[SampleTask]) -> int:
 def _encode_shard(config: GenerateConfig, tasks: list[SampleTask]) -> list[tuple[str, int, bytes]]:
     """Ray task: the encoded samples of one shard (one object). The writer (and its compiled scene) is
     kept between tasks that the same worker process runs for the same config."""
-    from sim.render import one_rasteriser_thread_per_worker
+    from sim.sensors.render import one_rasteriser_thread_per_worker
 
     global _WORKER
     if _WORKER is None or _WORKER.config != config:
@@ -532,7 +532,7 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
 
 def main(argv: Iterable[str] | None = None) -> int:
     from sim.assets import AssetError
-    from sim.scene import SimulationError
+    from sim.physics.scene import SimulationError
 
     try:
         config = parse_args(argv)

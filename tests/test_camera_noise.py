@@ -1,8 +1,15 @@
 import numpy as np
 import pytest
 
-from sim.camera import CameraPose, backproject, camera_to_world, intrinsics_from_fovy, object_crop, transform_points
-from sim.noise import DepthNoiseConfig, apply_depth_noise
+from sim.geometry.camera import (
+    CameraPose,
+    backproject,
+    camera_to_world,
+    intrinsics_from_fovy,
+    object_crop,
+    transform_points,
+)
+from sim.sensors.noise import DepthNoiseConfig, apply_depth_noise
 
 
 def test_intrinsics_follow_fovy_and_image_size():

@@ -1,4 +1,4 @@
-"""The Gymnasium environment ``hgac/YCBGrasp-v0`` (sim.env): API conformance, spaces, frames, determinism,
+"""The Gymnasium environment ``hgac/YCBGrasp-v0`` (sim.tasks.env): API conformance, spaces, frames, determinism,
 rewards of known good and bad grasps, invalid actions and rendering."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import sim.env as se
+import sim.tasks.env as se
 from sim.planning.grasp import Grasp
 
 SIZE = (120, 160)
@@ -44,7 +44,7 @@ def _gym_warnings(caught) -> list[str]:
 # ---------------------------------------------------------------------------------------------- no meshes
 def test_registered_with_the_documented_entry_point():
     spec = gym.spec(se.ENV_ID)
-    assert spec.entry_point == "sim.env:YCBGraspEnv"
+    assert spec.entry_point == "sim.tasks.env:YCBGraspEnv"
     assert spec.namespace == "hgac" and spec.name == "YCBGrasp" and spec.version == 0
     assert not spec.nondeterministic
 
@@ -83,7 +83,7 @@ def test_constructor_arguments_are_checked():
         se.YCBGraspEnv(objects=[BRICK], occluder_probability=1.5)
     with pytest.raises(ValueError, match="depth_noise"):
         se.YCBGraspEnv(objects=[BRICK], depth_noise="kinect")
-    from sim.trials import TrialConfig, with_occluders
+    from sim.tasks.trials import TrialConfig, with_occluders
 
     for probability in (-0.1, 2.0):  # benchmarks.planners --occluder-probability goes through this too
         with pytest.raises(ValueError, match="occluder_probability must be in"):
@@ -108,8 +108,8 @@ def test_gymnasium_env_checker_passes(ycb):
 
 def test_make_without_importing_the_module_first(ycb):
     ycb([BRICK])
-    code = ("import gymnasium as gym, sys; assert 'sim.env' not in sys.modules; "
-            f"env = gym.make('sim.env:{se.ENV_ID}', objects=['{BRICK}'], camera_size=(60, 80)); "
+    code = ("import gymnasium as gym, sys; assert 'sim.tasks.env' not in sys.modules; "
+            f"env = gym.make('sim.tasks.env:{se.ENV_ID}', objects=['{BRICK}'], camera_size=(60, 80)); "
             "print(type(env.unwrapped).__name__, env.observation_space['rgb'].shape)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})

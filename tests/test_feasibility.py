@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from sim.feasibility import REASONS, grasp_feasibility, surface_samples
-from sim.gripper import GripperConfig
+from sim.physics.gripper import GripperConfig
+from sim.tasks.feasibility import REASONS, grasp_feasibility, surface_samples
 
 
 def _on_table(mesh: trimesh.Trimesh) -> np.ndarray:

@@ -105,7 +105,7 @@ def test_pipelined_samples_are_the_one_by_one_bytes_and_a_failure_keeps_order(re
     """encode_many (each sample's second half on a helper thread while the next is observed) gives the bytes of
     encode (all of a sample in turn), which the files hold; a sample that fails raises after those before it."""
     from sim.generate import SampleWriter, plan_tasks
-    from sim.scene import SimulationError
+    from sim.physics.scene import SimulationError
 
     cfg = config(tmp_path / "unused", n=5)
     tasks = [t for t in plan_tasks(cfg) if t.index in (1, 2, 3)]
@@ -135,8 +135,8 @@ def test_pipelined_samples_are_the_one_by_one_bytes_and_a_failure_keeps_order(re
 def test_simulator_workers_do_not_import_torch():
     """Data and trial workers sample clouds and write samples without torch (seconds of start-up per process)."""
     code = ("import sys, numpy as np\n"
-            "import sim.generate, sim.trials, benchmarks.grasp.runner\n"
-            "from sim.observe import resample_to\n"
+            "import sim.generate, sim.tasks.trials, benchmarks.grasp.runner\n"
+            "from sim.sensors.observe import resample_to\n"
             "resample_to(np.random.default_rng(0).random((500, 3)), 64, np.random.default_rng(1))\n"
             "assert 'torch' not in sys.modules, 'torch was imported'\n")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=120)
@@ -246,8 +246,8 @@ def test_reader_splits_filters_and_changes_frame(reference):
 
 @pytest.fixture(scope="module")
 def brick_scene(ycb_all):
-    from sim.render import RenderConfig, SceneRenderer
-    from sim.scene import Scene, SceneConfig
+    from sim.physics.scene import Scene, SceneConfig
+    from sim.sensors.render import RenderConfig, SceneRenderer
 
     scene = Scene(SceneConfig("061_foam_brick", occluder_objects=("005_tomato_soup_can",)))
     with SceneRenderer(scene, RenderConfig(rgb_size=(240, 320))) as renderer:
@@ -255,8 +255,8 @@ def brick_scene(ycb_all):
 
 
 def test_one_render_pass_gives_depth_and_segmentation_and_low_resolution_agrees(brick_scene):
-    from sim.render import LABEL_TARGET
-    from sim.views import ViewDistribution, sample_view
+    from sim.sensors.render import LABEL_TARGET
+    from sim.sensors.views import ViewDistribution, sample_view
 
     scene, r = brick_scene
     dist = ViewDistribution(occluder_probability=1.0, search_downscale=4, camera_distance=(0.45, 0.5))
@@ -277,8 +277,8 @@ def test_one_render_pass_gives_depth_and_segmentation_and_low_resolution_agrees(
 
 
 def test_low_resolution_occluder_search_keeps_the_promised_fraction_with_reused_images(brick_scene):
-    from sim.render import LABEL_TARGET
-    from sim.views import ViewDistribution, sample_view
+    from sim.sensors.render import LABEL_TARGET
+    from sim.sensors.views import ViewDistribution, sample_view
 
     scene, r = brick_scene
     dist = ViewDistribution(occluder_probability=1.0, search_downscale=4)
@@ -300,7 +300,7 @@ def test_low_resolution_occluder_search_keeps_the_promised_fraction_with_reused_
 
 
 def test_the_view_sampler_settings_are_part_of_the_dataset_identity(tmp_path):
-    from sim.views import SAMPLER_VERSION, ViewDistribution
+    from sim.sensors.views import SAMPLER_VERSION, ViewDistribution
 
     default = config(tmp_path).identity()
     full_res = config(tmp_path, view=ViewDistribution(search_downscale=1)).identity()

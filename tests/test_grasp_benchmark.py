@@ -16,7 +16,7 @@ from benchmarks.grasp.config import BenchmarkConfig, Condition, protocol_setting
 from benchmarks.grasp.report import gap_closed, wilson_interval
 from benchmarks.grasp.runner import Journal
 from benchmarks.grasp.sources import SHIPPED_CHECKPOINTS
-from sim.trials import TrialConfig
+from sim.tasks.trials import TrialConfig
 
 KEY = "005_tomato_soup_can"
 CONDITIONS = (Condition("partial", "antipodal"), Condition("oracle", "antipodal"), Condition("partial", "one-sided"))

@@ -8,10 +8,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.grasp_task import ExecutionConfig, FailureMode, execute_grasp
-from sim.gripper import GripperConfig
-from sim.physics import PhysicsConfig
+from sim.physics.gripper import GripperConfig
+from sim.physics.settings import PhysicsConfig
 from sim.planning.grasp import Grasp
+from sim.tasks.execution import ExecutionConfig, FailureMode, execute_grasp
 
 pytestmark = pytest.mark.ycb
 
@@ -19,7 +19,7 @@ TOP_DOWN = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # closing along 
 
 
 def _scene(key: str, physics: PhysicsConfig | None = None, gripper: GripperConfig | None = None):
-    from sim.scene import Scene, SceneConfig
+    from sim.physics.scene import Scene, SceneConfig
 
     scene = Scene(SceneConfig(target=key, primitive_occluders=False, gripper=gripper or GripperConfig(),
                               physics=physics or PhysicsConfig()))
@@ -165,7 +165,7 @@ def test_instability_is_reported_never_a_success(can, tmp_path, monkeypatch):
 
 def test_no_gripper_is_a_clear_error(ycb):
     ycb(["061_foam_brick"])
-    from sim.scene import Scene, SceneConfig
+    from sim.physics.scene import Scene, SceneConfig
 
     scene = Scene(SceneConfig(target="061_foam_brick", primitive_occluders=False))
     with pytest.raises(ValueError, match="no gripper"):

@@ -140,7 +140,7 @@ def test_ray_runs_the_same_grasp_trials_as_local_processes(local_ray, ycb_all, t
     from benchmarks.grasp.config import BenchmarkConfig, Condition
     from benchmarks.grasp.report import write_outputs
     from benchmarks.grasp.runner import run_trials
-    from sim.trials import TrialConfig
+    from sim.tasks.trials import TrialConfig
 
     local = BenchmarkConfig(conditions=(Condition("partial", "antipodal"), Condition("oracle", "antipodal")),
                             objects=("005_tomato_soup_can", "061_foam_brick"), trials_per_object=2,

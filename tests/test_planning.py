@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from sim.gripper import GripperConfig
+from sim.physics.gripper import GripperConfig
 from sim.planning import (
     PLANNERS,
     AntipodalConfig,

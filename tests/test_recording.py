@@ -10,7 +10,7 @@ rr = pytest.importorskip("rerun")
 
 from benchmarks.grasp.recording import PARKED_HAND, SLOT_SECONDS, TrialRecorder, blueprint  # noqa: E402
 from benchmarks.grasp.runner import TrialTrace  # noqa: E402
-from sim.gripper import GripperConfig  # noqa: E402
+from sim.physics.gripper import GripperConfig  # noqa: E402
 
 
 class SpyStream:

@@ -7,11 +7,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from sim.assets import load_catalog
-from sim.camera import CameraPose, transform_points
-from sim.geometry import point_to_mesh_distance
-from sim.observe import complete_cloud, observe
-from sim.render import LABEL_OCCLUDER, LABEL_TARGET, RenderConfig, SceneRenderer
-from sim.scene import Scene, SceneConfig
+from sim.geometry.camera import CameraPose, transform_points
+from sim.geometry.mesh import point_to_mesh_distance
+from sim.physics.scene import Scene, SceneConfig
+from sim.sensors.observe import complete_cloud, observe
+from sim.sensors.render import LABEL_OCCLUDER, LABEL_TARGET, RenderConfig, SceneRenderer
 
 pytestmark = pytest.mark.ycb
 
@@ -159,7 +159,7 @@ def test_ycb_occluder_stands_between_camera_and_target_with_its_com_where_asked(
 
 
 def test_views_with_forced_ycb_occluders_hide_the_promised_fraction(ycb):
-    from sim.views import ViewDistribution, sample_view
+    from sim.sensors.views import ViewDistribution, sample_view
 
     ycb(["003_cracker_box", "021_bleach_cleanser", "006_mustard_bottle"])
     scene = Scene(SceneConfig("003_cracker_box", occluder_objects=("021_bleach_cleanser", "006_mustard_bottle"),
@@ -188,7 +188,7 @@ def test_views_with_forced_ycb_occluders_hide_the_promised_fraction(ycb):
 
 
 def test_noisy_observation_keeps_only_valid_target_pixels_near_the_surface(ycb):
-    from sim.noise import DepthNoiseConfig
+    from sim.sensors.noise import DepthNoiseConfig
 
     ycb(["006_mustard_bottle"])
     scene = settled_scene("006_mustard_bottle", seed=2, primitive_occluders=False)
@@ -215,7 +215,8 @@ def test_rendering_then_importing_timm_does_not_crash(ycb):
 
     ycb(["061_foam_brick"])
     code = ("import os; os.environ.setdefault('MUJOCO_GL', 'egl')\n"
-            "from sim.scene import Scene, SceneConfig\nfrom sim.render import SceneRenderer, RenderConfig\n"
+            "from sim.physics.scene import Scene, SceneConfig\n"
+            "from sim.sensors.render import SceneRenderer, RenderConfig\n"
             "s = Scene(SceneConfig('061_foam_brick', primitive_occluders=False))\n"
             "r = SceneRenderer(s, RenderConfig(rgb_size=(32, 32))); r.rgb()\n"
             "import timm, torchvision.ops  # noqa\nprint('imported')\n")

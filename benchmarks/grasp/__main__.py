@@ -9,7 +9,7 @@ Each trial settles one YCB object in a seeded random pose, observes it once with
 RGB-D camera and plans a grasp three ways on that *same* observation: on the partial cloud, on
 the ``--model`` completion of it, and on the ground-truth complete cloud (the oracle). Each grasp
 is executed in MuJoCo from the same physics state (approach, close, lift 15 cm, hold, shake;
-``sim.grasp_task``). ``--model`` is a shipped completer (hgacnet, hgacnet-no-image, xmfnet), any
+``sim.tasks.execution``). ``--model`` is a shipped completer (hgacnet, hgacnet-no-image, xmfnet), any
 model config name with ``--checkpoint``, or ``partial`` / ``oracle`` alone.
 
 Outputs in ``--out``: ``summary.md`` (the table printed at the end), ``summary.json``,
@@ -87,7 +87,7 @@ def run(config: BenchmarkConfig) -> dict:
     from benchmarks.grasp.report import write_outputs
     from benchmarks.grasp.sources import check_checkpoint
     from sim.assets import require_installed
-    from sim.trials import trial_occluders
+    from sim.tasks.trials import trial_occluders
 
     require_installed(sorted({*config.objects, *(k for key in config.objects
                                                   for k in trial_occluders(config.trial, key))}))
@@ -126,7 +126,7 @@ def run(config: BenchmarkConfig) -> dict:
 
 def load_run_config(out: Path) -> BenchmarkConfig:
     """The configuration a results folder was written with (from its ``run.json``)."""
-    from sim.trials import trial_config_from_dict
+    from sim.tasks.trials import trial_config_from_dict
 
     path = Path(out) / "run.json"
     if not path.is_file():

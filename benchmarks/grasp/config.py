@@ -6,8 +6,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from sim.parallel import BackendConfig
-from sim.trials import TrialConfig
-from sim.views import ViewDistribution
+from sim.sensors.views import ViewDistribution
+from sim.tasks.trials import TrialConfig
 
 PROTOCOLS = ("default", "full", "clean")
 

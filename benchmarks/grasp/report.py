@@ -77,7 +77,7 @@ def summarize(config: BenchmarkConfig, records: list[dict]) -> dict:
         sel = [r for r in records if r.get("upright") is upright]
         if sel:
             groups[name] = sel
-    if any("feasibility" in r for r in records):  # trials some grasp of this gripper could win (sim.feasibility)
+    if any("feasibility" in r for r in records):  # trials some grasp of this gripper could win (sim.tasks.feasibility)
         groups["feasible trials"] = [r for r in records if (r.get("feasibility") or {}).get("feasible")]
     for key in config.objects:
         rows = [r for r in records if r["object"] == key and "feasibility" in r]
@@ -252,11 +252,11 @@ def markdown(summary: dict) -> str:
     unreachable = {k: o["feasibility"] for k, o in summary["objects"].items()
                    if "feasibility" in o and o["feasibility"]["feasible"] == 0}
     if any("feasibility" in o for o in summary["objects"].values()):
-        from sim.feasibility import REASONS
+        from sim.tasks.feasibility import REASONS
 
         n_feasible = sum(o["feasibility"]["feasible"] for o in summary["objects"].values() if "feasibility" in o)
         lines += ["", f"Feasible trials (some grasp of this gripper passes the geometric checks on the true mesh at "
-                  f"the settled pose, `sim/feasibility.py`): {n_feasible} of {summary['n_trials']}."]
+                  f"the settled pose, `sim/tasks/feasibility.py`): {n_feasible} of {summary['n_trials']}."]
         for key, f in unreachable.items():
             why = ", ".join(f"{REASONS[r]} ({n})" for r, n in f["reasons"].items())
             lines.append(f"* out of reach in all {f['n']} trials: `{key}`: {why}")

@@ -1,6 +1,6 @@
 """Running grasp trials: sharded over processes, journaled for resume, one record per trial.
 
-Every (object, trial) pair is independent and seeded (:mod:`sim.trials`). Finished trials are
+Every (object, trial) pair is independent and seeded (:mod:`sim.tasks.trials`). Finished trials are
 appended to ``OUT/trials.jsonl`` (one JSON line each, flushed and fsynced): a run that is killed
 resumes from it without redoing finished trials, and a line cut short by the crash is dropped.
 A trial whose setup or condition raises is recorded as ``crashed`` (with the error) and the run
@@ -75,7 +75,7 @@ class TrialRunner:
         self._forks: list = []
 
     def world(self, key: str):
-        from sim.trials import TrialWorld
+        from sim.tasks.trials import TrialWorld
 
         if self._world is None or self._world.key != key:
             self._close_world()
@@ -117,7 +117,7 @@ class TrialRunner:
                                    "rotation": obs.T_world_object[:3, :3].tolist()},
                       camera={"distance": setup.view.camera.distance, "azimuth_deg": setup.view.camera.azimuth_deg,
                               "elevation_deg": setup.view.camera.elevation_deg})
-        from sim.feasibility import grasp_feasibility
+        from sim.tasks.feasibility import grasp_feasibility
 
         t_feasible = time.perf_counter()  # from the true mesh at the settled pose: what no planner here sees
         asset = world.scene.target_asset
@@ -276,7 +276,7 @@ _RUNNER: TrialRunner | None = None
 
 def _init_worker(config: BenchmarkConfig, parent_pid: int) -> None:
     from sim.parallel import die_with_parent
-    from sim.render import one_rasteriser_thread_per_worker
+    from sim.sensors.render import one_rasteriser_thread_per_worker
 
     die_with_parent(parent_pid)  # a killed benchmark leaves no worker behind
     global _RUNNER
@@ -299,7 +299,7 @@ def _run_shard(context: tuple[BenchmarkConfig, bool], shard: list[tuple[str, int
     if _RUNNER is None or _RUNNER.config != config:
         if _RUNNER is not None:
             _RUNNER.close()
-        from sim.render import one_rasteriser_thread_per_worker
+        from sim.sensors.render import one_rasteriser_thread_per_worker
 
         one_rasteriser_thread_per_worker()
         _RUNNER = TrialRunner(config)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.trials import TrialSetup
+from sim.tasks.trials import TrialSetup
 
 BASELINE_SOURCES = ("partial", "oracle")
 REPO_ROOT = Path(__file__).resolve().parents[2]

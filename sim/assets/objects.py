@@ -59,7 +59,7 @@ class ObjectAsset:
     @cached_property
     def cumulative_face_area(self) -> np.ndarray:
         """Running sum of the surface's triangle areas (m^2), for area-uniform sampling."""
-        from sim.geometry import face_areas
+        from sim.geometry.mesh import face_areas
 
         return np.cumsum(face_areas(self.surface_vertices, self.surface_faces))
 

@@ -2,7 +2,7 @@
 
 It needs both sides of the object in the cloud, so on a single-view (partial) cloud it mostly
 finds nothing, and on a completed cloud it shows what the completion is worth. World frame,
-metres; hand frame as in :mod:`sim.gripper`.
+metres; hand frame as in :mod:`sim.physics.gripper`.
 
 Method (one call of :meth:`AntipodalPlanner.plan`):
 
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.gripper import GripperConfig
+from sim.physics.gripper import GripperConfig
 from sim.planning.base import (
     ApproachFrames,
     Candidates,

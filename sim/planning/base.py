@@ -1,7 +1,7 @@
 """What the grasp planners share: configuration, cloud preparation, approach sampling, ranking.
 
 World frame (z up, the table plane at ``z = table_height``), metres. Hand frame and TCP as in
-:mod:`sim.gripper` and :class:`sim.planning.grasp.Grasp`.
+:mod:`sim.physics.gripper` and :class:`sim.planning.grasp.Grasp`.
 
 A planner proposes *candidates*: a closing axis and a grasp centre on the object, turned into
 hand poses by sampling ``n_approaches`` approach directions about the closing axis and ``depths``
@@ -26,7 +26,7 @@ from typing import Protocol
 
 import numpy as np
 
-from sim.gripper import GripperConfig
+from sim.physics.gripper import GripperConfig
 from sim.planning.cloud import as_cloud, as_normals, as_point3, voxel_downsample
 from sim.planning.collision import HandModel
 from sim.planning.grasp import Grasp

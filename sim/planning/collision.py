@@ -1,6 +1,6 @@
 """The planners' collision model of the hand: boxes from :meth:`GripperConfig.collision_boxes`.
 
-Hand frame as in :mod:`sim.gripper`: origin at the centre of the palm's inner face, x the closing
+Hand frame as in :mod:`sim.physics.gripper`: origin at the centre of the palm's inner face, x the closing
 axis, z the approach (palm towards fingertips), y = z x x; metres. A candidate grasp is a rotation
 ``R`` (hand axes as columns, world frame), a TCP position and an opening (pad distance); the
 hand origin is ``tcp - tcp_offset * R[:, 2]``.
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.gripper import GripperConfig
+from sim.physics.gripper import GripperConfig
 
 _BLOCK_ELEMENTS = 1 << 15
 """Points x candidates per block of the cloud check (float32 arrays of 128 KiB)."""

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.camera import rotation_to_quat_wxyz
+from sim.geometry.camera import rotation_to_quat_wxyz
 
 
 def _proper_rotation(r: list[list[float]]) -> bool:
@@ -26,7 +26,7 @@ def _proper_rotation(r: list[list[float]]) -> bool:
 class Grasp:
     """A 6-DoF parallel-jaw grasp in the world frame (metres).
 
-    ``rotation``'s columns are the hand axes in the world (see :mod:`sim.gripper`): x the
+    ``rotation``'s columns are the hand axes in the world (see :mod:`sim.physics.gripper`): x the
     closing axis, y = z x x, z the approach direction (palm towards fingertips). ``position`` is
     the tool centre point: the midpoint between the pad centres when the hand is at the grasp.
     """

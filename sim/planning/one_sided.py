@@ -2,7 +2,7 @@
 
 It needs only the seen side of the object: the closing axis is the inward normal at a seed point
 and the width is whatever the cloud shows between the pads; what the camera did not see is not
-checked (it cannot be). World frame, metres; hand frame as in :mod:`sim.gripper`.
+checked (it cannot be). World frame, metres; hand frame as in :mod:`sim.physics.gripper`.
 
 Method (one call of :meth:`OneSidedPlanner.plan`):
 
@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.gripper import GripperConfig
+from sim.physics.gripper import GripperConfig
 from sim.planning.base import (
     ApproachFrames,
     Candidates,

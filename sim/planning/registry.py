@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import fields, replace
 
-from sim.gripper import GripperConfig
+from sim.physics.gripper import GripperConfig
 from sim.planning.antipodal import AntipodalConfig, AntipodalPlanner
 from sim.planning.base import GraspPlanner
 from sim.planning.one_sided import OneSidedConfig, OneSidedPlanner

@@ -43,7 +43,7 @@ def grasp_record(g) -> dict:
 def ycb_cloud(key: str) -> np.ndarray:
     """2048 points on the YCB mesh, centred on the table at the origin (the YCB cases of the planner tests)."""
     from sim.assets import load_object
-    from sim.observe import sample_surface
+    from sim.sensors.observe import sample_surface
 
     a = load_object(key)
     cloud = sample_surface(a.surface_vertices, a.surface_faces, 2048, np.random.default_rng(1))

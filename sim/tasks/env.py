@@ -1,12 +1,12 @@
 """A Gymnasium environment for single-shot grasping of YCB objects: one observation, one grasp.
 
-``import sim.env`` registers :data:`ENV_ID` (``hgac/YCBGrasp-v0``); without the import,
-``gymnasium.make("sim.env:hgac/YCBGrasp-v0")`` imports it on the fly. (Gymnasium 1.x no longer
+``import sim.tasks.env`` registers :data:`ENV_ID` (``hgac/YCBGrasp-v0``); without the import,
+``gymnasium.make("sim.tasks.env:hgac/YCBGrasp-v0")`` imports it on the fly. (Gymnasium 1.x no longer
 loads third-party environments from package entry points, so there is no plugin hook to rely on.)
 
-Each episode is one trial of :mod:`sim.trials`: an object drawn from ``objects``, dropped and
+Each episode is one trial of :mod:`sim.tasks.trials`: an object drawn from ``objects``, dropped and
 settled on the table, seen from a random camera (maybe partly hidden by an occluder, which is
-moved away before the gripper acts). The agent answers with one grasp; :func:`sim.grasp_task.execute_grasp`
+moved away before the gripper acts). The agent answers with one grasp; :func:`sim.tasks.execution.execute_grasp`
 carries it out and the episode ends with reward 1 if the object was lifted and held through the shake,
 0 otherwise. Frames and units: world frame z up, table top at z = 0, metres, quaternions (w, x, y, z).
 """
@@ -25,10 +25,10 @@ import numpy as np
 from gymnasium import spaces
 
 from hgac.io import json_safe
-from sim.grasp_task import execute_grasp
+from sim.physics.scene import COLLISION_GROUP, SimulationError
 from sim.planning.grasp import Grasp
-from sim.scene import COLLISION_GROUP, SimulationError
-from sim.trials import TrialConfig, TrialSetup, TrialWorld, with_occluders
+from sim.tasks.execution import execute_grasp
+from sim.tasks.trials import TrialConfig, TrialSetup, TrialWorld, with_occluders
 
 ENV_ID = "hgac/YCBGrasp-v0"
 
@@ -131,7 +131,7 @@ class YCBGraspEnv(gym.Env):
     ``object_com`` ((3,) float64 centre of mass, world frame, metres).
 
     **Step info**: ``object``, ``trial_index``, ``success``, ``failure_mode`` (a
-    :class:`~sim.grasp_task.FailureMode` value or ``"invalid_action"``), ``detail``, ``grasp`` (the grasp
+    :class:`~sim.tasks.execution.FailureMode` value or ``"invalid_action"``), ``detail``, ``grasp`` (the grasp
     executed, after clipping and normalisation, as ``Grasp.to_dict()``, or None) and ``outcome``
     (``GraspOutcome.to_dict()`` without the wall time, or None). NaN values read None in both, so the same
     seed and action give equal infos.
@@ -217,14 +217,14 @@ class YCBGraspEnv(gym.Env):
 
     @property
     def setup(self) -> TrialSetup | None:
-        """The current episode's :class:`~sim.trials.TrialSetup` (None before the first reset)."""
+        """The current episode's :class:`~sim.tasks.trials.TrialSetup` (None before the first reset)."""
         return self._setup
 
     # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Start an episode. ``options`` may pin ``object`` (a key of ``objects``) and ``trial_index`` (int >= 0);
-        what is not pinned is drawn from ``np_random``. Raises :class:`~sim.scene.SimulationError` if
+        what is not pinned is drawn from ``np_random``. Raises :class:`~sim.physics.scene.SimulationError` if
         :data:`MAX_SETUP_ATTEMPTS` trials of the object have no acceptable view (or the pinned one has none)."""
         super().reset(seed=seed)
         t0 = time.perf_counter()
@@ -365,4 +365,4 @@ class YCBGraspEnv(gym.Env):
 
 
 if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="sim.env:YCBGraspEnv", nondeterministic=False)
+    gym.register(id=ENV_ID, entry_point="sim.tasks.env:YCBGraspEnv", nondeterministic=False)

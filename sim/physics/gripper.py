@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from sim.camera import rotation_to_quat_wxyz
-from sim.physics import PhysicsConfig
+from sim.geometry.camera import rotation_to_quat_wxyz
+from sim.physics.settings import PhysicsConfig
 
 GRIPPER_GROUP = 1
 HAND_PARK_POSITION = (-20.0, 0.0, 1.0)

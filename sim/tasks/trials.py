@@ -18,15 +18,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sim.grasp_task import ExecutionConfig, FailureMode, GraspOutcome, StepCallback, execute_grasp
-from sim.gripper import GripperConfig
-from sim.noise import DepthNoiseConfig
-from sim.physics import PhysicsConfig
+from sim.physics.gripper import GripperConfig
+from sim.physics.settings import PhysicsConfig
 from sim.planning.grasp import Grasp
-from sim.views import View, ViewDistribution, ycb_occluder_pool
+from sim.sensors.noise import DepthNoiseConfig
+from sim.sensors.views import View, ViewDistribution, ycb_occluder_pool
+from sim.tasks.execution import ExecutionConfig, FailureMode, GraspOutcome, StepCallback, execute_grasp
 
 if TYPE_CHECKING:
-    from sim.scene import Scene
+    from sim.physics.scene import Scene
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class TrialConfig:
     n_points: int = 2048
     """Points of the partial cloud (resampled as in the dataset) and of the ground-truth cloud."""
     depth_noise: str = "none"
-    """``none`` or ``realsense`` (see :mod:`sim.noise`)."""
+    """``none`` or ``realsense`` (see :mod:`sim.sensors.noise`)."""
     upright_probability: float = 0.5
     """Chance a trial drops the object upright (its canonical OBJ z up, random yaw) rather than in a uniformly
     random orientation. Random drops mostly leave boxes lying flat, which an 8 cm gripper cannot grasp at all;
@@ -50,7 +50,7 @@ class TrialConfig:
     view: ViewDistribution = field(default_factory=lambda: ViewDistribution(occluder_probability=0.0))
     n_ycb_occluders: int = 0
     """Other YCB objects compiled into each object's scene as possible occluders (drawn as ``sim.generate``
-    draws them: :func:`sim.views.ycb_occluder_pool`); the view distribution picks one of them instead of a
+    draws them: :func:`sim.sensors.views.ycb_occluder_pool`); the view distribution picks one of them instead of a
     box or cylinder with probability ``view.ycb_occluder_fraction``."""
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
@@ -125,8 +125,8 @@ class TrialWorld:
 
     def __init__(self, key: str, config: TrialConfig = TrialConfig()):
         from sim.assets import load_catalog
-        from sim.render import RenderConfig, SceneRenderer
-        from sim.scene import Scene, SceneConfig
+        from sim.physics.scene import Scene, SceneConfig
+        from sim.sensors.render import RenderConfig, SceneRenderer
 
         self.key, self.config = key, config
         self.class_index = load_catalog().index(key)
@@ -150,11 +150,11 @@ class TrialWorld:
     def setup(self, index: int) -> TrialSetup:
         """Draw trial ``index``: drop and settle the object, place the camera (and maybe an occluder), observe.
 
-        Raises :class:`sim.scene.SimulationError` when no acceptable view is found.
+        Raises :class:`sim.physics.scene.SimulationError` when no acceptable view is found.
         """
-        from sim.camera import object_crop
-        from sim.observe import complete_cloud, resample_to
-        from sim.views import random_rotation, sample_view, upright_rotation
+        from sim.geometry.camera import object_crop
+        from sim.sensors.observe import complete_cloud, resample_to
+        from sim.sensors.views import random_rotation, sample_view, upright_rotation
 
         c = self.config
         rng = np.random.default_rng([c.seed, self.class_index, index])

@@ -1,4 +1,4 @@
-"""Offscreen RGB, depth and segmentation rendering of a :class:`~sim.scene.Scene`.
+"""Offscreen RGB, depth and segmentation rendering of a :class:`~sim.physics.scene.Scene`.
 
 Headless machines need ``MUJOCO_GL=egl`` set before ``mujoco`` is first imported (the
 ``sim`` package sets it when it is unset). Observations are rendered without shadows: they
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from sim.scene import CAMERA_NAME, COLLISION_GROUP, OCCLUDER_GROUP, Scene
+from sim.physics.scene import CAMERA_NAME, COLLISION_GROUP, OCCLUDER_GROUP, Scene
 
 _TRITON_CHECKED = False
 

@@ -1,7 +1,7 @@
 """Single-view observations of a scene's target: images, partial cloud, ground-truth cloud.
 
 Clouds are float32 metres. ``partial_world`` / ``complete_world`` are in the world frame,
-``partial_camera`` in the OpenCV camera frame (see :mod:`sim.camera`).
+``partial_camera`` in the OpenCV camera frame (see :mod:`sim.geometry.camera`).
 """
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.camera import backproject, camera_to_world, intrinsics_from_fovy, transform_points
-from sim.geometry import face_areas
-from sim.noise import DepthNoiseConfig, apply_depth_noise
-from sim.render import LABEL_OCCLUDER, LABEL_TARGET, SceneRenderer
-from sim.scene import Scene
+from sim.geometry.camera import backproject, camera_to_world, intrinsics_from_fovy, transform_points
+from sim.geometry.mesh import face_areas
+from sim.physics.scene import Scene
+from sim.sensors.noise import DepthNoiseConfig, apply_depth_noise
+from sim.sensors.render import LABEL_OCCLUDER, LABEL_TARGET, SceneRenderer
 
 
 @dataclass

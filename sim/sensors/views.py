@@ -10,11 +10,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sim.camera import CameraPose
-from sim.noise import DepthNoiseConfig
-from sim.observe import Observation, observe
-from sim.render import LABEL_TARGET, SceneRenderer
-from sim.scene import Occluder, Scene, SimulationError
+from sim.geometry.camera import CameraPose
+from sim.physics.scene import Occluder, Scene, SimulationError
+from sim.sensors.noise import DepthNoiseConfig
+from sim.sensors.observe import Observation, observe
+from sim.sensors.render import LABEL_TARGET, SceneRenderer
 
 
 @dataclass(frozen=True)

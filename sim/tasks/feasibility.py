@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from sim.gripper import GripperConfig
+from sim.physics.gripper import GripperConfig
 
 REASONS = {
     "feasible": "an antipodal grasp within the opening clears the table and the object",

@@ -26,9 +26,9 @@ import mujoco
 import numpy as np
 
 from sim.assets import ObjectAsset, load_object
-from sim.camera import CameraPose, rotation_to_quat_wxyz
-from sim.gripper import Gripper, GripperConfig, add_gripper
-from sim.physics import PhysicsConfig
+from sim.geometry.camera import CameraPose, rotation_to_quat_wxyz
+from sim.physics.gripper import Gripper, GripperConfig, add_gripper
+from sim.physics.settings import PhysicsConfig
 
 TABLE_GROUP, TARGET_GROUP, COLLISION_GROUP, OCCLUDER_GROUP = 0, 2, 3, 4
 PARKING_DISTANCE = 20.0
@@ -54,7 +54,7 @@ class SceneConfig:
     max_image_size: int = 1024
     """Offscreen framebuffer size; rendered images must not exceed it."""
     gripper: GripperConfig | None = None
-    """Add the floating parallel-jaw gripper (see :mod:`sim.gripper`); parked out of view until used."""
+    """Add the floating parallel-jaw gripper (see :mod:`sim.physics.gripper`); parked out of view until used."""
 
 
 def _add_object(spec: mujoco.MjSpec, asset: ObjectAsset, name: str, visual_group: int, physics: PhysicsConfig,

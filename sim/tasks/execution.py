@@ -50,9 +50,9 @@ from enum import Enum
 import mujoco
 import numpy as np
 
-from sim.gripper import GripperConfig
+from sim.physics.gripper import GripperConfig
+from sim.physics.scene import Scene
 from sim.planning.grasp import Grasp
-from sim.scene import Scene
 
 
 class FailureMode(str, Enum):
