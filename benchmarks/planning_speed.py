@@ -11,7 +11,7 @@ Each timed call gets its own seeded generator (different seeds, so the seed poin
 median and the 90th percentile are printed with the number of grasps found. The machine is shared:
 the load average before and after is printed with the table.
 
-``--compare`` also times the planners as they were before the speed work of issue 6
+``--compare`` also times the planners as they were before their speed rewrite
 (:func:`benchmarks.legacy.planner.plan_reference`), interleaved with the current code call by call (same
 cloud, same seed, alternating which goes first), and prints both medians, their ratio (old / new) and
 whether every call returned the same grasps (bitwise: pose, width, score and details). Both wall-clock
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--points", type=int, default=2048)
     p.add_argument("--compare", action="store_true",
-                   help="also time the pre-issue-6 reference implementation, interleaved, and check equal grasps")
+                   help="also time the pre-rewrite reference implementation, interleaved, and check equal grasps")
     p.add_argument("--ycb", nargs="*", default=[], metavar="KEY",
                    help="also complete clouds sampled on these installed YCB meshes (e.g. 025_mug 024_bowl)")
     p.add_argument("--json", default=None, help="also write the rows here")

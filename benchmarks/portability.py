@@ -52,8 +52,8 @@ def child(work: Path, objects: list[str], data: Path | None, limit: int) -> dict
     if os.environ.get("HGAC_PORTABILITY_THREADS"):
         torch.set_num_threads(int(os.environ["HGAC_PORTABILITY_THREADS"]))
     from benchmarks.grasp.__main__ import main as grasp_main
-    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
     from hgac.completer import Completer
+    from hgac.models.pretrained import weights_dir
     from sim.generate import main as generate_main
 
     out: dict = {"capability": str(torch.backends.cpu.get_cpu_capability()), "threads": torch.get_num_threads()}
@@ -66,7 +66,7 @@ def child(work: Path, objects: list[str], data: Path | None, limit: int) -> dict
     rng = np.random.default_rng(0)
     partial = rng.random((700, 3)) * [0.08, 0.06, 0.1] + [0.1, 0.0, 0.0]
     rgb = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
-    for path in sorted(SHIPPED_MODELS_DIR.glob("*.pt")):
+    for path in sorted(weights_dir().glob("*.pt")):
         c = Completer.from_checkpoint(path)
         np.save(work / f"completion-{path.stem}.npy", c(partial, rgb if c.uses_image else None))
         out.setdefault("fingerprints", {})[path.stem] = (c.model.image_encoder.fingerprint()
@@ -74,7 +74,7 @@ def child(work: Path, objects: list[str], data: Path | None, limit: int) -> dict
     if data is not None:
         from hgac.evaluate import EvaluateConfig, evaluate
 
-        for path in sorted(SHIPPED_MODELS_DIR.glob("*.pt")):
+        for path in sorted(weights_dir().glob("*.pt")):
             res = evaluate(EvaluateConfig(data=data, checkpoint=path, split="test", limit=limit, progress=False))
             out.setdefault("evaluate", {})[path.stem] = res["aggregates"]["overall"]["mean"]
     return out
@@ -144,11 +144,11 @@ def compare(base: Path, other: Path, base_out: dict, other_out: dict) -> dict[st
 def provenance_check(native_out: dict, data: Path) -> dict[str, str]:
     """Each shipped model's mean metrics in one variant vs its provenance JSON's, where it was evaluated on
     ``data`` (the shipping evaluation ran natively on the machine that trained it)."""
-    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
+    from hgac.models.pretrained import weights_dir
 
     rows = {}
     for name, m in (native_out.get("evaluate") or {}).items():
-        info = json.loads((SHIPPED_MODELS_DIR / f"{name}.json").read_text())
+        info = json.loads((weights_dir() / f"{name}.json").read_text())
         recorded = None
         for ev in info.get("evaluations", {}).values():
             command = ev.get("command") or ""

@@ -10,7 +10,7 @@ from the trial's saved state once per *path*, the paths interleaved grasp by gra
 rotates) so that the load of the shared machine falls on all of them alike (``--repeat R``: R rounds, the fastest
 of each path's R counts):
 
-* ``old``: ``ExecutionConfig(batched=False)``, stepped as before issue 6's physics work (the hand's target set
+* ``old``: ``ExecutionConfig(batched=False)``, stepped as before the batched stepping (the hand's target set
   by a Python profile before each step; only the cheaper stability checks, the same decisions, are shared);
 * ``new``: the defaults, targets computed per phase (the same states bit for bit);
 * ``early``: ``ExecutionConfig(early_exit=True)``, batched, stopping once the outcome is decided (opt-in).

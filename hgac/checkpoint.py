@@ -38,7 +38,6 @@ initialised, numpy's global RNG, python's ``random``).
 
 from __future__ import annotations
 
-import hashlib
 import random
 import warnings
 from pathlib import Path
@@ -50,7 +49,7 @@ from torch import nn
 
 import hgac
 from hgac.environment import describe_differences, environment
-from hgac.io import atomic_write
+from hgac.io import atomic_write, sha256_file_cached
 from hgac.models.portable_init import PORTABLE_INIT_VERSION
 
 FORMAT = "hgac-checkpoint"
@@ -63,21 +62,6 @@ class CheckpointError(ValueError):
 
 ENCODER_ATTR = "image_encoder"
 FROZEN_ENCODER_MODES = ("auto", "include", "exclude")
-_FILE_HASHES: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha256
-
-
-def file_sha256(path: str | Path) -> str:
-    """sha256 of a file (cached per path, size and modification time within the process)."""
-    path = Path(path)
-    st = path.stat()
-    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
-    if key not in _FILE_HASHES:
-        h = hashlib.sha256()
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        _FILE_HASHES[key] = h.hexdigest()
-    return _FILE_HASHES[key]
 
 
 def _frozen_encoder(model: nn.Module) -> nn.Module | None:
@@ -97,7 +81,7 @@ def _encoder_recipe(model: nn.Module, config_dict: dict) -> tuple[dict | None, s
         weights = config_dict.get("image_weights_path")
         if not weights or not Path(weights).is_file():
             return None, f"its weights file {weights!r} is not readable"
-        return {"kind": "file", "path": str(weights), "sha256": file_sha256(weights),
+        return {"kind": "file", "path": str(weights), "sha256": sha256_file_cached(weights),
                 "size": Path(weights).stat().st_size}, ""
     if getattr(enc, "portable_seed", None) is not None:
         return {"kind": "portable-seed", "seed": enc.portable_seed, "init": PORTABLE_INIT_VERSION}, ""
@@ -205,7 +189,7 @@ def _build_for_checkpoint(path: Path, payload: dict, image_weights: str | Path |
             if not weights.is_file():
                 raise CheckpointError(f"{hint}; no such file at {str(weights)!r}: pass "
                                       "load_model(..., image_weights=PATH) to that file")
-            digest = file_sha256(weights)
+            digest = sha256_file_cached(weights)
             if digest != source["sha256"]:
                 raise CheckpointError(f"{hint}; {str(weights)!r} has sha256 {digest[:16]}..., another file")
             config["image_weights_path"] = str(weights)

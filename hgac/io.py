@@ -1,4 +1,4 @@
-"""Atomic file writes, shared by everything in hgac and sim that must never leave half a file.
+"""Atomic file writes and file hashes, shared by everything in hgac and sim that must never leave half a file.
 
 A file is written under a temporary name in its destination folder, flushed and fsynced, given
 the mode ``open()`` would give a new file (``mkstemp`` makes 0600), and only then renamed onto
@@ -8,6 +8,8 @@ power cut. Torch-free on purpose (the simulator imports it).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import tempfile
 from collections.abc import Iterator
@@ -24,6 +26,27 @@ def default_file_mode() -> int:
 
 
 @contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """``with atomic_path(path) as tmp: write(tmp)``: a temporary path next to ``path`` for writers that take a
+    file name (``np.savez``, ``torch.save``, a mesh exporter), fsynced and renamed onto ``path`` only if the block
+    succeeds. If the block raises, the temporary file is removed and ``path`` is untouched."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as fh:
+            os.fsync(fh.fileno())  # complete on disk before it gets its final name
+        os.chmod(tmp_path, default_file_mode())
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+@contextmanager
 def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
     """``with atomic_write(path) as fh: ...`` writes ``path`` atomically (see the module docstring).
 
@@ -31,19 +54,47 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO]:
     """
     if mode not in ("wb", "w"):
         raise ValueError(f"mode must be 'wb' or 'w', got {mode!r}")
+    with atomic_path(path) as tmp, open(tmp, mode) as fh:
+        yield fh
+
+
+def write_json_atomic(path: str | Path, obj, **dumps_kwargs) -> None:
+    """``json.dumps(obj, indent=1, sort_keys=True)`` (or ``dumps_kwargs``) written atomically to ``path``."""
+    with atomic_write(path, "w") as fh:
+        fh.write(json.dumps(obj, **({"indent": 1, "sort_keys": True} | dumps_kwargs)))
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+_FILE_HASHES: dict[tuple[str, int, int], str] = {}  # (resolved path, size, mtime_ns) -> sha256
+
+
+def sha256_file_cached(path: str | Path) -> str:
+    """:func:`sha256_file`, computed once per path, size and modification time within the process (for files
+    read again and again: checkpoints, installed assets)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, mode) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, default_file_mode())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _FILE_HASHES:
+        _FILE_HASHES[key] = sha256_file(path)
+    return _FILE_HASHES[key]
+
+
+def sha256_parts(*parts: str | bytes) -> str:
+    """Hash of several strings / bytes, unambiguously separated (each prefixed by its length)."""
+    h = hashlib.sha256()
+    for p in parts:
+        b = p.encode() if isinstance(p, str) else p
+        h.update(len(b).to_bytes(8, "little"))
+        h.update(b)
+    return h.hexdigest()
 
 
 @contextmanager

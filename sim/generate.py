@@ -339,8 +339,8 @@ def _encode_shard(config: GenerateConfig, tasks: list[SampleTask]) -> list[tuple
 
 def asset_fingerprint(key: str) -> str:
     """Hash of what an installed object contributes to samples: source mesh, mass properties, hulls."""
+    from hgac.io import sha256_file, sha256_parts
     from sim.assets import installed_meta, ycb_install_dir
-    from sim.assets.cache import sha256_file, sha256_parts
 
     meta = installed_meta(key) or {}
     hulls = ycb_install_dir() / key / "collision.npz"
@@ -385,7 +385,7 @@ _ABSENT = object()
 
 def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> None:
     """Write ``dataset.json``, or check that an existing one was made with the same settings and assets."""
-    from sim.assets.cache import write_json_atomic
+    from hgac.io import write_json_atomic
 
     path = config.out / "dataset.json"
     new = _dataset_header(config, tasks)

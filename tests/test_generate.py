@@ -206,10 +206,10 @@ def test_montage_draws_the_rows_asked_for_and_refuses_bad_input(reference, tmp_p
         out = montage(reference, tmp_path / f"m{asked}.png", n_samples=asked)
         assert Image.open(out).size[1] == pytest.approx(rows * row_px, abs=2)
     # a completion column per checkpoint (the shipped no-image model needs no image encoder: quick)
-    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
+    from hgac.models.pretrained import weights_dir
 
     wide = montage(reference, tmp_path / "models.png", n_samples=1,
-                   checkpoints=[SHIPPED_MODELS_DIR / "hgacnet-no-image-cpu.pt"])
+                   checkpoints=[weights_dir() / "hgacnet-no-image-cpu.pt"])
     assert Image.open(wide).size[0] == pytest.approx(4 * row_px, abs=2)
     assert main(["montage", "--data", str(reference), "--out", str(tmp_path / "x.png"), "--checkpoints",
                  str(tmp_path / "missing.pt")]) == 2

@@ -308,45 +308,11 @@ def test_cli_errors_are_clear(tmp_path, capsys):
         assert rc == 1 and err.startswith("error: ") and says in err, err
 
 
-def test_shipped_models_are_found_in_a_checkout_with_or_without_symlinks_and_in_a_wheel(tmp_path):
-    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR, _shipped_models_dir
-
-    assert (SHIPPED_MODELS_DIR / "hgacnet-cpu.pt").is_file()
-    repo, package = tmp_path / "repo", tmp_path / "repo" / "benchmarks" / "grasp"
-    (repo / "assets" / "models").mkdir(parents=True)
-    package.mkdir(parents=True)
-    (package / "models").write_text("../../assets/models")  # what git writes for a link with core.symlinks=false
-    assert _shipped_models_dir(package, repo) == repo / "assets" / "models"
-    (package / "models").unlink()
-    (package / "models").symlink_to("../../assets/models")
-    assert _shipped_models_dir(package, repo) == package / "models"
-    wheel = tmp_path / "site-packages" / "benchmarks" / "grasp"
-    (wheel / "models").mkdir(parents=True)  # a wheel: the files themselves, no checkout above
-    assert _shipped_models_dir(wheel, tmp_path / "site-packages") == wheel / "models"
-
-
-def test_a_damaged_shipped_checkpoint_is_refused(tmp_path, monkeypatch):
-    import benchmarks.grasp.sources as sources
-
-    models = tmp_path / "models"
-    models.mkdir()
-    shutil.copy(sources.SHIPPED_MODELS_DIR / "hgacnet-cpu.json", models)
-    raw = bytearray((sources.SHIPPED_MODELS_DIR / "hgacnet-cpu.pt").read_bytes())
-    (models / "hgacnet-cpu.pt").write_bytes(raw)
-    monkeypatch.setattr(sources, "SHIPPED_MODELS_DIR", models)
-    assert sources.check_checkpoint("hgacnet", None) == models / "hgacnet-cpu.pt"
-    at = len(raw) // 3  # inside the weights: torch.load reads such a file without complaint
-    raw[at:at + 2000] = bytes(b ^ 0xFF for b in raw[at:at + 2000])
-    (models / "hgacnet-cpu.pt").write_bytes(raw)
-    with pytest.raises(ValueError, match="damaged or was replaced"):
-        sources.check_checkpoint("hgacnet", None)
-
-
 def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(tmp_path, capsys):
     from benchmarks.grasp.__main__ import main
-    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
+    from hgac.models import pretrained_path
 
-    shipped = SHIPPED_MODELS_DIR / "hgacnet-cpu.pt"
+    shipped = pretrained_path("hgacnet-cpu")
     for label in ("xmfnet", "hgacnet-no-image", "banana"):  # all would label hgacnet-cpu's results wrongly
         out = tmp_path / label
         rc = main(["--model", label, "--checkpoint", str(shipped), "--objects", KEY, "--trials", "1",
@@ -368,21 +334,25 @@ def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(t
     assert not (out / "run.json").exists(), "a refused checkpoint must not claim the results folder"
 
 
-def test_a_missing_shipped_checkpoint_says_why(tmp_path, monkeypatch):
+def test_every_model_name_resolves_to_a_shipped_model_and_a_damaged_one_is_refused(tmp_path, monkeypatch):
     import benchmarks.grasp.sources as sources
+    import hgac.models.pretrained as pretrained
 
-    # An installed wheel (no checkout, i.e. no pyproject.toml, above the package) that lost its package data.
-    monkeypatch.setattr(sources, "REPO_ROOT", tmp_path / "site-packages")
-    monkeypatch.setattr(sources, "SHIPPED_MODELS_DIR", tmp_path / "site-packages" / "benchmarks" / "grasp" / "models")
-    with pytest.raises(ValueError, match=r"missing from this installation.*--force-reinstall"):
-        sources.resolve_checkpoint("hgacnet", None)
-    # A checkout whose shipped file was deleted.
-    (tmp_path / "repo" / "assets" / "models").mkdir(parents=True)
-    (tmp_path / "repo" / "pyproject.toml").write_text("[project]\n")
-    monkeypatch.setattr(sources, "REPO_ROOT", tmp_path / "repo")
-    monkeypatch.setattr(sources, "SHIPPED_MODELS_DIR", tmp_path / "repo" / "assets" / "models")
-    with pytest.raises(ValueError, match=r"git checkout assets/models/hgacnet-cpu\.pt"):
-        sources.resolve_checkpoint("hgacnet", None)
+    assert {SHIPPED_CHECKPOINTS[k] for k in ("hgacnet", "hgacnet-cpu")} == {"hgacnet-cpu"}
+    assert set(SHIPPED_CHECKPOINTS.values()) == set(pretrained.list_pretrained())
+    assert sources.check_checkpoint("hgacnet", None) == pretrained.pretrained_path("hgacnet-cpu")
+    with pytest.raises(ValueError, match="no checkpoint is shipped for --model 'hgacnet-no-mscf'"):
+        sources.resolve_checkpoint("hgacnet-no-mscf", None)
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(pretrained.weights_dir() / "hgacnet-cpu.json", models)
+    raw = bytearray((pretrained.weights_dir() / "hgacnet-cpu.pt").read_bytes())
+    raw[len(raw) // 3] ^= 0xFF
+    (models / "hgacnet-cpu.pt").write_bytes(raw)
+    monkeypatch.setattr(pretrained, "weights_dir", lambda: models)
+    with pytest.raises(ValueError, match="damaged or were replaced"):
+        sources.check_checkpoint("hgacnet", None)
+    (models / "hgacnet-cpu.pt").unlink()
     assert sources.checkpoint_fingerprint("hgacnet", None) is None
 
 
@@ -419,9 +389,10 @@ def test_a_completion_model_condition(tmp_path, ycb_all):
 def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
     from tiny_config import TINY
 
-    from benchmarks.grasp.ship import main as ship
-    from hgac.checkpoint import file_sha256, save_checkpoint
+    from hgac.checkpoint import save_checkpoint
+    from hgac.io import sha256_file
     from hgac.models import create_model
+    from hgac.models.ship import main as ship
 
     run, data = tmp_path / "run", tmp_path / "data"
     data.mkdir()
@@ -437,7 +408,7 @@ def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
     shipped = tmp_path / "models" / "tiny-cpu.pt"
     prov = json.loads((tmp_path / "models" / "tiny-cpu.json").read_text())
     assert shipped.read_bytes() == (run / "best.pt").read_bytes()
-    assert prov["sha256"] == file_sha256(shipped)
+    assert prov["sha256"] == sha256_file(shipped)
     assert prov["best_validation"]["step"] == 4 and prov["steps"] == 6
     assert prov["dataset"]["generator"]["seed"] == 7 and prov["dataset"]["objects"] == ["025_mug"]
     assert "--lr-milestones 0.6 0.85" in prov["train_command"] and "--per-object" not in prov["train_command"]
@@ -467,23 +438,3 @@ def test_compare_joins_runs_of_the_same_trials_and_refuses_others(run_two, tmp_p
         compare([config.out, tmp_path / "missing"])
 
 
-@pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
-@pytest.mark.parametrize("name", sorted(set(SHIPPED_CHECKPOINTS.values())))
-def test_every_shipped_checkpoint_matches_its_provenance_and_completes(name):
-    """A shipped model is the file its provenance JSON describes (SHA-256, config), and it completes a cloud."""
-    import hashlib
-
-    from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
-    from hgac.completer import Completer
-
-    path = SHIPPED_MODELS_DIR / name
-    info = json.loads(path.with_suffix(".json").read_text())
-    assert info["file"] == name
-    assert hashlib.sha256(path.read_bytes()).hexdigest() == info["sha256"]
-    assert info["train_config"]["config"] == name.removesuffix(".pt")
-    completer = Completer.from_checkpoint(path)
-    partial = np.random.default_rng(0).normal(size=(700, 3)) * 0.03 + [0.1, 0.0, 0.05]
-    rgb = np.full((224, 224, 3), 128, dtype=np.uint8)
-    full = completer(partial, rgb if completer.uses_image else None)
-    assert full.shape == (completer.num_output_points, 3) and np.isfinite(full).all()
-    assert np.abs(full.mean(axis=0) - partial.mean(axis=0)).max() < 0.05  # completed around the input, metres

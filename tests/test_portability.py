@@ -127,13 +127,13 @@ def test_every_config_builds_the_same_frozen_encoder_under_every_cpu_capability(
 SHIPPED_CODE = """
 import json, numpy as np, torch, warnings
 warnings.simplefilter("ignore")
-from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
+from hgac.models.pretrained import weights_dir
 from hgac.completer import Completer
 rng = np.random.default_rng(0)
 partial = rng.random((700, 3)) * [0.08, 0.06, 0.1] + [0.1, 0.0, 0.0]   # metres, world frame, above the table
 rgb = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
 out = {"capability": str(torch.backends.cpu.get_cpu_capability()), "models": {}}
-for path in sorted(SHIPPED_MODELS_DIR.glob("*.pt")):
+for path in sorted(weights_dir().glob("*.pt")):
     completer = Completer.from_checkpoint(path)
     enc = completer.model.image_encoder
     full = completer(partial, rgb if completer.uses_image else None)

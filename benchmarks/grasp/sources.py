@@ -7,38 +7,21 @@ each trial records how good the cloud was next to whether the grasp held.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from hgac.models.pretrained import PRETRAINED, pretrained_path
 from sim.tasks.trials import TrialSetup
 
 BASELINE_SOURCES = ("partial", "oracle")
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
-def _shipped_models_dir(package_dir: Path = Path(__file__).parent, repo_root: Path = REPO_ROOT) -> Path:
-    """In a checkout ``models`` is a symlink to ``assets/models/``; an installed wheel carries the files themselves
-    (package data). A checkout made without symlinks (git's ``core.symlinks=false``) has a small text file there
-    instead, so the source folder is read directly."""
-    bundled = package_dir / "models"
-    source = repo_root / "assets" / "models"
-    return bundled if bundled.is_dir() or not source.is_dir() else source
-
-
-SHIPPED_MODELS_DIR = _shipped_models_dir()
-#: ``--model`` names and the checkpoint shipped for each (trained with hgac.train, provenance beside it)
-SHIPPED_CHECKPOINTS = {
-    "hgacnet": "hgacnet-cpu.pt",
-    "hgacnet-cpu": "hgacnet-cpu.pt",
-    "hgacnet-no-image": "hgacnet-no-image-cpu.pt",
-    "hgacnet-no-image-cpu": "hgacnet-no-image-cpu.pt",
-    "xmfnet": "xmfnet-cpu.pt",
-    "xmfnet-cpu": "xmfnet-cpu.pt",
-}
+#: ``--model`` names and the shipped model (:mod:`hgac.models.pretrained`) each stands for: the benchmark's
+#: columns say ``hgacnet``, the weights are those of the CPU-sized config ``hgacnet-cpu``
+SHIPPED_CHECKPOINTS = {alias: name for name in PRETRAINED for alias in (name.removesuffix("-cpu"), name)}
 """The shipped models are the CPU-sized configs (``*-cpu``), trained on this project's own data; the paper-sized
 configs need a GPU to train (docs/training.md) and are passed with ``--checkpoint``."""
 
@@ -104,15 +87,7 @@ def resolve_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
         shipped = ", ".join(k for k in SHIPPED_CHECKPOINTS if not k.endswith("-cpu"))
         raise ValueError(f"no checkpoint is shipped for --model {model!r} (shipped: {shipped});"
                          " pass --checkpoint PATH (a checkpoint written by python -m hgac.train)")
-    path = SHIPPED_MODELS_DIR / SHIPPED_CHECKPOINTS[model]
-    if not path.is_file():
-        if not (REPO_ROOT / "pyproject.toml").is_file():
-            raise ValueError(f"the shipped checkpoint of {model!r} is missing from this installation ({path}): "
-                             "reinstall hgac (pip install --force-reinstall), or pass --checkpoint PATH")
-        raise ValueError(f"the shipped checkpoint of {model!r} is missing ({path}); restore it with git checkout "
-                         f"assets/models/{path.name}, or train one with python -m hgac.train "
-                         "(docs/training.md) and pass --checkpoint PATH")
-    return path
+    return pretrained_path(SHIPPED_CHECKPOINTS[model], verify=False)
 
 
 def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
@@ -125,16 +100,10 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
     unreadable file).
     """
     from hgac.checkpoint import read_checkpoint
-    from sim.assets.cache import sha256_file
 
     path = resolve_checkpoint(model, checkpoint)
     if checkpoint is None:  # a shipped model: its provenance records the file's hash
-        provenance = path.with_suffix(".json")
-        want = json.loads(provenance.read_text())["sha256"] if provenance.is_file() else None
-        have = sha256_file(path)
-        if want is not None and have != want:
-            raise ValueError(f"the shipped checkpoint {path} is damaged or was replaced: its SHA-256 {have} is not "
-                             f"the {want} of {provenance.name}; restore it (git checkout, or reinstall)")
+        pretrained_path(SHIPPED_CHECKPOINTS[model])
     name = read_checkpoint(path).get("model_name")  # None: saved without a config name, nothing to check
     config, _, tag = model.partition("@")
     if name is not None and name.removesuffix("-cpu") != config.removesuffix("-cpu"):
@@ -146,7 +115,7 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
 
 def checkpoint_fingerprint(model: str, checkpoint: str | Path | None) -> str | None:
     """SHA-256 of the checkpoint ``--model`` resolves to (None when it cannot be resolved)."""
-    from sim.assets.cache import sha256_file
+    from hgac.io import sha256_file
 
     try:
         return sha256_file(resolve_checkpoint(model, checkpoint))

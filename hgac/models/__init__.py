@@ -5,6 +5,7 @@
     >>> out = model(partial, rgb)                    # doctest: +SKIP
     >>> out["completion"].shape                      # doctest: +SKIP
     torch.Size([B, 2048, 3])
+    >>> trained = create_model("hgacnet-cpu", pretrained=True)  # the shipped weights  # doctest: +SKIP
 """
 
 from .config import HGACNetConfig, get_config, list_configs, register_config
@@ -14,6 +15,7 @@ from .hga_encoder import GraphAttentionDownsampling, GraphDescriptor, HGAEncoder
 from .hgacnet import CompletionModel, HGACNet, resample_partial
 from .image_encoder import RandomImageEncoderWarning, SwinImageEncoder
 from .mscf import MSCF, ContrastiveHead, CrossAttention, SelfAttention
+from .pretrained import list_pretrained, pretrained_path
 from .xmfnet import XMFNet
 
 __all__ = [
@@ -38,7 +40,9 @@ __all__ = [
     "get_config",
     "list_configs",
     "list_models",
+    "list_pretrained",
     "model_config_for",
+    "pretrained_path",
     "register_config",
     "resample_partial",
     "resolve_config",

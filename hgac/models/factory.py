@@ -1,4 +1,5 @@
-"""Model factory: ``create_model("hgacnet-cpu", **overrides)`` and ``list_models()``."""
+"""Model factory: ``create_model("hgacnet-cpu", **overrides)``, ``create_model("hgacnet-cpu", pretrained=True)``
+and ``list_models()``."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from torch import nn
 
 from .config import HGACNetConfig, get_config, list_configs
 from .hgacnet import HGACNet
+from .pretrained import pretrained_path
 from .xmfnet import XMFNet
 
 __all__ = ["create_model", "list_models", "model_config_for", "resolve_config"]
@@ -46,11 +48,14 @@ def model_config_for(name: str, overrides: dict[str, Any] | None = None,
 
 
 def create_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int | None = None, *,
-                 portable_image_init: bool = True, **overrides: Any) -> nn.Module:
+                 pretrained: bool = False, portable_image_init: bool = True, **overrides: Any) -> nn.Module:
     """Build the model of a named config (see :func:`list_models`) or of a config / config dict.
 
     Args:
         name_or_config: registered name, :class:`HGACNetConfig`, or ``config.to_dict()`` output.
+        pretrained: load the weights shipped for this name (:func:`hgac.models.pretrained.list_pretrained`;
+            checked against their recorded SHA-256) and return the model in eval mode. Takes no ``seed`` or
+            ``overrides``: the weights fix both.
         seed: if given, the weights are initialised from ``torch.manual_seed(seed)`` inside a forked RNG
             state, so the global RNG is left untouched and equal seeds give equal weights on one machine. A
             frozen random image encoder gets CPU-independent weights from the same seed
@@ -62,6 +67,16 @@ def create_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int
     Returns: an :class:`~hgac.models.hgacnet.HGACNet` or :class:`~hgac.models.xmfnet.XMFNet` in train mode
     (``model.config`` is the resolved config).
     """
+    if pretrained:
+        if not isinstance(name_or_config, str):
+            raise ValueError("pretrained=True takes a model name (hgac.models.list_pretrained()), not a config")
+        if seed is not None or overrides:
+            raise ValueError(f"pretrained=True loads the shipped weights of {name_or_config!r} as they are: "
+                             "seed and config overrides do not apply")
+        from hgac.checkpoint import load_model  # the checkpoint module builds models through this factory
+
+        model, _ = load_model(pretrained_path(name_or_config), expected=name_or_config)
+        return model
     config = resolve_config(name_or_config, **overrides)
     cls = _ARCH_CLASSES[config.arch]
     if seed is None:

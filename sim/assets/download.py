@@ -14,7 +14,8 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-from sim.assets.cache import atomic_path, cache_root
+from hgac.io import atomic_path
+from sim.assets.cache import cache_root
 from sim.assets.errors import DownloadError
 
 YCB_BASE_URL = "https://ycb-benchmarks.s3.amazonaws.com/data/"

@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.assets.cache import cached_file, sha256_file, sha256_parts, ycb_install_dir
+from hgac.io import sha256_file, sha256_file_cached, sha256_parts
+from sim.assets.cache import cached_file, ycb_install_dir
 from sim.assets.catalog import CatalogEntry
 from sim.assets.errors import INSTALL_HINT, AssetError, AssetNotInstalledError
 
@@ -202,7 +203,6 @@ def save_hulls(path: Path, hulls: list[tuple[np.ndarray, np.ndarray]]) -> None:
 
 
 INSTALLED_FILES = ("visual.obj", "texture.png", "surface.npz", "collision.npz")
-_VERIFIED: dict[tuple[str, int, int], str] = {}  # (path, size, mtime_ns) -> sha256, per process
 
 
 def installed_meta(key: str, install_root: Path | None = None) -> dict | None:
@@ -219,14 +219,6 @@ def installed_meta(key: str, install_root: Path | None = None) -> dict | None:
     if not isinstance(data, dict):
         raise AssetError(f"installed object {key!r} is damaged: {meta} does not hold an object's metadata")
     return data
-
-
-def _file_sha256(path: Path) -> str:
-    st = path.stat()
-    key = (str(path), st.st_size, st.st_mtime_ns)
-    if key not in _VERIFIED:
-        _VERIFIED[key] = sha256_file(path)
-    return _VERIFIED[key]
 
 
 def verify_installed(key: str, install_root: Path | None = None) -> dict:
@@ -248,9 +240,9 @@ def verify_installed(key: str, install_root: Path | None = None) -> dict:
         if not path.is_file():
             raise AssetError(f"installed object {key!r} is incomplete: {path} is missing; re-run "
                              "`python -m sim.assets install --force`")
-        if name in recorded and _file_sha256(path) != recorded[name]:
+        if name in recorded and sha256_file_cached(path) != recorded[name]:
             raise AssetError(f"installed object {key!r} is damaged: {path} is not the file its import wrote "
-                             f"(sha256 {_file_sha256(path)[:16]}..., recorded {recorded[name][:16]}...); re-run "
+                             f"(sha256 {sha256_file_cached(path)[:16]}..., recorded {recorded[name][:16]}...); re-run "
                              "`python -m sim.assets install --force`")
     return meta
 

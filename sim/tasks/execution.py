@@ -165,7 +165,7 @@ REST_RISE = 0.002
 """The object is nearly at rest when its kinetic energy could raise its centre of mass by at most this (metres)."""
 
 
-class _Runner:
+class _PhaseStepper:
     """Steps the scene through the phases, watching stability, calling back for recordings."""
 
     def __init__(self, scene: Scene, config: ExecutionConfig, callback: StepCallback | None):
@@ -354,10 +354,10 @@ class _OutOfReach:
     ask_every = 5
     """Watch points between two tests (the test is true from some step on: asking less often only stops later)."""
 
-    def __init__(self, scene: Scene, runner: _Runner, pos: np.ndarray, quat: np.ndarray):
+    def __init__(self, scene: Scene, stepper: _PhaseStepper, pos: np.ndarray, quat: np.ndarray):
         m, d, gripper = scene.model, scene.data, scene.gripper
-        self.runner, self.d, self.m = runner, d, m
-        self.start, self.calls = runner.steps, 0
+        self.stepper, self.d, self.m = stepper, d, m
+        self.start, self.calls = stepper.steps, 0
         low = _lowest_z(pos, quat, _hand_corners(gripper.config))
         self.reach = np.minimum.accumulate(low[::-1])[::-1] - REACH_SLACK  # from step j to the end
         asset = scene.target_asset
@@ -376,7 +376,7 @@ class _OutOfReach:
         self.calls += 1
         if self.calls % self.ask_every:
             return False
-        j = min(self.runner.steps - self.start, len(self.reach)) - 1
+        j = min(self.stepper.steps - self.start, len(self.reach)) - 1
         v = self.velocity
         lin, ang = v[3:], v[:3]
         rise = self.k_lin * lin.dot(lin) + self.k_ang * ang.dot(ang)
@@ -405,13 +405,13 @@ def execute_grasp(scene: Scene, grasp: Grasp, config: ExecutionConfig = Executio
     if gripper is None:
         raise ValueError("the scene has no gripper: build it with SceneConfig(gripper=GripperConfig())")
     wall0 = time.perf_counter()
-    runner = _Runner(scene, config, callback)
+    stepper = _PhaseStepper(scene, config, callback)
     outcome = GraspOutcome(success=False, failure_mode=FailureMode.PHYSICS_UNSTABLE)
     try:
-        _execute(scene, grasp, config, runner, outcome)
+        _execute(scene, grasp, config, stepper, outcome)
     except _Unstable as e:
         outcome.success, outcome.failure_mode, outcome.detail = False, FailureMode.PHYSICS_UNSTABLE, str(e)
-    outcome.sim_time, outcome.steps = runner.sim_time, runner.steps
+    outcome.sim_time, outcome.steps = stepper.sim_time, stepper.steps
     outcome.wall_time = time.perf_counter() - wall0
     return outcome
 
@@ -421,7 +421,7 @@ def _fail(outcome: GraspOutcome, mode: FailureMode, detail: str) -> GraspOutcome
     return outcome
 
 
-def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, outcome: GraspOutcome) -> None:
+def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, stepper: _PhaseStepper, outcome: GraspOutcome) -> None:
     gripper, d = scene.gripper, scene.data
     target = scene.target_body
     others = [scene.model.geom("table").id]
@@ -440,10 +440,10 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, ou
     def approach_profile(s: float) -> None:
         gripper.move_target(pre + s * (origin - pre), quat)
 
-    n = runner.n_steps(c.approach_time)
-    runner.run(c.approach_time, "approach", approach_profile, (_approach_targets(pre, origin, n), quat))
-    runner.run(0.05, "approach")  # let the weld catch up with the last target
-    outcome.phase_times["approach"] = runner.sim_time
+    n = stepper.n_steps(c.approach_time)
+    stepper.run(c.approach_time, "approach", approach_profile, (_approach_targets(pre, origin, n), quat))
+    stepper.run(0.05, "approach")  # let the weld catch up with the last target
+    outcome.phase_times["approach"] = stepper.sim_time
     outcome.approach_push = float(np.linalg.norm(scene.target_com() - com0))
     lag = float(np.linalg.norm(gripper.hand_pose()[0] - origin))
     if gripper.touches([table_body]):
@@ -455,8 +455,8 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, ou
         return _fail(outcome, FailureMode.COLLISION_ON_APPROACH, f"the hand is blocked {lag * 1000:.0f} mm short")
 
     gripper.command_opening(0.0)
-    runner.run(c.close_time, "close")
-    outcome.phase_times["close"] = runner.sim_time
+    stepper.run(c.close_time, "close")
+    outcome.phase_times["close"] = stepper.sim_time
     outcome.closed_opening = gripper.opening()
     contacts = gripper.finger_contacts(target)
     if min(contacts) == 0:
@@ -469,26 +469,26 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, ou
     def lift_profile(s: float) -> None:
         gripper.move_target(start + [0.0, 0.0, c.lift_height * 0.5 * (1 - np.cos(np.pi * s))])
 
-    n_lift = runner.n_steps(c.lift_time)
+    n_lift = stepper.n_steps(c.lift_time)
     lift = _lift_targets(start, c.lift_height, n_lift) if c.batched or c.early_exit else None
     tugs = _tug_profiles(c, grasp.closing_axis) if c.shake else []
     tug_targets = None
     if c.early_exit:  # the test needs every target the hand will still follow: all of them, before the lift
         q_top = d.mocap_quat[gripper.mocap_id].copy()  # the approach's turn, held to the end
         arm = _tcp_arm(gripper.config.tcp_offset, q_top)
-        n_tug, n_hold, n_tail = (runner.n_steps(t) for t in (c.tug_time, c.hold_time, 0.1))
+        n_tug, n_hold, n_tail = (stepper.n_steps(t) for t in (c.tug_time, c.hold_time, 0.1))
         tug_targets = [_tug_targets(lift[-1], q_top, arm, shift, rotvec, n_tug) for _, shift, rotvec in tugs]
         pos, rot = [lift, np.repeat(lift[-1:], n_hold, axis=0)], [np.repeat(q_top[None], n_lift + n_hold, axis=0)]
         if tug_targets:
             pos += [p for p, _ in tug_targets] + [np.repeat(tug_targets[-1][0][-1:], n_tail, axis=0)]
             rot += [q for _, q in tug_targets] + [np.repeat(tug_targets[-1][1][-1:], n_tail, axis=0)]
-        runner.decided = _OutOfReach(scene, runner, np.concatenate(pos), np.concatenate(rot))
+        stepper.decided = _OutOfReach(scene, stepper, np.concatenate(pos), np.concatenate(rot))
     try:
-        _lift_and_shake(scene, c, runner, outcome, z0, lift_profile, lift, tugs, tug_targets)
+        _lift_and_shake(scene, c, stepper, outcome, z0, lift_profile, lift, tugs, tug_targets)
     except _Decided:
         outcome.lift = float(scene.target_com()[2] - z0)
         outcome.finger_contacts = gripper.finger_contacts(target)
-        stop = (f"; stopped at {runner.sim_time:.2f} s: the object rests on the table out of the hand's reach, "
+        stop = (f"; stopped at {stepper.sim_time:.2f} s: the object rests on the table out of the hand's reach, "
                 "its contacts cannot come back")
         if "hold" not in outcome.phase_times:
             outcome.lift_before_shake = outcome.lift
@@ -498,7 +498,7 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, runner: _Runner, ou
                      f"after the shake: lifted {outcome.lift * 100:.1f} cm, finger contacts "
                      f"{outcome.finger_contacts}{stop}")
     finally:
-        runner.decided = None
+        stepper.decided = None
 
 
 def _tcp_arm(tcp_offset: float, quat_wxyz: np.ndarray) -> np.ndarray:
@@ -508,12 +508,12 @@ def _tcp_arm(tcp_offset: float, quat_wxyz: np.ndarray) -> np.ndarray:
     return tcp_offset * rot.reshape(3, 3)[:, 2]
 
 
-def _lift_and_shake(scene: Scene, c: ExecutionConfig, runner: _Runner, outcome: GraspOutcome, z0: float,
+def _lift_and_shake(scene: Scene, c: ExecutionConfig, stepper: _PhaseStepper, outcome: GraspOutcome, z0: float,
                     lift_profile, lift: np.ndarray | None, tugs: list, tug_targets: list | None) -> None:
     gripper, d, target = scene.gripper, scene.data, scene.target_body
-    runner.run(c.lift_time, "lift", lift_profile, (lift, None))
-    runner.run(c.hold_time, "hold")
-    outcome.phase_times["hold"] = runner.sim_time
+    stepper.run(c.lift_time, "lift", lift_profile, (lift, None))
+    stepper.run(c.hold_time, "hold")
+    outcome.phase_times["hold"] = stepper.sim_time
     outcome.lift_before_shake = outcome.lift = float(scene.target_com()[2] - z0)
     outcome.finger_contacts = gripper.finger_contacts(target)
     if outcome.lift < c.success_height or min(outcome.finger_contacts) == 0:
@@ -525,7 +525,7 @@ def _lift_and_shake(scene: Scene, c: ExecutionConfig, runner: _Runner, outcome: 
         q_top = d.mocap_quat[gripper.mocap_id].copy()
         tcp_arm = _tcp_arm(gripper.config.tcp_offset, q_top)  # hand origin -> TCP, world
         if c.batched and tug_targets is None:
-            n = runner.n_steps(c.tug_time)
+            n = stepper.n_steps(c.tug_time)
             tug_targets = [_tug_targets(top, q_top, tcp_arm, shift, rotvec, n) for _, shift, rotvec in tugs]
         for i, (name, shift, rotvec) in enumerate(tugs):
             def tug(s: float, shift=shift, rotvec=rotvec) -> None:
@@ -536,9 +536,9 @@ def _lift_and_shake(scene: Scene, c: ExecutionConfig, runner: _Runner, outcome: 
                 # twists turn about the closing axis through the TCP (between the pads), not the palm
                 gripper.move_target(top + tcp_arm + turned + a * shift, _quat_mul(q, q_top))
 
-            runner.run(c.tug_time, name, tug, tug_targets[i] if tug_targets else None)
-        runner.run(0.1, "shake")
-        outcome.phase_times["shake"] = runner.sim_time
+            stepper.run(c.tug_time, name, tug, tug_targets[i] if tug_targets else None)
+        stepper.run(0.1, "shake")
+        outcome.phase_times["shake"] = stepper.sim_time
         outcome.lift = float(scene.target_com()[2] - z0)
         outcome.finger_contacts = gripper.finger_contacts(target)
         if outcome.lift < c.success_height or min(outcome.finger_contacts) == 0:

@@ -1,6 +1,6 @@
 """Package a trained run as a shipped model: ``assets/models/<name>.pt`` and its provenance.
 
-    python -m benchmarks.grasp.ship RUN_DIR --name hgacnet-cpu [--evaluation EVAL_DIR ...]
+    python -m hgac.models.ship RUN_DIR --name hgacnet-cpu [--evaluation EVAL_DIR ...]
 
 Copies ``RUN_DIR/best.pt`` (weights only, without the frozen image encoder when it can be rebuilt)
 and writes ``assets/models/<name>.json``: the training command and config, the dataset's generator
@@ -18,7 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from benchmarks.grasp.sources import SHIPPED_MODELS_DIR
+from hgac.io import atomic_write, sha256_file
+from hgac.models.pretrained import weights_dir
 
 
 def _git_commit() -> str | None:
@@ -47,8 +48,6 @@ def _train_command(cfg: dict) -> str:
 
 
 def provenance(run: Path, name: str, evaluations: list[Path]) -> dict:
-    from hgac.checkpoint import file_sha256
-
     cfg = json.loads((run / "train_config.json").read_text())
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     val = [r for r in rows if r.get("kind") == "val"]
@@ -64,7 +63,7 @@ def provenance(run: Path, name: str, evaluations: list[Path]) -> dict:
         evals[str(e)] = {"command": m.get("run", {}).get("command"), "split": m.get("run", {}).get(
             "config", {}).get("split"), "object_splits": agg.get("object_splits"), "overall": agg.get("overall")}
     return {
-        "name": name, "file": f"{name}.pt", "sha256": file_sha256(run / "best.pt"),
+        "name": name, "file": f"{name}.pt", "sha256": sha256_file(run / "best.pt"),
         "train_command": _train_command(cfg), "train_config": cfg,
         "steps": max((r.get("step", 0) for r in rows), default=0), "best_validation": best,
         "dataset": {"path": cfg["data"], "generator": dataset.get("generator"),
@@ -80,18 +79,17 @@ def provenance(run: Path, name: str, evaluations: list[Path]) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.grasp.ship", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m hgac.models.ship", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", type=Path, help="training output folder (best.pt, train_config.json, metrics.jsonl)")
     p.add_argument("--name", required=True, help="shipped name, e.g. hgacnet-cpu")
     p.add_argument("--evaluation", type=Path, nargs="*", default=[], help="hgac.evaluate output folders")
-    p.add_argument("--out", type=Path, default=SHIPPED_MODELS_DIR)
+    p.add_argument("--out", type=Path, default=weights_dir(),
+                   help="folder of the shipped models (default: the package's weights, assets/models in a checkout)")
     a = p.parse_args(argv)
     if not (a.run / "best.pt").is_file():
         print(f"error: {a.run} has no best.pt", file=sys.stderr)
         return 1
-    from hgac.io import atomic_write
-
     prov = provenance(a.run, a.name, a.evaluation)
     a.out.mkdir(parents=True, exist_ok=True)
     with atomic_write(a.out / f"{a.name}.pt") as fh, open(a.run / "best.pt", "rb") as src:
