@@ -226,8 +226,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", message="SwinImageEncoder: no image-encoder weights given")
-    from hgac.checkpoint import read_checkpoint
     from hgac.data import YCBCompleteDataset
+    from hgac.models.checkpoint import read_checkpoint
 
     load_before = _load()
     predictors, frame, info = {}, None, {}

@@ -69,7 +69,7 @@ class Completer:
 
     Args:
         model: a completion model (:class:`~hgac.models.HGACNet` / :class:`~hgac.models.XMFNet`, e.g. from
-            :func:`hgac.checkpoint.load_model`; it is moved to ``device`` and put in eval mode), or a registered
+            :func:`hgac.models.checkpoint.load_model`; it is moved to ``device`` and put in eval mode), or a registered
             model name (:func:`hgac.models.list_models`): an UNTRAINED model, for pipeline tests.
         device: ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
         seed: seed of the duplicate draw when a cloud has fewer than ``num_points`` points (and of the weights
@@ -111,12 +111,13 @@ class Completer:
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", expected: str | dict | None = None,
                         **kwargs: Any) -> Completer:
-        """Load a checkpoint written by :func:`hgac.checkpoint.save_checkpoint` (``expected``: see ``load_model``).
+        """Load a checkpoint written by :func:`hgac.models.checkpoint.save_checkpoint` (``expected``: see
+        ``load_model``).
 
-        Raises :class:`hgac.checkpoint.CheckpointError` (a ``ValueError``) for a missing, unreadable or foreign
+        Raises :class:`hgac.models.checkpoint.CheckpointError` (a ``ValueError``) for a missing, unreadable or foreign
         file.
         """
-        from hgac.checkpoint import load_model
+        from hgac.models.checkpoint import load_model
 
         dev = resolve_device(device)
         model, payload = load_model(path, expected=expected, device=dev)

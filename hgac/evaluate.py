@@ -177,8 +177,8 @@ def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], 
         return (lambda batch: batch["partial"]), {"baseline": "partial"}, None
     if config.model == "oracle":
         return (lambda batch: batch["complete"]), {"baseline": "oracle"}, None
-    from hgac.checkpoint import load_model
     from hgac.completer import Completer
+    from hgac.models.checkpoint import load_model
 
     model, payload = load_model(config.checkpoint, device=config.device)
     completer = Completer(model, device=config.device, seed=config.seed, batch_size=config.batch_size,
@@ -235,7 +235,7 @@ def evaluate(config: EvaluateConfig, command: str | None = None,
     lives outside hgac (``resample``: :mod:`sim.ceiling`).
 
     Raises:
-        hgac.checkpoint.CheckpointError: missing / unreadable / foreign checkpoint (a ``ValueError``).
+        hgac.models.checkpoint.CheckpointError: missing / unreadable / foreign checkpoint (a ``ValueError``).
         FileNotFoundError: no dataset at ``config.data``.
         ValueError: unknown objects, empty selection, CUDA requested but unavailable, unreadable samples.
     """
@@ -249,7 +249,7 @@ def evaluate(config: EvaluateConfig, command: str | None = None,
     if not Path(config.data).exists():
         raise FileNotFoundError(f"dataset folder {config.data} does not exist")
     if config.checkpoint is not None and not config.checkpoint.is_file():
-        from hgac.checkpoint import CheckpointError
+        from hgac.models.checkpoint import CheckpointError
 
         raise CheckpointError(f"checkpoint not found: {config.checkpoint}")
     if predictor is not None:
@@ -387,7 +387,7 @@ def write_outputs(result: dict[str, Any], out: str | Path) -> tuple[Path, Path]:
 # ---------------------------------------------------------------------------------------------- CLI
 _HELP = {
     "data": "dataset folder written by `python -m sim.generate`",
-    "checkpoint": "checkpoint written by hgac.checkpoint.save_checkpoint",
+    "checkpoint": "checkpoint written by hgac.models.checkpoint.save_checkpoint",
     "model": f"model-free baseline instead of a checkpoint: {' | '.join(BASELINES)}",
     "split": "train | test | all",
     "objects": "catalog keys to evaluate (default: every object of the dataset)",
@@ -440,7 +440,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if (args.checkpoint is None) == (args.model is None):
         parser.error(f"give exactly one of --checkpoint PATH or --model {{{','.join(BASELINES)}}}")
-    from hgac.checkpoint import CheckpointError
+    from hgac.models.checkpoint import CheckpointError
 
     try:
         config = EvaluateConfig(**vars(args))

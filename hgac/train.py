@@ -13,7 +13,7 @@ field, ``--lr-milestones`` for ``lr_milestones`` and so on). See ``docs/training
   batch is kept unless it has a single sample while C-Loss is active (InfoNCE needs two).
 * Validation on the test split after every epoch: Chamfer ``L_CD2`` in the network frame (and in mm^2 after
   mapping back to metres), in ``OUT/metrics.jsonl`` with one record per training step.
-* Checkpoints (:mod:`hgac.checkpoint`): ``OUT/last.pt`` after every epoch and every ``checkpoint_every`` steps,
+* Checkpoints (:mod:`hgac.models.checkpoint`): ``OUT/last.pt`` after every epoch and every ``checkpoint_every`` steps,
   with the optimizer, scheduler, RNG states and the position in the epoch, so ``--resume`` continues exactly;
   ``OUT/best.pt`` (lowest validation CD, weights only). The frozen image encoder is left out of both when it can
   be rebuilt (from the seed or the weights file).
@@ -48,14 +48,6 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from hgac.augment import yaw_augment
-from hgac.checkpoint import (
-    CheckpointError,
-    capture_rng_state,
-    read_checkpoint,
-    restore_model_state,
-    restore_rng_state,
-    save_checkpoint,
-)
 from hgac.data.ycb_complete import OBJECT_SPLITS, YCBCompleteDataset
 from hgac.distributed import DistContext, global_batch_losses, init_distributed, shard, shard_sizes, wrap_model
 from hgac.environment import warn_if_different
@@ -63,6 +55,7 @@ from hgac.features import CachedImageFeatures
 from hgac.io import atomic_write
 from hgac.losses import total_loss
 from hgac.models import create_model, model_config_for, resample_partial
+from hgac.models.checkpoint import CheckpointError, read_checkpoint, restore_model_state, save_checkpoint
 from hgac.normalize import partial_frame
 from hgac.ops import chamfer_distance
 from hgac.precision import PRECISIONS, autocast, outputs_to_float32
@@ -361,6 +354,24 @@ def _write_metrics(path: Path, records: list[dict[str, Any]]) -> None:
 def _diff(a: dict[str, Any], b: dict[str, Any], keys: Sequence[str] | None = None) -> list[str]:
     keys = sorted(set(a) | set(b)) if keys is None else keys
     return [f"{k}: checkpoint {a.get(k)!r} vs now {b.get(k)!r}" for k in keys if a.get(k) != b.get(k)]
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """The global RNG states: torch CPU, CUDA (all devices, when CUDA is initialised), numpy, python ``random``."""
+    state: dict[str, Any] = {"torch": torch.random.get_rng_state(), "numpy": np.random.get_state(),  # noqa: NPY002
+                             "python": random.getstate()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state` (a CUDA state is restored only where CUDA is available)."""
+    torch.random.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])  # noqa: NPY002 - the legacy global RNG is the state to restore
+    random.setstate(state["python"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 # ---------------------------------------------------------------------------------------------- one run

@@ -9,9 +9,9 @@ from PIL import Image
 from tiny_config import N_OUT, TINY
 
 import hgac
-from hgac.checkpoint import CheckpointError, save_checkpoint
 from hgac.completer import Completer, complete
 from hgac.models import create_model
+from hgac.models.checkpoint import CheckpointError, save_checkpoint
 
 pytestmark = pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
 
@@ -201,7 +201,7 @@ def test_on_a_dataset_sample(small_dataset, completer):
 
 def test_checkpoint_of_a_hub_pretrained_config_loads_offline(tmp_path, model):
     """Weights stored in the file: loading must not try to fetch the hub weights the config names."""
-    from hgac.checkpoint import load_model
+    from hgac.models.checkpoint import load_model
 
     config = dict(model.config.to_dict(), image_pretrained="hub")
     path = save_checkpoint(tmp_path / "hub.pt", model, config, model_name="tiny-hub", frozen_encoder="include")

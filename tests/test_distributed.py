@@ -21,9 +21,9 @@ import pytest
 import torch
 from tiny_config import TINY_TRAIN as TINY
 
-from hgac.checkpoint import load_model, read_checkpoint
 from hgac.data import YCBCompleteDataset
 from hgac.distributed import launched_by_torchrun, shard, shard_sizes
+from hgac.models.checkpoint import load_model, read_checkpoint
 from hgac.train import TrainConfig, evaluate, read_metrics, train
 
 pytestmark = [pytest.mark.ycb,

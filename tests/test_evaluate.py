@@ -15,12 +15,12 @@ import pytest
 import torch
 from tiny_config import TINY
 
-from hgac.checkpoint import save_checkpoint
 from hgac.completer import Completer
 from hgac.data import load_sample
 from hgac.evaluate import EvaluateConfig, evaluate, format_table, main
 from hgac.metrics import METRICS, completion_metrics, mean_metrics
 from hgac.models import create_model
+from hgac.models.checkpoint import save_checkpoint
 from hgac.normalize import reference_frame
 from hgac.ops import chamfer_distance, f_score
 

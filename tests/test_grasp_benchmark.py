@@ -362,8 +362,8 @@ def test_a_completion_model_condition(tmp_path, ycb_all):
     from tiny_config import TINY
 
     from benchmarks.grasp.__main__ import conditions_for, run
-    from hgac.checkpoint import save_checkpoint
     from hgac.models import create_model
+    from hgac.models.checkpoint import save_checkpoint
 
     model = create_model("hgacnet", seed=0, **TINY).eval()
     ckpt = save_checkpoint(tmp_path / "tiny.pt", model, model.config.to_dict(), model_name="tiny")
@@ -389,9 +389,9 @@ def test_a_completion_model_condition(tmp_path, ycb_all):
 def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
     from tiny_config import TINY
 
-    from hgac.checkpoint import save_checkpoint
     from hgac.io import sha256_file
     from hgac.models import create_model
+    from hgac.models.checkpoint import save_checkpoint
     from hgac.models.ship import main as ship
 
     run, data = tmp_path / "run", tmp_path / "data"

@@ -175,7 +175,7 @@ def test_hgac_01_seed_checkpoints_load_where_written_and_explain_elsewhere(tmp_p
     fingerprint mismatch says it is the CPU's instruction set, naming the writer's environment."""
     from tiny_config import TINY_TRAIN
 
-    from hgac.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
+    from hgac.models.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
 
     legacy = create_model("hgacnet-cpu", seed=2, portable_image_init=False, **TINY_TRAIN).eval()
     assert legacy.image_encoder.weights_source == "random"

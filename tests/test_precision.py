@@ -10,11 +10,11 @@ import pytest
 import torch
 from tiny_config import TINY, TINY_TRAIN
 
-from hgac.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from hgac.completer import Completer
 from hgac.data import YCBCompleteDataset
 from hgac.evaluate import EvaluateConfig, build_parser, evaluate
 from hgac.models import create_model
+from hgac.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from hgac.ops import chamfer_distance
 from hgac.precision import autocast, check_precision, outputs_to_float32
 from hgac.train import TrainConfig, _forward, config_from_args, read_metrics, train

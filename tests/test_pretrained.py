@@ -30,7 +30,7 @@ def test_shipped_models_are_found_in_a_checkout_with_or_without_symlinks_and_in_
 
 @pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
 def test_create_model_pretrained_loads_the_shipped_weights():
-    from hgac.checkpoint import load_model
+    from hgac.models.checkpoint import load_model
 
     model = create_model("hgacnet-no-image-cpu", pretrained=True)
     reference, _ = load_model(pretrained_path("hgacnet-no-image-cpu"))

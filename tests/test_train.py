@@ -1,4 +1,4 @@
-"""Tests of hgac.train (the trainer and its CLI) and of hgac.checkpoint's slim checkpoints, at tiny model sizes.
+"""Tests of hgac.train (the trainer and its CLI) and of hgac.models.checkpoint's slim checkpoints, at tiny model sizes.
 
 Training runs use the session's ``small_dataset`` (3 objects x 5 samples: 12 train, 3 test) and a tiny model
 (widths of 8-16, a 16-wide one-block-per-stage Swin), ~0.1 s per step on one thread.
@@ -19,16 +19,9 @@ import pytest
 import torch
 from tiny_config import TINY_TRAIN as TINY
 
-from hgac.checkpoint import (
-    CheckpointError,
-    capture_rng_state,
-    load_model,
-    read_checkpoint,
-    restore_rng_state,
-    save_checkpoint,
-)
 from hgac.data import YCBCompleteDataset
 from hgac.models import create_model, model_config_for
+from hgac.models.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
 from hgac.models.portable_init import PORTABLE_INIT_VERSION
 from hgac.normalize import partial_frame
 from hgac.ops import chamfer_distance, farthest_point_sample, gather_points
@@ -36,11 +29,13 @@ from hgac.train import (
     PAPER_MILESTONES,
     TrainConfig,
     build_parser,
+    capture_rng_state,
     data_fingerprint,
     epoch_batches,
     evaluate,
     main,
     read_metrics,
+    restore_rng_state,
     train,
 )
 

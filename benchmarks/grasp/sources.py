@@ -99,7 +99,7 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
     (``hgacnet@seed1``); only ``CONFIG`` is checked. Raises ``ValueError`` (``CheckpointError`` for an
     unreadable file).
     """
-    from hgac.checkpoint import read_checkpoint
+    from hgac.models.checkpoint import read_checkpoint
 
     path = resolve_checkpoint(model, checkpoint)
     if checkpoint is None:  # a shipped model: its provenance records the file's hash

@@ -8,9 +8,11 @@
     >>> trained = create_model("hgacnet-cpu", pretrained=True)  # the shipped weights  # doctest: +SKIP
 """
 
+from .builder import build_model, list_models, model_config_for, resolve_config
+from .checkpoint import CheckpointError, load_model
 from .config import HGACNetConfig, get_config, list_configs, register_config
 from .decoder import AttentionDecoder, DecoderBranch
-from .factory import create_model, list_models, model_config_for, resolve_config
+from .factory import create_model
 from .hga_encoder import GraphAttentionDownsampling, GraphDescriptor, HGAEncoder, PositionalEncoding, SharedMLP
 from .hgacnet import CompletionModel, HGACNet, resample_partial
 from .image_encoder import RandomImageEncoderWarning, SwinImageEncoder
@@ -36,11 +38,14 @@ __all__ = [
     "SharedMLP",
     "SwinImageEncoder",
     "XMFNet",
+    "CheckpointError",
+    "build_model",
     "create_model",
     "get_config",
     "list_configs",
     "list_models",
     "list_pretrained",
+    "load_model",
     "model_config_for",
     "pretrained_path",
     "register_config",

@@ -1,50 +1,18 @@
-"""Model factory: ``create_model("hgacnet-cpu", **overrides)``, ``create_model("hgacnet-cpu", pretrained=True)``
-and ``list_models()``."""
+"""Model factory: ``create_model("hgacnet-cpu", **overrides)`` for a freshly initialised model,
+``create_model("hgacnet-cpu", pretrained=True)`` for the shipped weights, and ``list_models()``."""
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
-import torch
 from torch import nn
 
-from .config import HGACNetConfig, get_config, list_configs
-from .hgacnet import HGACNet
+from .builder import build_model
+from .checkpoint import load_model
+from .config import HGACNetConfig
 from .pretrained import pretrained_path
-from .xmfnet import XMFNet
 
-__all__ = ["create_model", "list_models", "model_config_for", "resolve_config"]
-
-_ARCH_CLASSES: dict[str, type[nn.Module]] = {"hgacnet": HGACNet, "xmfnet": XMFNet}
-
-
-def list_models() -> list[str]:
-    """Names accepted by :func:`create_model` (the registered configs), sorted."""
-    return list_configs()
-
-
-def resolve_config(name_or_config: str | HGACNetConfig | dict[str, Any], **overrides: Any) -> HGACNetConfig:
-    """A registered name, a config, or a ``config.to_dict()`` dict (e.g. from a checkpoint), with ``overrides``."""
-    if isinstance(name_or_config, HGACNetConfig):
-        config = name_or_config
-    elif isinstance(name_or_config, dict):
-        config = HGACNetConfig.from_dict(name_or_config)
-    elif isinstance(name_or_config, str):
-        config = get_config(name_or_config)
-    else:
-        raise ValueError(f"expected a model name, HGACNetConfig or config dict, got {type(name_or_config).__name__}")
-    return config.replace(**overrides) if overrides else config
-
-
-def model_config_for(name: str, overrides: dict[str, Any] | None = None,
-                     image_weights: str | Path | None = None) -> HGACNetConfig:
-    """The model config of a training run or feature cache: a named config, field overrides, and the
-    image-encoder weights file (``image_weights_path``)."""
-    overrides = dict(overrides or {})
-    if image_weights is not None:
-        overrides["image_weights_path"] = str(image_weights)
-    return resolve_config(name, **overrides)
+__all__ = ["create_model"]
 
 
 def create_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int | None = None, *,
@@ -53,34 +21,26 @@ def create_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int
 
     Args:
         name_or_config: registered name, :class:`HGACNetConfig`, or ``config.to_dict()`` output.
-        pretrained: load the weights shipped for this name (:func:`hgac.models.pretrained.list_pretrained`;
-            checked against their recorded SHA-256) and return the model in eval mode. Takes no ``seed`` or
-            ``overrides``: the weights fix both.
         seed: if given, the weights are initialised from ``torch.manual_seed(seed)`` inside a forked RNG
             state, so the global RNG is left untouched and equal seeds give equal weights on one machine. A
             frozen random image encoder gets CPU-independent weights from the same seed
             (:mod:`hgac.models.portable_init`): equal on every machine, so checkpoints can store the seed.
+        pretrained: load the weights shipped for this name (:func:`hgac.models.list_pretrained`, checked
+            against their recorded SHA-256) and return the model in eval mode. Takes no ``seed`` or
+            ``overrides``: the weights fix both.
         portable_image_init: False rebuilds a frozen random encoder from torch's RNG instead, as hgac 0.1
             checkpoints (recipe kind ``"seed"``) were made; those weights depend on the CPU's instruction set.
         **overrides: config fields to change, e.g. ``fusion="channels"``, ``use_image=False``.
 
-    Returns: an :class:`~hgac.models.hgacnet.HGACNet` or :class:`~hgac.models.xmfnet.XMFNet` in train mode
-    (``model.config`` is the resolved config).
+    Returns: an :class:`~hgac.models.hgacnet.HGACNet` or :class:`~hgac.models.xmfnet.XMFNet`, in train mode
+    unless ``pretrained`` (``model.config`` is the resolved config).
     """
-    if pretrained:
-        if not isinstance(name_or_config, str):
-            raise ValueError("pretrained=True takes a model name (hgac.models.list_pretrained()), not a config")
-        if seed is not None or overrides:
-            raise ValueError(f"pretrained=True loads the shipped weights of {name_or_config!r} as they are: "
-                             "seed and config overrides do not apply")
-        from hgac.checkpoint import load_model  # the checkpoint module builds models through this factory
-
-        model, _ = load_model(pretrained_path(name_or_config), expected=name_or_config)
-        return model
-    config = resolve_config(name_or_config, **overrides)
-    cls = _ARCH_CLASSES[config.arch]
-    if seed is None:
-        return cls(config)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return cls(config, image_seed=int(seed) if portable_image_init else None)
+    if not pretrained:
+        return build_model(name_or_config, seed, portable_image_init=portable_image_init, **overrides)
+    if not isinstance(name_or_config, str):
+        raise ValueError("pretrained=True takes a model name (hgac.models.list_pretrained()), not a config")
+    if seed is not None or overrides:
+        raise ValueError(f"pretrained=True loads the shipped weights of {name_or_config!r} as they are: "
+                         "seed and config overrides do not apply")
+    model, _ = load_model(pretrained_path(name_or_config), expected=name_or_config)
+    return model

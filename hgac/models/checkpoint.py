@@ -31,26 +31,23 @@ An encoder that cannot be rebuilt everywhere (random weights from torch's RNG, h
 stays in the file. docs/portability.md says why seeds and not weights: 0 bytes instead of 110 MB per
 checkpoint, ~1 s to rebuild, and the fingerprint still proves the rebuild. Old checkpoints without
 ``image_encoder`` read as before (everything included).
-
-RNG helpers for exact resumption: :func:`capture_rng_state` / :func:`restore_rng_state` (torch CPU, CUDA when
-initialised, numpy's global RNG, python's ``random``).
 """
 
 from __future__ import annotations
 
-import random
 import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
 import hgac
 from hgac.environment import describe_differences, environment
 from hgac.io import atomic_write, sha256_file_cached
-from hgac.models.portable_init import PORTABLE_INIT_VERSION
+
+from .builder import build_model, resolve_config
+from .portable_init import PORTABLE_INIT_VERSION
 
 FORMAT = "hgac-checkpoint"
 FORMAT_VERSION = 1
@@ -164,8 +161,6 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 def _build_for_checkpoint(path: Path, payload: dict, image_weights: str | Path | None) -> nn.Module:
     """The model a checkpoint describes, with its frozen image encoder rebuilt when the file leaves it out."""
-    from hgac.models import create_model
-
     config = dict(payload["model_config"])
     info = payload.get("image_encoder") or {}
     source = info.get("source") if info and not info.get("included", True) else None
@@ -177,11 +172,11 @@ def _build_for_checkpoint(path: Path, payload: dict, image_weights: str | Path |
             # any weights (a hub config must load offline), then let load_state_dict overwrite every tensor
             if config.get("image_pretrained") or config.get("image_weights_path"):
                 config.update(image_pretrained=None, image_weights_path=None, image_fallback="frozen-random")
-            return create_model(config, seed=0)
+            return build_model(config, seed=0)
         if source.get("kind") == "portable-seed":
-            return create_model(config, seed=int(source["seed"]))
+            return build_model(config, seed=int(source["seed"]))
         if source.get("kind") == "seed":  # hgac 0.1: torch's RNG, reproducible only on the same kind of CPU
-            return create_model(config, seed=int(source["seed"]), portable_image_init=False)
+            return build_model(config, seed=int(source["seed"]), portable_image_init=False)
         if source.get("kind") == "file":
             weights = Path(image_weights) if image_weights is not None else Path(source["path"])
             hint = (f"checkpoint {path} leaves out its frozen image encoder, whose weights come from the file "
@@ -193,7 +188,7 @@ def _build_for_checkpoint(path: Path, payload: dict, image_weights: str | Path |
             if digest != source["sha256"]:
                 raise CheckpointError(f"{hint}; {str(weights)!r} has sha256 {digest[:16]}..., another file")
             config["image_weights_path"] = str(weights)
-            return create_model(config, seed=0)
+            return build_model(config, seed=0)
         raise CheckpointError(f"checkpoint {path} leaves out its frozen image encoder with an unknown recipe "
                               f"{source!r}")
 
@@ -209,8 +204,6 @@ def load_model(path: str | Path, expected: str | dict | None = None, device: str
     loaded) encoder's fingerprint must equal the saved one, else :class:`CheckpointError`.
     Returns the model (in eval mode, on ``device``) and the checkpoint dict.
     """
-    from hgac.models import resolve_config
-
     path = Path(path)
     payload = read_checkpoint(path)
     config = payload["model_config"]
@@ -261,21 +254,3 @@ def restore_model_state(model: nn.Module, payload: dict[str, Any], path: str | P
         raise CheckpointError(f"checkpoint {path}: the image encoder rebuilt here has fingerprint {got!r}, the "
                               f"checkpoint was saved with {info['fingerprint']!r} ({why})"
                               + (f"; written with {diff}" if diff else ""))
-
-
-def capture_rng_state() -> dict[str, Any]:
-    """The global RNG states: torch CPU, CUDA (all devices, when CUDA is initialised), numpy, python ``random``."""
-    state: dict[str, Any] = {"torch": torch.random.get_rng_state(), "numpy": np.random.get_state(),  # noqa: NPY002
-                             "python": random.getstate()}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def restore_rng_state(state: dict[str, Any]) -> None:
-    """Inverse of :func:`capture_rng_state` (a CUDA state is restored only where CUDA is available)."""
-    torch.random.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])  # noqa: NPY002 - the legacy global RNG is the state to restore
-    random.setstate(state["python"])
-    if state.get("cuda") is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])

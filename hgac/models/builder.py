@@ -1,0 +1,73 @@
+"""Building a freshly initialised model from a named config or a config: :func:`build_model`, with the config
+helpers it shares with the trainer and the feature cache. :func:`hgac.models.create_model` is the public entry
+point (it also loads shipped weights); checkpoints rebuild their models through :func:`build_model`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .config import HGACNetConfig, get_config, list_configs
+from .hgacnet import HGACNet
+from .xmfnet import XMFNet
+
+__all__ = ["build_model", "list_models", "model_config_for", "resolve_config"]
+
+_ARCH_CLASSES: dict[str, type[nn.Module]] = {"hgacnet": HGACNet, "xmfnet": XMFNet}
+
+
+def list_models() -> list[str]:
+    """Names accepted by :func:`create_model` (the registered configs), sorted."""
+    return list_configs()
+
+
+def resolve_config(name_or_config: str | HGACNetConfig | dict[str, Any], **overrides: Any) -> HGACNetConfig:
+    """A registered name, a config, or a ``config.to_dict()`` dict (e.g. from a checkpoint), with ``overrides``."""
+    if isinstance(name_or_config, HGACNetConfig):
+        config = name_or_config
+    elif isinstance(name_or_config, dict):
+        config = HGACNetConfig.from_dict(name_or_config)
+    elif isinstance(name_or_config, str):
+        config = get_config(name_or_config)
+    else:
+        raise ValueError(f"expected a model name, HGACNetConfig or config dict, got {type(name_or_config).__name__}")
+    return config.replace(**overrides) if overrides else config
+
+
+def model_config_for(name: str, overrides: dict[str, Any] | None = None,
+                     image_weights: str | Path | None = None) -> HGACNetConfig:
+    """The model config of a training run or feature cache: a named config, field overrides, and the
+    image-encoder weights file (``image_weights_path``)."""
+    overrides = dict(overrides or {})
+    if image_weights is not None:
+        overrides["image_weights_path"] = str(image_weights)
+    return resolve_config(name, **overrides)
+
+
+def build_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int | None = None, *,
+                portable_image_init: bool = True, **overrides: Any) -> nn.Module:
+    """Build the model of a named config (see :func:`list_models`) or of a config / config dict.
+
+    Args:
+        name_or_config: registered name, :class:`HGACNetConfig`, or ``config.to_dict()`` output.
+        seed: if given, the weights are initialised from ``torch.manual_seed(seed)`` inside a forked RNG
+            state, so the global RNG is left untouched and equal seeds give equal weights on one machine. A
+            frozen random image encoder gets CPU-independent weights from the same seed
+            (:mod:`hgac.models.portable_init`): equal on every machine, so checkpoints can store the seed.
+        portable_image_init: False rebuilds a frozen random encoder from torch's RNG instead, as hgac 0.1
+            checkpoints (recipe kind ``"seed"``) were made; those weights depend on the CPU's instruction set.
+        **overrides: config fields to change, e.g. ``fusion="channels"``, ``use_image=False``.
+
+    Returns: an :class:`~hgac.models.hgacnet.HGACNet` or :class:`~hgac.models.xmfnet.XMFNet` in train mode
+    (``model.config`` is the resolved config).
+    """
+    config = resolve_config(name_or_config, **overrides)
+    cls = _ARCH_CLASSES[config.arch]
+    if seed is None:
+        return cls(config)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return cls(config, image_seed=int(seed) if portable_image_init else None)
