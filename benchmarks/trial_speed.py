@@ -1,7 +1,7 @@
-"""Wall time of grasp trials, phase by phase, with the grasp execution's old and new paths side by side.
+"""Wall time of grasp trials, phase by phase, with the grasp execution's full and early-exit paths side by side.
 
     python -m benchmarks.trial_speed [--protocol clean] [--objects KEY ...] [--trials 4] [--sources oracle]
-                                     [--planner antipodal] [--paths old,new,early] [--repeat 1] [--json FILE]
+                                     [--planner antipodal] [--paths full,early] [--repeat 1] [--json FILE]
 
 Runs the protocol's seeded trials (:class:`sim.tasks.trials.TrialWorld`, objects and trial settings of
 ``benchmarks.grasp.config.protocol_settings``): each trial is set up once (drop, settle, render, clouds),
@@ -10,15 +10,16 @@ from the trial's saved state once per *path*, the paths interleaved grasp by gra
 rotates) so that the load of the shared machine falls on all of them alike (``--repeat R``: R rounds, the fastest
 of each path's R counts):
 
-* ``old``: ``ExecutionConfig(batched=False)``, stepped as before the batched stepping (the hand's target set
-  by a Python profile before each step; only the cheaper stability checks, the same decisions, are shared);
-* ``new``: the defaults, targets computed per phase (the same states bit for bit);
-* ``early``: ``ExecutionConfig(early_exit=True)``, batched, stopping once the outcome is decided (opt-in).
+* ``full``: the defaults, every phase run to its end;
+* ``early``: ``ExecutionConfig(early_exit=True)``, stopping once the outcome is decided (opt-in).
+
+(The step-by-step stepping that the batched hand targets replaced is gone from the package; docs/PERFORMANCE.md
+keeps its measured ratio, and tests/golden/execution.npz the states it went through.)
 
 Printed: the median per trial of settle, render, the rest of the setup (clouds, crop), plan and execute (both
 summed over the trial's conditions), physics (settle + execute: the benchmark's ``physics_s`` less the cloud
 sampling), the trial total, each path's ratio to the first, and whether every outcome matched the first path's
-(success and failure mode; between ``old`` and ``new`` the whole outcome, bitwise). The exit status is 1
+(success and failure mode). The exit status is 1
 when any outcome differs. Settling, rendering and planning run the same code on every path, once per trial.
 """
 
@@ -33,8 +34,7 @@ import time
 import numpy as np
 
 PATHS = {
-    "old": dict(batched=False),
-    "new": {},
+    "full": {},
     "early": dict(early_exit=True),
 }
 
@@ -184,7 +184,7 @@ def main(argv=None) -> int:
     p.add_argument("--trials", type=int, default=None, help="trials per object (default: the protocol's)")
     p.add_argument("--sources", default="oracle", help="comma-separated: oracle, partial")
     p.add_argument("--planner", default="antipodal")
-    p.add_argument("--paths", default="old,new,early",
+    p.add_argument("--paths", default="full,early",
                    help=f"comma-separated, the first is the reference: {', '.join(PATHS)}")
     p.add_argument("--repeat", type=int, default=1,
                    help="executions of each grasp per path; the fastest counts (default 1)")

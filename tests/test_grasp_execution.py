@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -252,22 +253,24 @@ def test_early_exit_gives_the_full_runs_outcomes(can):
     assert stopped == {FailureMode.SLIP_DURING_LIFT, FailureMode.DROPPED_DURING_SHAKE}, stopped
 
 
-def test_batched_targets_step_through_the_same_states(can):
-    """Per-phase hand targets (the default) and targets computed step by step give the same states bit for bit."""
+def test_batched_targets_step_through_the_states_of_step_by_step_targets(can):
+    """The batched hand targets give the states that setting each target step by step gave (recorded in
+    tests/golden/execution.npz by tests/golden/make_golden.py): the same outcome, trace and final state."""
+    golden = np.load(Path(__file__).parent / "golden" / "execution.npz")
     state = can.get_state()
-    grasp = _top_down(can, 0.03)
-    runs = {}
-    for batched in (True, False):
-        trace = []
+    trace = []
+    try:
+        out = execute_grasp(can, _top_down(can, 0.03), callback=_recorder(can, trace))
+        end = can.get_state()
+    finally:
         can.set_state(state)
-        out = execute_grasp(can, grasp, ExecutionConfig(batched=batched), callback=_recorder(can, trace))
-        runs[batched] = (out, np.array(trace), can.get_state())
-    can.set_state(state)
-    (a, trace_a, end_a), (b, trace_b, end_b) = runs[True], runs[False]
-    assert a.success and a.steps == 3675
-    assert a.to_dict(wall_time=False) == b.to_dict(wall_time=False)
-    assert trace_a.shape == trace_b.shape and np.array_equal(trace_a, trace_b)
-    assert np.array_equal(end_a, end_b)
+    assert out.success and out.steps == 3675
+    assert out.to_dict(wall_time=False) == json.loads(str(golden["outcome"]))
+    trace = np.array(trace)
+    assert trace.shape == golden["trace"].shape
+    # bit for bit where the file was written; MuJoCo on another CPU may round differently
+    np.testing.assert_allclose(trace, golden["trace"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(end, golden["end_state"], rtol=0, atol=1e-9)
 
 
 def test_a_grasp_on_a_fork_from_threads_matches_the_original_scene(can):
@@ -303,13 +306,13 @@ def test_a_grasp_on_a_fork_from_threads_matches_the_original_scene(can):
 
 
 def test_speed_flags_stay_out_of_the_configs_identity():
-    """``early_exit`` and ``batched`` never change an outcome, so they are not fields: not in ``asdict`` (what a
-    benchmark's identity is built from), not in ``==``; ``replace`` and pickling keep them."""
+    """``early_exit`` never changes an outcome, so it is not a field: not in ``asdict`` (what a benchmark's
+    identity is built from), not in ``==``; ``replace`` and pickling keep it."""
     import dataclasses
     import pickle
 
-    cfg = ExecutionConfig(early_exit=True, batched=False)
+    cfg = ExecutionConfig(early_exit=True)
     assert cfg == ExecutionConfig() and dataclasses.asdict(cfg) == dataclasses.asdict(ExecutionConfig())
     for copy in (dataclasses.replace(cfg, shake=False), pickle.loads(pickle.dumps(cfg))):
-        assert copy.early_exit is True and copy.batched is False
-    assert not ExecutionConfig().early_exit and ExecutionConfig().batched
+        assert copy.early_exit is True
+    assert not ExecutionConfig().early_exit

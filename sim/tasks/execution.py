@@ -19,13 +19,13 @@ Physics is watched throughout: a non-finite state, a body moving faster than
 ``max_speed``, a penetration deeper than ``max_penetration`` or a MuJoCo warning ends the trial
 as ``physics_unstable``; it is never counted as a success.
 
-Two ways to make an execution cheaper without changing its outcome (``tests/test_grasp_execution.py``
-pins both against the plain path, ``python -m benchmarks.trial_speed`` measures them):
+How it is stepped (``tests/test_grasp_execution.py`` pins both, ``python -m benchmarks.trial_speed`` measures
+them):
 
-* *Batched* (the default): the hand's targets of a phase are computed for all its steps at once, with the
-  same floating-point operations as step by step, and MuJoCo steps on its own between two watch points of
-  a phase whose targets do not move: the same states bit for bit, less Python per step
-  (``ExecutionConfig(batched=False)`` steps as before).
+* *Batched*: the hand's targets of a phase are computed for all its steps at once, with the same
+  floating-point operations as setting them step by step, and MuJoCo steps on its own between two watch
+  points of a phase whose targets do not move: the states of the step-by-step stepping bit for bit
+  (``tests/golden/execution.npz`` holds them), less Python per step.
 * *Early exit* (opt-in, ``ExecutionConfig(early_exit=True)``): from the lift on, the run stops once the
   object lies on the table, nearly at rest, beyond any pose the hand will still take (the rest of the lift
   and hold, every tug and twist, fingers anywhere in their range). No contact with the hand can happen
@@ -95,15 +95,12 @@ class ExecutionConfig:
     """Steps between stability checks."""
     early_exit: InitVar[bool] = False
     """Stop once the outcome is decided (see the module notes): the same success and failure mode as the full
-    run, fewer steps. This and ``batched`` are init-only flags, not fields: they change how long a run takes and
-    never its outcome, so they stay out of ``dataclasses.fields``/``asdict`` (and a benchmark's identity, which is
-    built from them) and out of ``==``; both survive ``dataclasses.replace`` and pickling."""
-    batched: InitVar[bool] = True
-    """Compute each phase's hand targets for all its steps at once (bitwise the same states as step by step)."""
+    run, fewer steps. An init-only flag, not a field: it changes how long a run takes and never its outcome, so it
+    stays out of ``dataclasses.fields``/``asdict`` (and a benchmark's identity, which is built from them) and out of
+    ``==``; it survives ``dataclasses.replace`` and pickling."""
 
-    def __post_init__(self, early_exit: bool, batched: bool) -> None:
-        object.__setattr__(self, "early_exit", bool(early_exit))  # read back as plain attributes
-        object.__setattr__(self, "batched", bool(batched))
+    def __post_init__(self, early_exit: bool) -> None:
+        object.__setattr__(self, "early_exit", bool(early_exit))  # read back as a plain attribute
         if self.success_height > self.lift_height:
             raise ValueError(f"success_height {self.success_height} m exceeds lift_height {self.lift_height} m")
         for name in ("approach_time", "close_time", "lift_time", "tug_time"):
@@ -188,24 +185,13 @@ class _PhaseStepper:
     def n_steps(self, seconds: float) -> int:
         return max(1, int(round(seconds / self.m.opt.timestep)))
 
-    def run(self, seconds: float, phase: str, profile: Callable[[float], None] | None = None,
-            targets: tuple[np.ndarray, np.ndarray | None] | None = None) -> None:
-        """Step ``seconds``. The hand's target moves either by ``profile((k + 1) / n)`` before step ``k`` of ``n``
-        (``ExecutionConfig(batched=False)``) or, batched, by ``targets = (pos (n, 3), quat (n, 4) or (4,) or None)``
-        holding what the profile would set (a (4,) quat is set once, None leaves it)."""
+    def run(self, seconds: float, phase: str, targets: tuple[np.ndarray, np.ndarray | None] | None = None) -> None:
+        """Step ``seconds``. ``targets = (pos (n, 3), quat (n, 4) or (4,) or None)``: the hand's target before each
+        of the n steps (a (4,) quat is set once, None leaves it); without targets the hand's target stays."""
         n = self.n_steps(seconds)
         every = self.config.watch_every
-        if not self.config.batched:
-            for k in range(n):
-                if profile is not None:
-                    profile((k + 1) / n)
-                mujoco.mj_step(self.m, self.d)
-                self.steps += 1
-                if self.steps % every == 0 or k == n - 1:
-                    self._checkpoint(phase)
-            return
         m, d = self.m, self.d
-        if profile is None:  # the target stays: MuJoCo steps on its own from one watch point to the next
+        if targets is None:  # the target stays: MuJoCo steps on its own from one watch point to the next
             k = 0
             while k < n:
                 chunk = min(every - self.steps % every, n - k)
@@ -291,9 +277,10 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return q
 
 
-# Batched hand targets: each holds, for all n steps of a phase, what the phase's profile in _execute sets before step
-# k at s = (k + 1) / n, through the same floating-point operations in the same order (sines and cosines through the
-# same scalar calls), so that the states are the same bit for bit (tests/test_grasp_execution.py checks it).
+# Batched hand targets: each holds, for all n steps of a phase, what a motion profile evaluated before step k at
+# s = (k + 1) / n gives, through the same floating-point operations in the same order as the step-by-step stepping
+# that tests/golden/execution.npz recorded (sines and cosines through the same scalar calls), so that the states
+# are the same bit for bit.
 def _fractions(n: int) -> np.ndarray:
     return np.arange(1, n + 1) / n  # == (k + 1) / n: both correctly rounded divisions of exact integers
 
@@ -311,6 +298,8 @@ def _lift_targets(start: np.ndarray, height: float, n: int) -> np.ndarray:
 
 def _tug_targets(top: np.ndarray, q_top: np.ndarray, tcp_arm: np.ndarray, shift: np.ndarray, rotvec: np.ndarray,
                  n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Hand targets (positions (n, 3), quaternions wxyz (n, 4)) of one tug or twist, out and back with a sin^2
+    profile; twists turn about the closing axis through the TCP (between the pads), not the palm."""
     a = np.array([np.sin(np.pi * ((k + 1) / n)) ** 2 for k in range(n)])
     arm, back = top + tcp_arm, -tcp_arm
     turned, quat = np.zeros((n, 3)), np.zeros((n, 4))
@@ -437,11 +426,8 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, stepper: _PhaseStep
         return _fail(outcome, FailureMode.COLLISION_ON_APPROACH, "the hand starts in contact at the pre-grasp pose")
     com0 = scene.target_com()
 
-    def approach_profile(s: float) -> None:
-        gripper.move_target(pre + s * (origin - pre), quat)
-
     n = stepper.n_steps(c.approach_time)
-    stepper.run(c.approach_time, "approach", approach_profile, (_approach_targets(pre, origin, n), quat))
+    stepper.run(c.approach_time, "approach", (_approach_targets(pre, origin, n), quat))
     stepper.run(0.05, "approach")  # let the weld catch up with the last target
     outcome.phase_times["approach"] = stepper.sim_time
     outcome.approach_push = float(np.linalg.norm(scene.target_com() - com0))
@@ -466,11 +452,8 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, stepper: _PhaseStep
     z0 = float(com0[2])
     start = d.mocap_pos[gripper.mocap_id].copy()
 
-    def lift_profile(s: float) -> None:
-        gripper.move_target(start + [0.0, 0.0, c.lift_height * 0.5 * (1 - np.cos(np.pi * s))])
-
     n_lift = stepper.n_steps(c.lift_time)
-    lift = _lift_targets(start, c.lift_height, n_lift) if c.batched or c.early_exit else None
+    lift = _lift_targets(start, c.lift_height, n_lift)
     tugs = _tug_profiles(c, grasp.closing_axis) if c.shake else []
     tug_targets = None
     if c.early_exit:  # the test needs every target the hand will still follow: all of them, before the lift
@@ -484,7 +467,7 @@ def _execute(scene: Scene, grasp: Grasp, c: ExecutionConfig, stepper: _PhaseStep
             rot += [q for _, q in tug_targets] + [np.repeat(tug_targets[-1][1][-1:], n_tail, axis=0)]
         stepper.decided = _OutOfReach(scene, stepper, np.concatenate(pos), np.concatenate(rot))
     try:
-        _lift_and_shake(scene, c, stepper, outcome, z0, lift_profile, lift, tugs, tug_targets)
+        _lift_and_shake(scene, c, stepper, outcome, z0, lift, tugs, tug_targets)
     except _Decided:
         outcome.lift = float(scene.target_com()[2] - z0)
         outcome.finger_contacts = gripper.finger_contacts(target)
@@ -509,9 +492,9 @@ def _tcp_arm(tcp_offset: float, quat_wxyz: np.ndarray) -> np.ndarray:
 
 
 def _lift_and_shake(scene: Scene, c: ExecutionConfig, stepper: _PhaseStepper, outcome: GraspOutcome, z0: float,
-                    lift_profile, lift: np.ndarray | None, tugs: list, tug_targets: list | None) -> None:
+                    lift: np.ndarray, tugs: list, tug_targets: list | None) -> None:
     gripper, d, target = scene.gripper, scene.data, scene.target_body
-    stepper.run(c.lift_time, "lift", lift_profile, (lift, None))
+    stepper.run(c.lift_time, "lift", (lift, None))
     stepper.run(c.hold_time, "hold")
     outcome.phase_times["hold"] = stepper.sim_time
     outcome.lift_before_shake = outcome.lift = float(scene.target_com()[2] - z0)
@@ -524,19 +507,11 @@ def _lift_and_shake(scene: Scene, c: ExecutionConfig, stepper: _PhaseStepper, ou
         top = d.mocap_pos[gripper.mocap_id].copy()
         q_top = d.mocap_quat[gripper.mocap_id].copy()
         tcp_arm = _tcp_arm(gripper.config.tcp_offset, q_top)  # hand origin -> TCP, world
-        if c.batched and tug_targets is None:
+        if tug_targets is None:
             n = stepper.n_steps(c.tug_time)
             tug_targets = [_tug_targets(top, q_top, tcp_arm, shift, rotvec, n) for _, shift, rotvec in tugs]
-        for i, (name, shift, rotvec) in enumerate(tugs):
-            def tug(s: float, shift=shift, rotvec=rotvec) -> None:
-                a = np.sin(np.pi * s) ** 2
-                q = _rotvec_to_quat(a * rotvec)
-                turned = np.zeros(3)
-                mujoco.mju_rotVecQuat(turned, -tcp_arm, q)
-                # twists turn about the closing axis through the TCP (between the pads), not the palm
-                gripper.move_target(top + tcp_arm + turned + a * shift, _quat_mul(q, q_top))
-
-            stepper.run(c.tug_time, name, tug, tug_targets[i] if tug_targets else None)
+        for (name, _, _), targets in zip(tugs, tug_targets, strict=True):
+            stepper.run(c.tug_time, name, targets)
         stepper.run(0.1, "shake")
         outcome.phase_times["shake"] = stepper.sim_time
         outcome.lift = float(scene.target_com()[2] - z0)

@@ -3,10 +3,14 @@ their fast paths replaced the code the published tables were made with.
 
     python tests/golden/make_golden.py planning   # needs the YCB meshes (mug, bowl, clamp cases)
     python tests/golden/make_golden.py model
+    python tests/golden/make_golden.py execution   # needs the YCB meshes (the soup can)
 
 ``planning.json``: every grasp (pose, width, score, contact width, details) of both planners on the synthetic
 and YCB cases of ``tests/test_planning.py``, computed by ``benchmarks/legacy/planner.py``, the slow
 per-pair implementation (bit-for-bit equal to today's planners on the machine that wrote the file).
+``execution.npz``: the states (positions, velocities, hand targets, time, at every watch point) and the outcome
+of a top-down grasp of the soup can, stepped with the hand's targets set step by step by each phase's motion
+profile (the plain path that the batched stepping replaced; equal to it bit for bit where the file was written).
 ``model.pt``: weights (but the frozen image encoder's, which the seed rebuilds), inputs, outputs and gradients
 of tiny configs, computed through the pre-rewrite model code
 kept in ``benchmarks/legacy/model_paths.py`` (``legacy_paths``). Weights and inputs are stored rather than rebuilt
@@ -106,6 +110,19 @@ def make_planning() -> None:
           f"{sum(map(len, corridors.values()))} corridor verdicts")
 
 
+def make_execution() -> None:
+    from test_grasp_execution import _recorder, _scene, _top_down
+
+    from sim.tasks.execution import ExecutionConfig, execute_grasp
+
+    can = _scene("005_tomato_soup_can")
+    trace: list = []
+    out = execute_grasp(can, _top_down(can, 0.03), ExecutionConfig(batched=False), callback=_recorder(can, trace))
+    np.savez_compressed(HERE / "execution.npz", trace=np.array(trace), end_state=can.get_state(),
+                        outcome=np.array(json.dumps(out.to_dict(wall_time=False), sort_keys=True)))
+    print(f"execution.npz: {len(trace)} watch points, {(HERE / 'execution.npz').stat().st_size / 1e3:.0f} kB")
+
+
 def model_rgb():
     """The image of the model cases: numpy's PCG64 uniforms are the same on every CPU (unlike torch.rand)."""
     import torch
@@ -140,6 +157,6 @@ def make_model() -> None:
 
 
 if __name__ == "__main__":
-    what = sys.argv[1:] or ["planning", "model"]
+    what = sys.argv[1:] or ["planning", "model", "execution"]
     for w in what:
-        {"planning": make_planning, "model": make_model}[w]()
+        {"planning": make_planning, "model": make_model, "execution": make_execution}[w]()
