@@ -38,6 +38,8 @@ import numpy as np
 import torch
 
 import hgac
+from hgac.cli import build_parser as build_config_parser
+from hgac.cli import option, parsed_fields
 from hgac.environment import environment
 from hgac.metrics import METRICS, completion_metrics, mean_metrics
 from hgac.precision import PRECISIONS
@@ -71,22 +73,28 @@ class EvaluateConfig:
     the metrics are computed in float64 either way.
     """
 
-    data: Path
-    checkpoint: Path | None = None
-    model: str | None = None
-    split: str = "test"
-    objects: tuple[str, ...] | None = None
-    out: Path | None = None
-    device: str = "cpu"
-    batch_size: int = 8
-    frame: str = "auto"
-    limit: int | None = None
-    seed: int = 0
-    num_workers: int = 0
-    progress: bool = True
-    precision: str = "fp32"
+    data: Path = option(None, "dataset folder written by `python -m sim.generate`", required=True)
+    checkpoint: Path | None = option(None, "checkpoint written by hgac.models.checkpoint.save_checkpoint")
+    model: str | None = option(None, f"model-free baseline instead of a checkpoint: {' | '.join(BASELINES)}",
+                               choices=BASELINES)
+    split: str = option("test", "train | test | all", choices=("train", "test", "all"))
+    objects: tuple[str, ...] | None = option(None, "catalog keys to evaluate (default: every object of the "
+                                                   "dataset)", metavar="KEY")
+    out: Path | None = option(None, "folder for metrics.json and metrics.md (default: print only)")
+    device: str = option("cpu", "cpu | cuda | cuda:N")
+    batch_size: int = option(8, "samples per forward pass")
+    frame: str = option("auto", "frame the clouds are given to the model in: auto (the checkpoint's, else world) | "
+                                "world | camera", choices=FRAMES)
+    limit: int | None = option(None, "evaluate only the first N samples (quick checks)")
+    seed: int = option(0, "seed of the duplicate draw for partial clouds with fewer points than the model takes")
+    num_workers: int = option(0, "DataLoader worker processes")
+    progress: bool = option(True, "progress bar on stderr")
+    precision: str = option("fp32", "the model's forward pass: fp32, or bf16 (bfloat16 autocast; metrics stay "
+                                    "float64)", choices=PRECISIONS)
 
     def __post_init__(self) -> None:
+        if self.data is None:
+            raise ValueError("data (the dataset folder) is required")
         for name in ("data", "checkpoint", "out"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
@@ -385,53 +393,10 @@ def write_outputs(result: dict[str, Any], out: str | Path) -> tuple[Path, Path]:
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-_HELP = {
-    "data": "dataset folder written by `python -m sim.generate`",
-    "checkpoint": "checkpoint written by hgac.models.checkpoint.save_checkpoint",
-    "model": f"model-free baseline instead of a checkpoint: {' | '.join(BASELINES)}",
-    "split": "train | test | all",
-    "objects": "catalog keys to evaluate (default: every object of the dataset)",
-    "out": "folder for metrics.json and metrics.md (default: print only)",
-    "device": "cpu | cuda | cuda:N",
-    "batch_size": "samples per forward pass",
-    "frame": "frame the clouds are given to the model in: auto (the checkpoint's, else world) | world | camera",
-    "limit": "evaluate only the first N samples (quick checks)",
-    "seed": "seed of the duplicate draw for partial clouds with fewer points than the model takes",
-    "num_workers": "DataLoader worker processes",
-    "progress": "progress bar on stderr",
-    "precision": "the model's forward pass: fp32, or bf16 (bfloat16 autocast; metrics stay float64)",
-}
-
-
 def build_parser() -> argparse.ArgumentParser:
-    """The argparse parser, one option per :class:`EvaluateConfig` field."""
-    p = argparse.ArgumentParser(prog="python -m hgac.evaluate", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(EvaluateConfig):
-        flag = "--" + f.name.replace("_", "-")
-        kwargs: dict[str, Any] = {"help": _HELP[f.name], "dest": f.name}
-        if f.name == "data":
-            kwargs.update(type=Path, required=True)
-        elif f.name in ("checkpoint", "out"):
-            kwargs.update(type=Path, default=None)
-        elif f.name == "model":
-            kwargs.update(choices=BASELINES, default=None)
-        elif f.name == "objects":
-            kwargs.update(nargs="+", default=None, metavar="KEY")
-        elif f.name == "split":
-            kwargs.update(choices=("train", "test", "all"), default=f.default)
-        elif f.name == "frame":
-            kwargs.update(choices=FRAMES, default=f.default)
-        elif f.name == "precision":
-            kwargs.update(choices=PRECISIONS, default=f.default)
-        elif f.name == "progress":
-            kwargs.update(action=argparse.BooleanOptionalAction, default=f.default)
-        elif f.name in ("batch_size", "limit", "seed", "num_workers"):
-            kwargs.update(type=int, default=f.default)
-        else:
-            kwargs.update(type=str, default=f.default)
-        p.add_argument(flag, **kwargs)
-    return p
+    """The argparse parser, one option per :class:`EvaluateConfig` field (:mod:`hgac.cli`)."""
+    return build_config_parser(EvaluateConfig, "python -m hgac.evaluate", __doc__,
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -443,7 +408,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from hgac.models.checkpoint import CheckpointError
 
     try:
-        config = EvaluateConfig(**vars(args))
+        config = EvaluateConfig(**parsed_fields(EvaluateConfig, args))
         result = evaluate(config, command=shlex.join(["python", "-m", "hgac.evaluate", *argv]))
     except (CheckpointError, OSError, ValueError) as exc:  # OSError: missing files, a read-only or full --out
         print(f"error: {exc}", file=sys.stderr)

@@ -32,6 +32,7 @@ import hashlib
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,8 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
+from hgac.cli import build_parser as build_config_parser
+from hgac.cli import option, parsed_fields
 from hgac.data.ycb_complete import YCBCompleteDataset
 from hgac.environment import environment, warn_if_different
 from hgac.io import atomic_write
@@ -256,29 +259,32 @@ class CachedImageFeatures(Dataset):
 
 
 # ---------------------------------------------------------------------------------------------- CLI
+@dataclass(frozen=True)
+class FeaturesConfig:
+    """One run of ``python -m hgac.features`` (the CLI is generated from these fields, :mod:`hgac.cli`)."""
+
+    data: Path = option(None, "dataset folder (holds dataset.json)", required=True)
+    config: str = option("hgacnet-cpu", "model config whose image encoder is cached")
+    model_overrides: dict[str, Any] = option({}, "JSON object of HGACNetConfig fields to change (as for hgac.train)")
+    image_weights: Path | None = option(None, "image-encoder weights file (state dict)")
+    seed: int = option(0, "model seed (as hgac.train --seed): fixes a random frozen encoder's weights")
+    out: Path | None = option(None, "cache folder (default: DATA/image_features)")
+    objects: tuple[str, ...] | None = option(None, "catalog keys (default: all of the dataset)")
+    batch_size: int = option(16, "samples per forward pass")
+    dtype: str = option("float16", "precision of the stored tokens", choices=tuple(_DTYPES))
+    device: str = option("cpu", "torch device of the encoder")
+    num_threads: int | None = option(None, "torch.set_num_threads (default: torch's)")
+    progress: bool = option(True, "tqdm progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hgac.features", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", type=Path, required=True, help="dataset folder (holds dataset.json)")
-    p.add_argument("--config", default="hgacnet-cpu", help="model config whose image encoder is cached")
-    p.add_argument("--model-overrides", type=json.loads, default={},
-                   help="JSON object of HGACNetConfig fields to change (as for hgac.train)")
-    p.add_argument("--image-weights", type=Path, default=None, help="image-encoder weights file (state dict)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="model seed (as hgac.train --seed): fixes a random frozen encoder's weights")
-    p.add_argument("--out", type=Path, default=None, help="cache folder (default: DATA/image_features)")
-    p.add_argument("--objects", nargs="+", default=None, help="catalog keys (default: all of the dataset)")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--dtype", choices=tuple(_DTYPES), default="float16")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--num-threads", type=int, default=None)
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True)
-    return p
+    return build_config_parser(FeaturesConfig, "python -m hgac.features", __doc__.split("\n\n")[0])
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
     from hgac.models import create_model, model_config_for  # the trainer builds its model the same way
 
-    args = build_parser().parse_args(argv)
+    args = FeaturesConfig(**parsed_fields(FeaturesConfig, build_parser().parse_args(argv)))
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     config = model_config_for(args.config, args.model_overrides, args.image_weights)

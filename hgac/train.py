@@ -27,17 +27,14 @@ field, ``--lr-milestones`` for ``lr_milestones`` and so on). See ``docs/training
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 import json
 import math
 import os
 import random
 import sys
-import types
-import typing
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +45,8 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from hgac.augment import yaw_augment
+from hgac.cli import build_parser as build_config_parser
+from hgac.cli import config_to_dict, option, parsed_fields
 from hgac.data.ycb_complete import OBJECT_SPLITS, YCBCompleteDataset
 from hgac.distributed import DistContext, global_batch_losses, init_distributed, shard, shard_sizes, wrap_model
 from hgac.environment import warn_if_different
@@ -82,56 +81,48 @@ METRICS = "metrics.jsonl"
 LAST, BEST = "last.pt", "best.pt"
 
 
-def _opt(default: Any, help: str, **argparse_kwargs: Any) -> Any:  # noqa: A002 - argparse's name
-    """A dataclass field with its CLI help (and extra argparse settings) in the metadata."""
-    meta = {"help": help, **argparse_kwargs}
-    if isinstance(default, (dict, list, tuple)):
-        return field(default_factory=lambda: type(default)(default), metadata=meta)
-    return field(default=default, metadata=meta)
-
-
 @dataclass
 class TrainConfig:
     """Every setting of a training run (the CLI of ``python -m hgac.train`` maps 1:1 to these fields)."""
 
-    data: Path = _opt(None, "dataset folder made by `python -m sim.generate` (holds dataset.json)", required=True)
-    config: str = _opt("hgacnet-cpu", "named model config (hgac.models.list_models())")
-    model_overrides: dict[str, Any] = _opt({}, "JSON object of HGACNetConfig fields to change, e.g. "
+    data: Path = option(None, "dataset folder made by `python -m sim.generate` (holds dataset.json)", required=True)
+    config: str = option("hgacnet-cpu", "named model config (hgac.models.list_models())")
+    model_overrides: dict[str, Any] = option({}, "JSON object of HGACNetConfig fields to change, e.g. "
                                                "'{\"decoder_branches\": 2}'")
-    objects: tuple[str, ...] = _opt((), "catalog keys to train on (none: every object of the dataset)")
-    object_split: str | None = _opt(None, "keep only the paper's 'known' or 'unknown' objects",
+    objects: tuple[str, ...] = option((), "catalog keys to train on (none: every object of the dataset)")
+    object_split: str | None = option(None, "keep only the paper's 'known' or 'unknown' objects",
                                     choices=OBJECT_SPLITS)
-    frame: str = _opt("world", "frame the clouds are given to the model in: the dataset's z-up 'world' or the "
+    frame: str = option("world", "frame the clouds are given to the model in: the dataset's z-up 'world' or the "
                                 "OpenCV 'camera' frame (partial_frame removes translation and scale, not rotation)",
                       choices=("world", "camera"))
-    yaw_augmentation: bool = _opt(False, "turn each training sample's clouds by a random angle about the world's "
+    yaw_augmentation: bool = option(False, "turn each training sample's clouds by a random angle about the world's "
                                          "vertical axis, a new angle every epoch (needs --frame world; the image "
                                          "stays valid, see hgac.augment)")
-    per_object: bool = _opt(False, "train one model per object (class-specific, as the paper) into OUT/<key>/")
-    epochs: int = _opt(20, "epochs (the paper's YCB-Complete protocol: 20)")
-    batch_size: int = _opt(32, "batch size (paper: 32)")
-    lr: float = _opt(1e-3, "initial Adam learning rate (references: 1e-3; the paper prints 0.1)")
-    lr_schedule: str = _opt("step", "'step': x lr_gamma at each milestone; 'constant'", choices=LR_SCHEDULES)
-    lr_milestones: tuple[float, ...] = _opt(PAPER_MILESTONES, "step-decay milestones as fractions of all "
+    per_object: bool = option(False, "train one model per object (class-specific, as the paper) into OUT/<key>/")
+    epochs: int = option(20, "epochs (the paper's YCB-Complete protocol: 20)")
+    batch_size: int = option(32, "batch size (paper: 32)")
+    lr: float = option(1e-3, "initial Adam learning rate (references: 1e-3; the paper prints 0.1)")
+    lr_schedule: str = option("step", "'step': x lr_gamma at each milestone; 'constant'", choices=LR_SCHEDULES)
+    lr_milestones: tuple[float, ...] = option(PAPER_MILESTONES, "step-decay milestones as fractions of all "
                                                               "training steps (0.125 0.2 0.3 0.5: the paper's epochs "
                                                               "50/80/120/200 of 400)")
-    lr_gamma: float = _opt(0.1, "step-decay factor")
-    weight_decay: float = _opt(0.0, "Adam weight decay")
-    seed: int = _opt(0, "seed of the model init (and of a random frozen image encoder), batch order, RNGs")
-    out: Path = _opt(Path("runs/train"), "output folder: last.pt, best.pt, metrics.jsonl (OUT/<key>/ per object)")
-    resume: bool = _opt(False, "continue from OUT/last.pt exactly (refused for another config / data / schedule)")
-    checkpoint_every: int = _opt(0, "also write last.pt every N optimizer steps (0: only at epoch ends)")
-    image_features: Path | None = _opt(None, "feature cache of `python -m hgac.features` (the Swin never runs)")
-    image_weights: Path | None = _opt(None, "image-encoder weights file (sets the config's image_weights_path)")
-    device: str = _opt("cpu", "torch device (under torchrun: cuda:LOCAL_RANK for each process)",
+    lr_gamma: float = option(0.1, "step-decay factor")
+    weight_decay: float = option(0.0, "Adam weight decay")
+    seed: int = option(0, "seed of the model init (and of a random frozen image encoder), batch order, RNGs")
+    out: Path = option(Path("runs/train"), "output folder: last.pt, best.pt, metrics.jsonl (OUT/<key>/ per object)")
+    resume: bool = option(False, "continue from OUT/last.pt exactly (refused for another config / data / schedule)")
+    checkpoint_every: int = option(0, "also write last.pt every N optimizer steps (0: only at epoch ends)")
+    image_features: Path | None = option(None, "feature cache of `python -m hgac.features` (the Swin never runs)")
+    image_weights: Path | None = option(None, "image-encoder weights file (sets the config's image_weights_path)")
+    device: str = option("cpu", "torch device (under torchrun: cuda:LOCAL_RANK for each process)",
                        choices=("cpu", "cuda"))
-    precision: str = _opt("fp32", "forward-pass precision: 'fp32', or 'bf16' (bfloat16 autocast; weights, optimizer "
+    precision: str = option("fp32", "forward-pass precision: 'fp32', or 'bf16' (bfloat16 autocast; weights, optimizer "
                                   "and losses stay float32)", choices=PRECISIONS)
-    num_threads: int | None = _opt(None, "torch.set_num_threads (1 is fastest on a busy 2-core machine)")
-    num_workers: int = _opt(0, "DataLoader worker processes")
-    max_steps: int | None = _opt(None, "stop after this many optimizer steps in all (checkpoint kept; the lr "
+    num_threads: int | None = option(None, "torch.set_num_threads (1 is fastest on a busy 2-core machine)")
+    num_workers: int = option(0, "DataLoader worker processes")
+    max_steps: int | None = option(None, "stop after this many optimizer steps in all (checkpoint kept; the lr "
                                        "schedule still spans all epochs, so a resumed run continues exactly)")
-    progress: bool = _opt(True, "tqdm progress bar")
+    progress: bool = option(True, "tqdm progress bar")
 
     def __post_init__(self) -> None:
         self.data = Path(self.data) if self.data is not None else None
@@ -167,11 +158,7 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict (paths as strings, tuples as lists)."""
-        out = {}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            out[f.name] = str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
-        return out
+        return config_to_dict(self)
 
 
 # settings that determine the optimisation trajectory: a resumed run must have the same ones
@@ -197,41 +184,13 @@ class RunSummary:
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-def _cli_type(hint: Any) -> tuple[Any, bool]:
-    """(base type, optional) of a field's annotation."""
-    args = typing.get_args(hint)
-    if typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in args:
-        return next(a for a in args if a is not type(None)), True
-    return hint, False
-
-
 def build_parser() -> argparse.ArgumentParser:
-    """The argparse parser of :class:`TrainConfig` (one ``--flag-name`` per field)."""
-    p = argparse.ArgumentParser(prog="python -m hgac.train", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    hints = typing.get_type_hints(TrainConfig)
-    for f in dataclasses.fields(TrainConfig):
-        meta = dict(f.metadata)
-        flag = "--" + f.name.replace("_", "-")
-        base, _ = _cli_type(hints[f.name])
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        kw: dict[str, Any] = {"help": meta.pop("help"), **meta}
-        if base is bool:
-            kw.update(action=argparse.BooleanOptionalAction, default=default)
-        elif typing.get_origin(base) is tuple:
-            kw.update(nargs="+", type=typing.get_args(base)[0], default=default)
-        elif typing.get_origin(base) is dict or base is dict:
-            kw.update(type=json.loads, default=default, metavar="JSON")
-        else:
-            kw.update(type=base)
-            if not kw.get("required"):
-                kw["default"] = default
-        p.add_argument(flag, dest=f.name, **kw)
-    return p
+    """The argparse parser of :class:`TrainConfig` (one ``--flag-name`` per field, :mod:`hgac.cli`)."""
+    return build_config_parser(TrainConfig, "python -m hgac.train", __doc__.split("\n\n")[0])
 
 
 def config_from_args(argv: Sequence[str] | None = None) -> TrainConfig:
-    return TrainConfig(**vars(build_parser().parse_args(argv)))
+    return TrainConfig(**parsed_fields(TrainConfig, build_parser().parse_args(argv)))
 
 
 # ---------------------------------------------------------------------------------------------- helpers
