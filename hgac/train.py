@@ -53,6 +53,7 @@ from hgac.environment import warn_if_different
 from hgac.features import CachedImageFeatures
 from hgac.io import atomic_write
 from hgac.losses import total_loss
+from hgac.metrics import completion_metrics
 from hgac.models import create_model, model_config_for, resample_partial
 from hgac.models.checkpoint import CheckpointError, read_checkpoint, restore_model_state, save_checkpoint
 from hgac.normalize import partial_frame
@@ -262,11 +263,12 @@ def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool, 
 
 @torch.no_grad()
 def _evaluate_sums(model: nn.Module, dataset: Dataset, batch_size: int, device: torch.device, cached: bool,
-                   indices: Sequence[int], precision: str) -> tuple[float, float, int]:
-    """(sum of ``L_CD2`` in the network frame, sum in mm^2, number of samples) over ``indices`` of ``dataset``."""
+                   indices: Sequence[int], precision: str) -> tuple[float, float, float, int]:
+    """(sum of ``L_CD2`` in the network frame, its sum in mm^2, the sum of F-Score@5 mm (metres, Euclidean), number
+    of samples) over ``indices`` of ``dataset``."""
     was_training = model.training
     model.eval()
-    total, total_mm2, n = 0.0, 0.0, 0
+    total, total_mm2, total_f5, n = 0.0, 0.0, 0.0, 0
     indices = list(indices)
     loader = _loader(dataset, [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)], (0, 2), 0,
                      pin_memory=device.type == "cuda")
@@ -275,9 +277,11 @@ def _evaluate_sums(model: nn.Module, dataset: Dataset, batch_size: int, device: 
         cd = chamfer_distance(out["completion"], gt, reduction="none")
         total += float(cd.sum())
         total_mm2 += float((cd * frame.scale.reshape(-1) ** 2).sum()) * 1e6
+        gt_m = batch["complete"].to(device)
+        total_f5 += float(completion_metrics(frame.invert(out["completion"]), gt_m)["fscore@5mm"].sum())
         n += cd.shape[0]
     model.train(was_training)
-    return total, total_mm2, n
+    return total, total_mm2, total_f5, n
 
 
 @torch.no_grad()
@@ -285,10 +289,16 @@ def evaluate(model: nn.Module, dataset: Dataset, batch_size: int = 32, device: s
              cached: bool = False, *, indices: Sequence[int] | None = None,
              precision: str = "fp32") -> dict[str, float]:
     """Mean ``L_CD2`` over a dataset (or its samples ``indices``), in the network frame (``cd``, unitless: the
-    partial cloud's unit ball) and in mm^2 after mapping back to metres (``cd_mm2``); ``n`` samples."""
+    partial cloud's unit ball), in mm^2 after mapping back to metres (``cd_mm2``), F-Score@5 mm in metres
+    (``fscore@5mm``, :func:`hgac.metrics.completion_metrics`, as ``hgac.evaluate`` reports it); ``n`` samples."""
     idx = range(len(dataset)) if indices is None else indices
-    total, total_mm2, n = _evaluate_sums(model, dataset, batch_size, torch.device(device), cached, idx, precision)
-    return {"cd": total / max(n, 1), "cd_mm2": total_mm2 / max(n, 1), "n": n}
+    sums = _evaluate_sums(model, dataset, batch_size, torch.device(device), cached, idx, precision)
+    return _means(*sums)
+
+
+def _means(total: float, total_mm2: float, total_f5: float, n: float) -> dict[str, float]:
+    n = round(n)
+    return {"cd": total / max(n, 1), "cd_mm2": total_mm2 / max(n, 1), "fscore@5mm": total_f5 / max(n, 1), "n": n}
 
 
 def read_metrics(path: str | Path) -> list[dict[str, Any]]:
@@ -500,9 +510,7 @@ class _Run:
             start = sum(sizes[:self.rank])
             sums = _evaluate_sums(self.model, self.val_data, self.cfg.batch_size, self.device, self.cached,
                                   range(start, start + sizes[self.rank]), self.cfg.precision)
-            total, total_mm2, count = self.ctx.all_reduce_sum(sums)
-            n = round(count)
-            m = {"cd": total / max(n, 1), "cd_mm2": total_mm2 / max(n, 1), "n": n}
+            m = _means(*self.ctx.all_reduce_sum(sums))
         self.val_cd = m["cd"]
         self._log({"kind": "val", "epoch": self.epoch, "step": self.step, **m})
         if self.best_val_cd is None or m["cd"] < self.best_val_cd:

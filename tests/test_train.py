@@ -133,6 +133,15 @@ def test_training_steps_lower_the_loss_and_checkpoint_contents(small_dataset, tm
     assert [r["step"] for r in records if r["kind"] == "train"] == list(range(1, 16))
     vals = [r for r in records if r["kind"] == "val"]
     assert [v["epoch"] for v in vals] == [0, 1, 2, 3, 4] and all(v["n"] == 3 and v["cd_mm2"] > 0 for v in vals)
+    # the validation's metrics are hgac.evaluate's (same samples, same conventions), for the last epoch's model
+    from hgac.evaluate import EvaluateConfig
+    from hgac.evaluate import evaluate as evaluate_checkpoint
+
+    reference = evaluate_checkpoint(EvaluateConfig(data=small_dataset, checkpoint=cfg.out / "last.pt",
+                                                   progress=False))["aggregates"]["overall"]["mean"]
+    # the trainer's float32 network-frame distances vs the evaluator's float64 metres: 4e-4 relative measured
+    assert vals[-1]["cd_mm2"] == pytest.approx(reference["cd_mm2"], rel=2e-3)
+    assert vals[-1]["fscore@5mm"] == pytest.approx(reference["fscore@5mm"], abs=1e-3)
     assert all({"loss", "cd", "contrast", "lr"} <= set(r) for r in records if r["kind"] == "train")
 
     t = payload["training"]
