@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import os
 import sys
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -34,7 +33,15 @@ import numpy as np
 
 from hgac.environment import environment, warn_if_different
 from hgac.io import atomic_write, config_identity, folder_lock
-from sim.parallel import BackendConfig, add_backend_arguments, backend_from_args, preflight, ray_map_shards, shards_of
+from sim.parallel import (
+    BackendConfig,
+    add_backend_arguments,
+    backend_from_args,
+    local_map_unordered,
+    preflight,
+    ray_map_shards,
+    shards_of,
+)
 from sim.physics.settings import PhysicsConfig
 from sim.sensors.noise import DepthNoiseConfig
 from sim.sensors.views import SAMPLER_VERSION, ViewDistribution, ycb_occluder_pool
@@ -307,11 +314,11 @@ def write_sample(path: Path, data: bytes) -> None:
 _WORKER: SampleWriter | None = None
 
 
-def _worker_init(config: GenerateConfig, parent_pid: int) -> None:
-    from sim.parallel import die_with_parent
+def _worker_init(config: GenerateConfig) -> None:
+    """Pool initializer; the pool's workers die with the driver, so no sample is written after it (and its
+    folder lock) is gone."""
     from sim.sensors.render import one_rasteriser_thread_per_worker
 
-    die_with_parent(parent_pid)  # no sample is written after the driver (and its folder lock) is gone
     global _WORKER
     one_rasteriser_thread_per_worker()
     _WORKER = SampleWriter(config)
@@ -479,13 +486,10 @@ def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: 
         finally:
             writer.close()
     else:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch threads
         runs = shards_of(todo, lambda t: t.key, POOL_RUN)  # one object per run: a worker keeps its scene
-        with ctx.Pool(config.workers, initializer=_worker_init, initargs=(config, os.getpid())) as pool:
-            for n in pool.imap_unordered(_worker_write, runs):
-                bar.update(n)
+        for n in local_map_unordered(_worker_write, runs, config.workers, _worker_init, (config,),
+                                     what="sim.generate"):
+            bar.update(n)
     bar.close()
     return [sample_path(config.out, t.key, t.index) for t in tasks]
 

@@ -79,6 +79,45 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
+def _pool_worker_init(parent_pid: int, initializer: Callable[..., None] | None, initargs: tuple) -> None:
+    die_with_parent(parent_pid)
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def local_map_unordered(fn: Callable[[Item], Any], items: Sequence[Item], workers: int,
+                        initializer: Callable[..., None] | None = None, initargs: tuple = (),
+                        what: str = "job") -> Iterator[Any]:
+    """``fn(item)`` for every item in ``workers`` spawned processes on this machine, yielded as they finish.
+
+    Each worker runs ``initializer(*initargs)`` once (build its scene, its model) and exits with this process
+    (:func:`die_with_parent`). Spawned, not forked: no inherited GL contexts or torch thread pools. A worker
+    that dies stops the map with a ``RuntimeError`` naming ``what``; results yielded before stay valid (the
+    callers journal or write them as they come, so the job resumes). ``fn``, ``initializer`` and the items must
+    be picklable (module-level functions).
+    """
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    if not items:
+        return
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(min(workers, len(items)), mp_context=ctx, initializer=_pool_worker_init,
+                             initargs=(os.getpid(), initializer, initargs)) as pool:
+        pending = {pool.submit(fn, item) for item in items}
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    yield f.result()
+        except BrokenProcessPool as exc:
+            for f in pending:
+                f.cancel()
+            raise RuntimeError(f"a {what} worker died ({exc}); what finished is kept: run the same command "
+                               "again to resume") from exc
+
+
 def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``--backend``, ``--address``, ``--shard-size`` and ``--max-retries`` flags (shared by the CLIs)."""
     d = BackendConfig()

@@ -157,21 +157,46 @@ def test_ray_runs_the_same_grasp_trials_as_local_processes(local_ray, ycb_all, t
 
 _ORPHAN_DRIVER = """
 import os, sys, time
-import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor
-from sim.parallel import die_with_parent
+from sim.parallel import local_map_unordered
 
 def busy(folder):
     open(os.path.join(folder, str(os.getpid())), "w").close()
     time.sleep(60)  # a long item (a trial, a run of samples) that a dead driver's worker would finish
 
 if __name__ == "__main__":
-    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
-                             initargs=(os.getpid(),)) as pool:
-        for _ in range(2):
-            pool.submit(busy, sys.argv[1])
-        time.sleep(120)
+    for _ in local_map_unordered(busy, [sys.argv[1]] * 2, 2, what="test"):
+        pass
 """
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def _set_offset(value: int) -> None:
+    global _OFFSET
+    _OFFSET = value
+
+
+_OFFSET = 0
+
+
+def _offset_square(x: int) -> int:
+    if x == 3:
+        os._exit(7)  # a worker that dies (an OOM kill, a segfault in a native library)
+    return x * x + _OFFSET
+
+
+def test_local_pool_returns_every_result_and_names_a_dead_worker():
+    from sim.parallel import local_map_unordered
+
+    assert sorted(local_map_unordered(_square, list(range(7)), 2)) == [x * x for x in range(7)]
+    assert list(local_map_unordered(_square, [], 2)) == []
+    got = []
+    with pytest.raises(RuntimeError, match="a demo worker died.*run the same command again"):
+        for r in local_map_unordered(_offset_square, [1, 2, 3, 4], 2, _set_offset, (100,), what="demo"):
+            got.append(r)
+    assert set(got) <= {101, 104, 116}  # the initializer ran in the workers; results before the death are kept
 
 
 def test_local_pool_workers_die_with_a_killed_driver(tmp_path):

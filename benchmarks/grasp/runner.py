@@ -274,11 +274,9 @@ def check_or_write_identity(config: BenchmarkConfig) -> None:
 _RUNNER: TrialRunner | None = None
 
 
-def _init_worker(config: BenchmarkConfig, parent_pid: int) -> None:
-    from sim.parallel import die_with_parent
+def _init_worker(config: BenchmarkConfig) -> None:
     from sim.sensors.render import one_rasteriser_thread_per_worker
 
-    die_with_parent(parent_pid)  # a killed benchmark leaves no worker behind
     global _RUNNER
     one_rasteriser_thread_per_worker()
     _RUNNER = TrialRunner(config)
@@ -370,25 +368,16 @@ def run_trials_holding_lock(config: BenchmarkConfig,
         finally:
             runner.close()
     elif todo:
-        import multiprocessing as mp
-        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-        from concurrent.futures.process import BrokenProcessPool
+        from sim.parallel import local_map_unordered
 
         _validate_sources(config)  # a bad checkpoint fails here, not as workers that keep dying
-        ctx = mp.get_context("spawn")  # fresh processes: no inherited GL contexts or torch thread pools
-        with ProcessPoolExecutor(min(config.workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(config, os.getpid())) as pool:
-            pending = {pool.submit(_run_one, (k, i, record_motion)) for k, i in todo}
-            try:
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in finished:
-                        consume(*f.result())
-            except BrokenProcessPool as exc:
-                for f in pending:
-                    f.cancel()
-                raise RuntimeError(f"a benchmark worker died ({exc}); finished trials are kept in "
-                                   f"{journal.path}: run the same command again to resume") from exc
+        jobs = [(k, i, record_motion) for k, i in todo]
+        try:
+            for record, trace in local_map_unordered(_run_one, jobs, config.workers, _init_worker, (config,),
+                                                     what="benchmark"):
+                consume(record, trace)
+        except RuntimeError as exc:
+            raise RuntimeError(f"{exc} (finished trials are in {journal.path})") from exc.__cause__
     bar.close()
     return [done[t] for t in wanted]
 
