@@ -1,11 +1,15 @@
-"""Learning curves of ``hgac.train`` runs: validation Chamfer distance (mm^2) and the training loss's CD
-against optimizer steps, one line per run, from each run's ``metrics.jsonl``.
+"""Learning curves of ``hgac.train`` runs, one line per run, from each run's ``metrics.jsonl`` and
+``train_config.json``: validation Chamfer distance (mm^2) and F-Score@5mm, and the training loss's CD, against
+optimizer steps or against training samples seen (``--x samples``: steps x batch size, the axis on which runs
+of other batch sizes cost the same CPU time, since a step's cost is linear in the batch).
 
-    python -m benchmarks.learning_curves RUN [RUN ...] --out curves.png [--labels NAME ...]
+    python -m benchmarks.learning_curves RUN [RUN ...] --out curves.png [--labels NAME ...] [--x steps|samples]
+        [--reference NAME=CD_MM2 ...]
 
-Validation points are the trainer's per-epoch ``val`` records (metres, mm^2); the training curve is the
-per-step CD term of the loss, in the network's normalised frame, averaged over a window of one epoch's steps.
-The best validation point of each run is marked.
+Validation points are the trainer's per-epoch ``val`` records (metres, mm^2; runs made before the trainer
+logged ``fscore@5mm`` leave that panel empty); the training curve is the per-step CD term of the loss, in the
+network's normalised frame, averaged over a window of one epoch's steps. The best validation point of each run
+is marked. ``--reference partial=601`` draws a horizontal line (e.g. the partial cloud's CD on the same split).
 """
 
 from __future__ import annotations
@@ -26,36 +30,54 @@ def read_run(run: Path) -> tuple[list[dict], list[dict]]:
     return [r for r in rows if r.get("kind") == "train"], [r for r in rows if r.get("kind") == "val"]
 
 
-def plot(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
+def batch_size(run: Path) -> int:
+    """The run's batch size, from its ``train_config.json`` (1 when the run has none)."""
+    cfg = Path(run) / "train_config.json"
+    return int(json.loads(cfg.read_text()).get("batch_size", 1)) if cfg.is_file() else 1
+
+
+def plot(runs: list[Path], out: Path, labels: list[str] | None = None, x: str = "steps",
+         references: dict[str, float] | None = None) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if x not in ("steps", "samples"):
+        raise ValueError(f"x must be steps or samples, got {x!r}")
     labels = labels or [Path(r).name for r in runs]
     if len(labels) != len(runs):
         raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
-    fig, (ax_val, ax_train) = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, (ax_val, ax_f, ax_train) = plt.subplots(1, 3, figsize=(15, 4.0))
     for run, label in zip(runs, labels, strict=True):
         train, val = read_run(run)
+        scale = batch_size(run) if x == "samples" else 1
         if val:
-            steps = [v["step"] for v in val]
+            steps = [v["step"] * scale for v in val]
             cds = [v["cd_mm2"] for v in val]
             (line,) = ax_val.plot(steps, cds, marker="o", ms=3, label=label)
             best = int(np.argmin(cds))
             ax_val.plot(steps[best], cds[best], "*", ms=11, color=line.get_color())
+            f5 = [(st, v["fscore@5mm"]) for st, v in zip(steps, val, strict=True) if "fscore@5mm" in v]
+            if f5:
+                ax_f.plot(*zip(*f5, strict=True), marker="o", ms=3, label=label, color=line.get_color())
         if train:
-            steps = np.array([t["step"] for t in train])
+            steps = np.array([t["step"] for t in train]) * scale
             cd = np.array([t["cd"] for t in train])
             per_epoch = max(1, int(np.sum([t["epoch"] == train[0]["epoch"] for t in train])))
             kernel = np.ones(per_epoch) / per_epoch
             if len(cd) >= per_epoch:
                 ax_train.plot(steps[per_epoch - 1:], np.convolve(cd, kernel, mode="valid"), label=label)
-    ax_val.set_xlabel("optimizer step")
+    for name, value in (references or {}).items():
+        ax_val.axhline(value, color="grey", ls="--", lw=1)
+        ax_val.annotate(name, (ax_val.get_xlim()[0], value), fontsize=8, color="grey", va="bottom")
+    xlabel = "optimizer step" if x == "steps" else "training samples seen (steps x batch)"
+    for ax in (ax_val, ax_f, ax_train):
+        ax.set_xlabel(xlabel)
     ax_val.set_ylabel("validation CD (mm$^2$, per epoch; * best)")
     ax_val.set_yscale("log")
     ax_val.legend(fontsize=8)
-    ax_train.set_xlabel("optimizer step")
+    ax_f.set_ylabel("validation F-Score@5mm")
     ax_train.set_ylabel("training CD (network frame), epoch mean")
     ax_train.set_yscale("log")
     fig.tight_layout()
@@ -66,15 +88,24 @@ def plot(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
     return out
 
 
+def _reference(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected NAME=CD_MM2, got {text!r}")
+    return name, float(value)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.learning_curves", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", type=Path, nargs="+", help="hgac.train output folders")
     p.add_argument("--out", type=Path, required=True, help="PNG to write")
     p.add_argument("--labels", nargs="*", default=None, help="one name per run (default: the folder names)")
+    p.add_argument("--x", choices=("steps", "samples"), default="steps", help="x axis")
+    p.add_argument("--reference", type=_reference, nargs="*", default=[], help="NAME=CD_MM2 horizontal lines")
     a = p.parse_args(argv)
     try:
-        print(plot(a.runs, a.out, a.labels))
+        print(plot(a.runs, a.out, a.labels, a.x, dict(a.reference)))
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -422,7 +422,7 @@ def test_a_failed_checkpoint_write_is_an_oserror_naming_the_file(tmp_path, monke
 
 
 def test_learning_curves_plot_reads_metrics_and_names_a_bad_run(tmp_path, capsys):
-    from benchmarks.learning_curves import main
+    from benchmarks.learning_curves import batch_size, main
 
     run = tmp_path / "run"
     run.mkdir()
@@ -431,5 +431,9 @@ def test_learning_curves_plot_reads_metrics_and_names_a_bad_run(tmp_path, capsys
                                    for e in range(3)]
     (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
     assert main([str(run), "--out", str(tmp_path / "c.png")]) == 0 and (tmp_path / "c.png").stat().st_size > 0
+    assert batch_size(run) == 1
+    (run / "train_config.json").write_text(json.dumps({"batch_size": 8}))
+    assert batch_size(run) == 8
+    assert main([str(run), "--out", str(tmp_path / "s.png"), "--x", "samples", "--reference", "partial=601"]) == 0
     assert main([str(tmp_path), "--out", str(tmp_path / "d.png")]) == 2
     assert "no metrics.jsonl" in capsys.readouterr().err
