@@ -13,20 +13,35 @@ Types: ``bool`` becomes ``--flag / --no-flag``; ``tuple[T, ...]`` takes one or m
 ``dict`` takes a JSON object; ``X | None`` is ``X`` whose default may be None; anything else (``Path``, ``int``,
 ``float``, ``str``) is the type applied to the string. Extra argparse settings (``choices``, ``metavar``,
 ``required``) go through :func:`option`.
+
+Exit codes, the same in every command of hgac, sim and benchmarks (:func:`report_error`):
+
+* 0: done;
+* 2: bad input: an argument, a file that is missing, damaged or of another run, a folder that cannot be
+  written (``ValueError``, ``KeyError``, and the ``OSError`` of a path: not found, not a directory, read-only,
+  permission denied);
+* 1: a failure while running: a disk that fills up, a damaged asset cache, a simulation that blows up, a worker
+  that dies, a training run that diverges (``RuntimeError``, ``FloatingPointError``, any other ``OSError``);
+* 130: interrupted (Ctrl-C); what finished is kept and the same command resumes.
+
+Each is one ``error:`` line on stderr naming the file or setting; a bug (any other exception) keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import json
+import sys
 import types
 import typing
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["build_parser", "config_from_args", "config_to_dict", "option", "parsed_fields"]
+__all__ = ["CLI_ERRORS", "EXIT_INPUT", "EXIT_RUNTIME", "build_parser", "config_from_args", "config_to_dict",
+           "exit_code", "option", "parsed_fields", "report_error"]
 
 C = TypeVar("C")
 
@@ -97,3 +112,32 @@ def config_to_dict(config: Any) -> dict[str, Any]:
         v = getattr(config, f.name)
         out[f.name] = str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
     return out
+
+
+EXIT_RUNTIME = 1
+EXIT_INPUT = 2
+#: what a command catches and hands to :func:`report_error`
+CLI_ERRORS = (ValueError, KeyError, OSError, RuntimeError, FloatingPointError)
+_PATH_ERRNOS = {errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.EACCES, errno.EPERM, errno.EROFS,
+                errno.ENAMETOOLONG}
+
+
+def exit_code(exc: BaseException) -> int | None:
+    """The exit code of a command that failed with ``exc`` (module docstring), None for a bug (re-raise it)."""
+    if isinstance(exc, (ValueError, KeyError)):
+        return EXIT_INPUT
+    if isinstance(exc, OSError):
+        return EXIT_INPUT if exc.errno in _PATH_ERRNOS else EXIT_RUNTIME
+    if isinstance(exc, (RuntimeError, FloatingPointError)):  # FloatingPointError: a training run that diverged
+        return EXIT_RUNTIME
+    return None
+
+
+def report_error(exc: BaseException) -> int:
+    """Print ``exc`` as one ``error:`` line on stderr and return its :func:`exit_code`; re-raise a bug."""
+    code = exit_code(exc)
+    if code is None:
+        raise exc
+    message = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+    print(f"error: {message}", file=sys.stderr)
+    return code

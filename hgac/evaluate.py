@@ -38,8 +38,8 @@ import numpy as np
 import torch
 
 import hgac
+from hgac.cli import CLI_ERRORS, option, parsed_fields, report_error
 from hgac.cli import build_parser as build_config_parser
-from hgac.cli import option, parsed_fields
 from hgac.environment import environment
 from hgac.metrics import METRICS, completion_metrics, mean_metrics
 from hgac.precision import PRECISIONS
@@ -405,14 +405,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if (args.checkpoint is None) == (args.model is None):
         parser.error(f"give exactly one of --checkpoint PATH or --model {{{','.join(BASELINES)}}}")
-    from hgac.models.checkpoint import CheckpointError
 
     try:
         config = EvaluateConfig(**parsed_fields(EvaluateConfig, args))
         result = evaluate(config, command=shlex.join(["python", "-m", "hgac.evaluate", *argv]))
-    except (CheckpointError, OSError, ValueError) as exc:  # OSError: missing files, a read-only or full --out
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except CLI_ERRORS as exc:  # CheckpointError is a ValueError; OSError: missing files, a read-only or full --out
+        return report_error(exc)
     print(_describe(result))
     print(format_table(result))
     if config.out is not None:

@@ -42,8 +42,8 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
+from hgac.cli import CLI_ERRORS, option, parsed_fields, report_error
 from hgac.cli import build_parser as build_config_parser
-from hgac.cli import option, parsed_fields
 from hgac.data.ycb_complete import YCBCompleteDataset
 from hgac.environment import environment, warn_if_different
 from hgac.io import atomic_write
@@ -305,9 +305,8 @@ def cli(argv: Sequence[str] | None = None) -> int:
     """``python -m hgac.features``: user errors as one ``error:`` line, exit code 2 (see ``hgac.train.cli``)."""
     try:
         main(argv)
-    except (OSError, ValueError) as exc:  # FeatureCacheError is a ValueError; OSError: --out not writable
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except CLI_ERRORS as exc:  # FeatureCacheError is a ValueError; OSError: --out not writable
+        return report_error(exc)
     return 0
 
 

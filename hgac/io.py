@@ -15,7 +15,7 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 
 def default_file_mode() -> int:
@@ -62,6 +62,46 @@ def write_json_atomic(path: str | Path, obj, **dumps_kwargs) -> None:
     """``json.dumps(obj, indent=1, sort_keys=True)`` (or ``dumps_kwargs``) written atomically to ``path``."""
     with atomic_write(path, "w") as fh:
         fh.write(json.dumps(obj, **({"indent": 1, "sort_keys": True} | dumps_kwargs)))
+
+
+def read_json(path: str | Path, kind: type | None = dict, fix: str = "") -> Any:
+    """The JSON document in ``path``; a damaged or foreign file is a ``ValueError`` that names the file, where
+    it breaks (line, column) and, when given, what to do (``fix``). ``kind``: the type the document must have
+    (a JSON object by default; None accepts any)."""
+    path = Path(path)
+    hint = f"; {fix}" if fix else ""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path} is damaged: not UTF-8 text (byte {exc.start}){hint}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        what = "empty" if not text.strip() else f"not valid JSON at line {exc.lineno}, column {exc.colno} ({exc.msg})"
+        raise ValueError(f"{path} is damaged: {what}{hint}") from None
+    if kind is not None and not isinstance(doc, kind):
+        raise ValueError(f"{path} is damaged: a JSON {type(doc).__name__}, not the expected "
+                         f"{'object' if kind is dict else kind.__name__}{hint}")
+    return doc
+
+
+def read_json_lines(path: str | Path, fix: str = "") -> list[tuple[int, dict]]:
+    """``(line number, object)`` of every non-blank line of a JSON-lines file whose lines are all complete
+    (ending in a newline); a line that is not a JSON object is a ``ValueError`` naming the file and line."""
+    path = Path(path)
+    hint = f"; {fix}" if fix else ""
+    out = []
+    for n, line in enumerate(path.read_bytes().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            doc = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{path}, line {n}, is damaged: not valid JSON ({exc}){hint}") from None
+        if not isinstance(doc, dict):
+            raise ValueError(f"{path}, line {n}, is damaged: a JSON {type(doc).__name__}, not an object{hint}")
+        out.append((n, doc))
+    return out
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:

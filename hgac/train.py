@@ -45,8 +45,8 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from hgac.augment import yaw_augment
+from hgac.cli import CLI_ERRORS, config_to_dict, option, parsed_fields, report_error
 from hgac.cli import build_parser as build_config_parser
-from hgac.cli import config_to_dict, option, parsed_fields
 from hgac.data.ycb_complete import OBJECT_SPLITS, YCBCompleteDataset
 from hgac.distributed import DistContext, global_batch_losses, init_distributed, shard, shard_sizes, wrap_model
 from hgac.environment import warn_if_different
@@ -628,12 +628,12 @@ def main(argv: Sequence[str] | None = None) -> list[RunSummary]:
 
 def cli(argv: Sequence[str] | None = None) -> int:
     """``python -m hgac.train``: a user error (missing data, a run of other settings, a bad cache) is one
-    ``error:`` line and exit code 2, as in ``hgac.evaluate``; a bug still shows its traceback."""
+    ``error:`` line and exit code 2, a failure while running (a full disk, divergence) exit code 1
+    (:func:`hgac.cli.report_error`); a bug still shows its traceback."""
     try:
         main(argv)
-    except (OSError, ValueError) as exc:  # CheckpointError, FeatureCacheError: ValueErrors; OSError: --out not writable
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except CLI_ERRORS as exc:  # CheckpointError, FeatureCacheError: ValueErrors; OSError: --out not writable
+        return report_error(exc)
     except KeyboardInterrupt:
         print("interrupted: the last checkpoint written is kept; add --resume to the same command to go on from "
               "it", file=sys.stderr)

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hgac.cli import CLI_ERRORS, report_error
+
 RESAMPLE_SALT = 7_777_777  # keeps the ceiling's draws apart from any generator stream of the same seed
 
 
@@ -72,12 +74,8 @@ def main(argv=None) -> int:
                                 seed=a.seed, limit=a.limit, frame="world", progress=not a.no_progress)
         result = evaluate(config, command=shlex.join(["python", "-m", "sim.ceiling", *argv]),
                           predictor=resample_predictor(a.seed))
-    except (OSError, ValueError) as exc:  # AssetError is a RuntimeError: below
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    except CLI_ERRORS as exc:
+        return report_error(exc)
     print(format_table(result))
     if a.out is not None:
         print(f"wrote {a.out / 'metrics.json'} and {a.out / 'metrics.md'}")

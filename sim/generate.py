@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hgac.cli import CLI_ERRORS, report_error
 from hgac.environment import environment, warn_if_different
 from hgac.io import atomic_write, config_identity, folder_lock
 from sim.parallel import (
@@ -392,12 +393,12 @@ _ABSENT = object()
 
 def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> None:
     """Write ``dataset.json``, or check that an existing one was made with the same settings and assets."""
-    from hgac.io import write_json_atomic
+    from hgac.io import read_json, write_json_atomic
 
     path = config.out / "dataset.json"
     new = _dataset_header(config, tasks)
     if path.is_file():
-        old = json.loads(path.read_text())
+        old = read_json(path, fix="it describes the samples of this folder: restore it, or use another --out")
         for field_name in ("schema_version", "generator", "catalog"):
             there, now = old.get(field_name), new[field_name]
             if there != now:
@@ -535,19 +536,14 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
 
 
 def main(argv: Iterable[str] | None = None) -> int:
-    from sim.assets import AssetError
-    from sim.physics.scene import SimulationError
-
     try:
         config = parse_args(argv)
-    except KeyError as exc:
-        print(f"error: {exc.args[0]}", file=sys.stderr)
-        return 2
+    except CLI_ERRORS as exc:  # an unknown --objects key
+        return report_error(exc)
     try:
         paths = generate(config)
-    except (AssetError, ValueError, SimulationError, RuntimeError, OSError) as exc:  # OSError: --out not writable
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    except CLI_ERRORS as exc:  # a refused resume, --out not writable, a full disk, a damaged asset
+        return report_error(exc)
     except KeyboardInterrupt:
         print(f"interrupted: the samples already in {config.out} are complete and kept; run the same command "
               "again to go on", file=sys.stderr)

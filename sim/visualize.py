@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hgac.cli import CLI_ERRORS, report_error
+
 
 def _scatter(ax, points: np.ndarray, azimuth_deg: float, elevation_deg: float, limits, title: str,
              color: str) -> None:
@@ -119,9 +121,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     try:
         out = montage(a.data, a.out, a.samples, a.seed, a.checkpoints, a.split)
-    except (OSError, ValueError) as exc:  # CheckpointError is a ValueError
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except CLI_ERRORS as exc:  # CheckpointError is a ValueError
+        return report_error(exc)
     print(out)
     return 0
 

@@ -294,10 +294,10 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     from benchmarks.grasp.__main__ import main
 
     rc = main(["--model", "hgacnet-no-local", "--objects", KEY, "--trials", "1", "--out", str(tmp_path / "x")])
-    assert rc == 1 and "--checkpoint" in capsys.readouterr().err
+    assert rc == 2 and "--checkpoint" in capsys.readouterr().err
     rc = main(["--model", "hgacnet", "--checkpoint", str(tmp_path / "missing.pt"), "--objects", KEY,
                "--out", str(tmp_path / "y")])
-    assert rc == 1 and "does not exist" in capsys.readouterr().err
+    assert rc == 2 and "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         main(["--objects", "not_an_object", "--out", str(tmp_path / "z")])
     assert exc.value.code == 2 and "unknown YCB object 'not_an_object'" in capsys.readouterr().err
@@ -305,7 +305,7 @@ def test_cli_errors_are_clear(tmp_path, capsys):
                       (["--workers", "-3"], "workers must be >= 1")):
         rc = main([*bad, "--objects", KEY, "--out", str(tmp_path / "w")])
         err = capsys.readouterr().err
-        assert rc == 1 and err.startswith("error: ") and says in err, err
+        assert rc == 2 and err.startswith("error: ") and says in err, err
 
 
 def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(tmp_path, capsys):
@@ -318,7 +318,7 @@ def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(t
         rc = main(["--model", label, "--checkpoint", str(shipped), "--objects", KEY, "--trials", "1",
                    "--out", str(out)])
         err = capsys.readouterr().err
-        assert rc == 1 and "holds a 'hgacnet-cpu' model" in err and "--model hgacnet" in err, err
+        assert rc == 2 and "holds a 'hgacnet-cpu' model" in err and "--model hgacnet" in err, err
         assert not out.exists()
     from benchmarks.grasp.sources import check_checkpoint
 
@@ -330,7 +330,7 @@ def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(t
     out = tmp_path / "bad"
     rc = main(["--model", "hgacnet", "--checkpoint", str(truncated), "--objects", KEY, "--trials", "1",
                "--out", str(out)])
-    assert rc == 1 and "cannot read checkpoint" in capsys.readouterr().err
+    assert rc == 2 and "cannot read checkpoint" in capsys.readouterr().err
     assert not (out / "run.json").exists(), "a refused checkpoint must not claim the results folder"
 
 
@@ -412,7 +412,7 @@ def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
     assert prov["best_validation"]["step"] == 4 and prov["steps"] == 6
     assert prov["dataset"]["generator"]["seed"] == 7 and prov["dataset"]["objects"] == ["025_mug"]
     assert "--lr-milestones 0.6 0.85" in prov["train_command"] and "--per-object" not in prov["train_command"]
-    assert ship([str(tmp_path / "nothing"), "--name", "x", "--out", str(tmp_path / "models")]) == 1
+    assert ship([str(tmp_path / "nothing"), "--name", "x", "--out", str(tmp_path / "models")]) == 2
 
 
 def test_compare_joins_runs_of_the_same_trials_and_refuses_others(run_two, tmp_path):

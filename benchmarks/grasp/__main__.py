@@ -27,6 +27,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from benchmarks.grasp.config import PROTOCOLS, BenchmarkConfig, Condition, protocol_settings
+from hgac.cli import CLI_ERRORS, report_error
 
 
 def conditions_for(model: str, planners: str | tuple[str, ...] | list[str]) -> tuple[Condition, ...]:
@@ -185,7 +186,6 @@ def outcomes(record: dict) -> dict[str, tuple]:
 
 
 def main(argv=None) -> int:
-    from sim.assets import AssetError
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "replay":
@@ -198,9 +198,8 @@ def main(argv=None) -> int:
         a = p.parse_args(argv[1:])
         try:
             new, old = replay(a.out, a.trial, a.rrd, a.spawn)
-        except (AssetError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
+        except CLI_ERRORS as exc:
+            return report_error(exc)
         same = outcomes(new) == outcomes(old)
         for label, c in new["conditions"].items():
             print(f"{label}: {c['failure_mode']} (recorded: {old['conditions'][label]['failure_mode']})")
@@ -214,14 +213,12 @@ def main(argv=None) -> int:
         config = config_from_args(a)
     except KeyError as exc:  # an unknown --objects key: the catalog's message lists the known ones
         p.error(exc.args[0])
-    except (AssetError, ValueError, OSError) as exc:  # e.g. --threads 0, --address without --backend ray
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    except CLI_ERRORS as exc:  # e.g. --threads 0, --address without --backend ray
+        return report_error(exc)
     try:
         summary = run(config)
-    except (AssetError, ValueError, RuntimeError, OSError) as exc:  # OSError: a read-only or full --out
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    except CLI_ERRORS as exc:  # a refused resume, a read-only or full --out, a damaged asset
+        return report_error(exc)
     except KeyboardInterrupt:
         print(f"interrupted: the finished trials are kept in {config.out}; run the same command again to go on",
               file=sys.stderr)

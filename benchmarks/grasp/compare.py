@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from benchmarks.grasp.report import gap_text, paired_comparisons, paired_table, plot_success, success_table
+from hgac.cli import CLI_ERRORS, report_error
 
 
 def load(out: Path) -> tuple[dict, dict, dict]:
@@ -109,9 +110,8 @@ def main(argv=None) -> int:
         table = compare(a.runs)
         if a.plot is not None:
             plot_success(merge(a.runs)[0], a.plot)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    except CLI_ERRORS as exc:
+        return report_error(exc)
     print(table)
     if a.out is not None:
         a.out.parent.mkdir(parents=True, exist_ok=True)

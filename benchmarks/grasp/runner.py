@@ -225,16 +225,20 @@ class Journal:
         """Records written so far; a last line cut short by a crash is removed from the file."""
         if not self.path.is_file():
             return {}
+        from hgac.io import read_json_lines
+
         raw = self.path.read_bytes()
         good_end = raw.rfind(b"\n") + 1
-        records = {}
-        for line in raw[:good_end].splitlines():
-            if line.strip():
-                r = json.loads(line)
-                records[(r["object"], int(r["trial"]))] = r
         if good_end != len(raw):
             with open(self.path, "r+b") as fh:
                 fh.truncate(good_end)
+        fix = "move the folder aside (or delete the line) and rerun"
+        records = {}
+        for n, r in read_json_lines(self.path, fix):
+            try:
+                records[(str(r["object"]), int(r["trial"]))] = r
+            except (KeyError, TypeError, ValueError):
+                raise ValueError(f"{self.path}, line {n}, is not a trial record (no object and trial); {fix}") from None
         return records
 
     def append(self, record: dict) -> None:
@@ -253,12 +257,12 @@ def check_or_write_identity(config: BenchmarkConfig) -> None:
     docs/portability.md says they are bitwise equal.
     """
     from hgac.environment import environment, warn_if_different
-    from hgac.io import atomic_write
+    from hgac.io import atomic_write, read_json
 
     path = config.out / "run.json"
     ident = config.identity()
     if path.is_file():
-        old = json.loads(path.read_text())
+        old = read_json(path, fix="it names the run this folder holds: restore it, or use another --out")
         warn_if_different(f"the run in {config.out}", old.pop("environment", None))
         if old != ident:
             diff = sorted(k for k in set(old) | set(ident) if old.get(k) != ident.get(k))

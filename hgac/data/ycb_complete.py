@@ -11,7 +11,6 @@ OpenCV camera frame of the sample's view instead.
 
 from __future__ import annotations
 
-import json
 import zipfile
 import zlib
 from collections.abc import Callable, Sequence
@@ -20,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+
+from hgac.io import read_json
 
 SCHEMA_VERSION = 1
 REQUIRED_KEYS = (
@@ -90,7 +91,7 @@ class YCBCompleteDataset(Dataset):
         if not header.is_file():
             raise FileNotFoundError(f"{self.root} is not a dataset made by `python -m sim.generate` "
                                     f"(no {header.name})")
-        self.info = json.loads(header.read_text())
+        self.info = read_json(header, fix="regenerate the dataset with python -m sim.generate, or restore the file")
         if self.info.get("schema_version") != SCHEMA_VERSION:
             raise ValueError(f"{header}: schema version {self.info.get('schema_version')}, "
                              f"this reader understands {SCHEMA_VERSION}")

@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if not (a.run / "best.pt").is_file():
         print(f"error: {a.run} has no best.pt", file=sys.stderr)
-        return 1
+        return 2
     prov = provenance(a.run, a.name, a.evaluation)
     a.out.mkdir(parents=True, exist_ok=True)
     with atomic_write(a.out / f"{a.name}.pt") as fh, open(a.run / "best.pt", "rb") as src:

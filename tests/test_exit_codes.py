@@ -1,0 +1,79 @@
+"""The exit-code rule of every command (hgac.cli): 2 for bad input, 1 for a failure while running, one
+``error:`` line naming what was wrong, and damaged bookkeeping files named with their line."""
+
+from __future__ import annotations
+
+import errno
+import json
+
+import pytest
+
+from hgac.cli import EXIT_INPUT, EXIT_RUNTIME, exit_code, report_error
+from hgac.io import read_json, read_json_lines
+
+
+@pytest.mark.parametrize("exc, code", [
+    (ValueError("bad"), EXIT_INPUT), (KeyError("unknown YCB object 'x'"), EXIT_INPUT),
+    (FileNotFoundError(errno.ENOENT, "No such file"), EXIT_INPUT),
+    (PermissionError(errno.EACCES, "Permission denied"), EXIT_INPUT),
+    (OSError(errno.EROFS, "Read-only file system"), EXIT_INPUT),
+    (NotADirectoryError(errno.ENOTDIR, "Not a directory"), EXIT_INPUT),
+    (OSError(errno.ENOSPC, "No space left on device"), EXIT_RUNTIME),
+    (RuntimeError("a worker died"), EXIT_RUNTIME), (FloatingPointError("diverged"), EXIT_RUNTIME), (TypeError("bug"), None),
+])
+def test_exit_codes_follow_the_rule(exc, code):
+    assert exit_code(exc) == code
+
+
+def test_report_error_prints_one_line_and_reraises_a_bug(capsys):
+    assert report_error(KeyError("unknown YCB object 'x'")) == EXIT_INPUT
+    assert capsys.readouterr().err == "error: unknown YCB object 'x'\n"  # not KeyError's quoted repr
+    with pytest.raises(TypeError, match="bug"):
+        report_error(TypeError("bug"))
+
+
+@pytest.mark.parametrize("content, says", [
+    (b"", "is damaged: empty"), (b'{"a": ', "not valid JSON at line 1, column 7"), (b"\xff\xfe", "not UTF-8"),
+    (b"[1, 2]", "a JSON list, not the expected object"),
+])
+def test_a_damaged_json_file_is_named(tmp_path, content, says):
+    path = tmp_path / "run.json"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=f"{path}.*{says}.*restore it"):
+        read_json(path, fix="restore it")
+    path.write_text('{"ok": 1}')
+    assert read_json(path) == {"ok": 1}
+
+
+def test_a_damaged_json_line_is_named_with_its_number(tmp_path):
+    path = tmp_path / "trials.jsonl"
+    path.write_text('{"object": "a", "trial": 0}\n\n{"object": \n')
+    with pytest.raises(ValueError, match=r"trials.jsonl, line 3, is damaged"):
+        read_json_lines(path)
+    path.write_text('{"object": "a", "trial": 0}\n[1]\n')
+    with pytest.raises(ValueError, match=r"line 2, is damaged: a JSON list"):
+        read_json_lines(path)
+    path.write_text('{"object": "a", "trial": 0}\n\n{"b": 1}\n')
+    assert read_json_lines(path) == [(1, {"object": "a", "trial": 0}), (3, {"b": 1})]
+
+
+def test_the_benchmark_journal_names_a_line_that_is_not_a_trial(tmp_path):
+    from benchmarks.grasp.runner import Journal
+
+    j = Journal(tmp_path / "trials.jsonl")
+    j.append({"object": "025_mug", "trial": 0, "status": "ok"})
+    with open(j.path, "a") as fh:
+        fh.write(json.dumps({"status": "ok"}) + "\n" + '{"object": "025_mug", "tri')  # and a cut last line
+    with pytest.raises(ValueError, match=r"trials.jsonl, line 2, is not a trial record"):
+        j.load()
+    j.path.write_text(json.dumps({"object": "025_mug", "trial": 0}) + "\n" + '{"object": "025_mug", "tri')
+    assert list(j.load()) == [("025_mug", 0)]  # a line cut by a crash is dropped, as before
+    assert j.path.read_text().count("\n") == 1
+
+
+def test_a_damaged_dataset_header_is_named(tmp_path):
+    from hgac.data import YCBCompleteDataset
+
+    (tmp_path / "dataset.json").write_text('{"schema_version": 1, "objects": [')
+    with pytest.raises(ValueError, match=r"dataset.json is damaged: not valid JSON .*sim.generate"):
+        YCBCompleteDataset(tmp_path)
