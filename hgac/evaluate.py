@@ -250,6 +250,7 @@ def evaluate(config: EvaluateConfig, command: str | None = None,
     from torch.utils.data import DataLoader, Subset
 
     from hgac.data import YCBCompleteDataset
+    from hgac.data.ycb_complete import check_sample_file
 
     started = time.time()
     if config.device.startswith("cuda") and not torch.cuda.is_available():
@@ -273,6 +274,8 @@ def evaluate(config: EvaluateConfig, command: str | None = None,
     if len(dataset) == 0:
         raise ValueError(f"no {config.split} samples in {config.data} for objects {', '.join(dataset.objects)}")
     source = dataset if config.limit is None else Subset(dataset, range(min(config.limit, len(dataset))))
+    for f in dataset.files[: len(source)]:  # a damaged sample is named before anything is computed
+        check_sample_file(f)
     loader = DataLoader(source, batch_size=config.batch_size, shuffle=False, num_workers=config.num_workers,
                         collate_fn=_collate)
     rows: list[dict[str, Any]] = []

@@ -366,6 +366,10 @@ class _Run:
                                           frame=cfg.frame)
         if len(self.train_set) == 0:
             raise ValueError(f"no training samples for {name} in {cfg.data}")
+        # every sample read before step 1: a damaged one is named now, not an epoch later at its first use
+        show = cfg.progress and self.rank == 0
+        self.train_set.check(progress=show)
+        self.val_set.check(progress=show)
         self.data_fingerprint = data_fingerprint(self.train_set)
         self.cached = cfg.image_features is not None
         # the seed fixes every initial weight (a random frozen Swin's too, CPU-independently)
@@ -517,6 +521,9 @@ class _Run:
             self.best_val_cd, self.best_epoch = m["cd"], self.epoch
 
     def _end_epoch(self) -> None:
+        # the epoch's weights are kept before validation reads the test split: a failure there resumes from here
+        # (batch_in_epoch = all batches, so the resumed run validates this epoch, as a straight run does)
+        self._save(LAST)
         self._validate()
         improved = self.best_epoch == self.epoch and self.val_cd is not None
         self.epoch, self.batch_in_epoch = self.epoch + 1, 0

@@ -19,7 +19,8 @@ from hgac.io import read_json, read_json_lines
     (OSError(errno.EROFS, "Read-only file system"), EXIT_INPUT),
     (NotADirectoryError(errno.ENOTDIR, "Not a directory"), EXIT_INPUT),
     (OSError(errno.ENOSPC, "No space left on device"), EXIT_RUNTIME),
-    (RuntimeError("a worker died"), EXIT_RUNTIME), (FloatingPointError("diverged"), EXIT_RUNTIME), (TypeError("bug"), None),
+    (RuntimeError("a worker died"), EXIT_RUNTIME), (FloatingPointError("diverged"), EXIT_RUNTIME),
+    (TypeError("bug"), None),
 ])
 def test_exit_codes_follow_the_rule(exc, code):
     assert exit_code(exc) == code

@@ -196,6 +196,37 @@ def test_a_damaged_sample_is_named_in_a_clear_error(reference, tmp_path):
         load_sample(nan_path)
 
 
+def test_the_up_front_check_names_every_kind_of_damage(reference, tmp_path):
+    from hgac.data.ycb_complete import check_sample_file
+
+    good = sample_path(reference, OBJECTS[0], 0)
+    check_sample_file(good)  # a generated sample passes
+    data, sample = good.read_bytes(), load_sample(good)
+
+    def variant(name: str, **changes) -> Path:
+        path = tmp_path / f"{name}.npz"
+        np.savez_compressed(path, **{k: v for k, v in {**sample, **changes}.items() if v is not None})
+        return path
+
+    cases = {
+        "truncated": (data[: len(data) // 2], "cannot read dataset sample"),
+        "empty": (b"", "cannot read dataset sample"),
+        "random bytes": (bytes(range(256)) * 40, "cannot read dataset sample"),
+        "no complete": (variant("no_complete", complete=None), "lacks complete"),
+        "nan": (variant("nan", partial=np.full_like(sample["partial"], np.nan)), "partial contains NaN"),
+        "flat": (variant("flat", complete=sample["complete"][:, :2].copy()), r"complete has shape \(2048, 2\)"),
+        "float image": (variant("float_rgb", rgb=sample["rgb"].astype(np.float32)), "rgb has shape .* kind 'u'"),
+        "unique": (variant("unique", partial_unique=np.int32(5000)), "partial_unique 5000 is not within"),
+    }
+    for name, (content, says) in cases.items():
+        path = content if isinstance(content, Path) else tmp_path / f"{name.replace(' ', '_')}.npz"
+        if not isinstance(content, Path):
+            path.write_bytes(content)
+        with pytest.raises(ValueError, match=rf"dataset sample {re.escape(str(path))}.*") as exc:
+            check_sample_file(path)
+        assert re.search(says, str(exc.value)), (name, str(exc.value))
+
+
 def test_montage_draws_the_rows_asked_for_and_refuses_bad_input(reference, tmp_path, capsys):
     from PIL import Image
 

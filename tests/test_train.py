@@ -296,6 +296,18 @@ def test_resume_refuses_other_config_data_or_settings(small_dataset, tmp_path):
     assert s.step == 3
 
 
+def test_a_damaged_test_sample_stops_training_before_step_one(small_dataset, tmp_path):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(small_dataset, data)
+    victim = sorted((data / "samples" / "061_foam_brick").glob("*.npz"))[4]  # index 4: a test sample
+    victim.write_bytes(victim.read_bytes()[:2000])
+    with pytest.raises(ValueError, match=rf"cannot read dataset sample .*{victim.name}"):
+        train(config(data, tmp_path / "run"))
+    assert not (tmp_path / "run" / "last.pt").exists() and not (tmp_path / "run" / "metrics.jsonl").exists()
+
+
 def test_yaw_augmentation_changes_the_run_and_resumes_exactly(small_dataset, tmp_path):
     n = 5  # 3 steps per epoch: the stop at step 2 is mid-epoch 0, the run goes on into epoch 1 (new angles)
     straight = config(small_dataset, tmp_path / "straight", max_steps=n, yaw_augmentation=True)

@@ -52,6 +52,61 @@ def load_sample(path: str | Path) -> dict[str, np.ndarray]:
     return sample
 
 
+# what every sample must hold, as (shape with None for any length, dtype kind): checked before training
+_SCHEMA: dict[str, tuple[tuple[int | None, ...], str]] = {
+    "rgb": ((None, None, 3), "u"), "partial": ((None, 3), "f"), "complete": ((None, 3), "f"),
+    "partial_unique": ((), "i"), "occlusion_ratio": ((), "f"), "K_rgb": ((3, 3), "f"),
+    "T_world_camera": ((4, 4), "f"), "T_world_object": ((4, 4), "f"), "object_key": ((), "U"),
+    "class_index": ((), "i"), "sample_index": ((), "i"), "split": ((), "U"), "object_split": ((), "U"),
+}
+
+
+def _member_header(z: zipfile.ZipFile, key: str) -> tuple[tuple[int, ...], np.dtype]:
+    with z.open(f"{key}.npy") as fh:  # only the start of the member is decompressed
+        major, _ = np.lib.format.read_magic(fh)
+        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read(fh)
+    return shape, dtype
+
+
+def check_sample_file(path: str | Path) -> None:
+    """Check one sample file without loading its image: every key of the format is there with its shape and
+    dtype (``docs/dataset.md``), and the two clouds are finite with ``partial_unique`` within ``partial``.
+
+    Raises ``ValueError`` naming the file and what is wrong. Reads the clouds (48 kB) and the other members'
+    headers only.
+    """
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            members = {n.removesuffix(".npy") for n in z.namelist()}
+            missing = [k for k in REQUIRED_KEYS if k not in members]
+            if missing:
+                raise ValueError(f"lacks {', '.join(missing)}")
+            for key, (want, kind) in _SCHEMA.items():
+                shape, dtype = _member_header(z, key)
+                if dtype.kind != kind or len(shape) != len(want) or any(
+                        w is not None and w != h for w, h in zip(want, shape, strict=True)):
+                    raise ValueError(f"{key} has shape {shape} and dtype {dtype}, the format says "
+                                     f"{tuple('N' if w is None else w for w in want)} of kind {kind!r}")
+            clouds = {}
+            for key in ("partial", "complete"):
+                with z.open(f"{key}.npy") as fh:
+                    clouds[key] = np.lib.format.read_array(fh, allow_pickle=False)
+                if not np.isfinite(clouds[key]).all():
+                    raise ValueError(f"{key} contains NaN or inf")
+                if len(clouds[key]) == 0:
+                    raise ValueError(f"{key} is empty")
+            with z.open("partial_unique.npy") as fh:
+                unique = int(np.lib.format.read_array(fh, allow_pickle=False))
+            if not 1 <= unique <= len(clouds["partial"]):
+                raise ValueError(f"partial_unique {unique} is not within the {len(clouds['partial'])} partial points")
+    except ValueError as exc:
+        raise ValueError(f"dataset sample {path}: {exc}") from None
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # truncated, empty, not a zip
+        raise ValueError(f"cannot read dataset sample {path}: {exc}") from exc
+
+
 def _to_frame(points: np.ndarray, T_world_camera: np.ndarray, frame: str) -> np.ndarray:
     if frame == "world":
         return points
@@ -115,6 +170,15 @@ class YCBCompleteDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.files)
+
+    def check(self, progress: bool = False) -> None:
+        """:func:`check_sample_file` on every sample: a damaged one is named before any work starts (0.6 of the
+        time of reading the samples in full; ``python -m benchmarks.dataset_check`` measures it)."""
+        from tqdm import tqdm
+
+        for f in tqdm(self.files, desc=f"checking {self.split} samples", unit="sample", disable=not progress,
+                      leave=False):
+            check_sample_file(f)
 
     def __getitem__(self, i: int) -> dict:
         s = load_sample(self.files[i])
