@@ -22,6 +22,11 @@ import torch
 from torch import Tensor
 
 
+#: smallest largest-distance-from-the-centroid a cloud may have (its units: metres): 1 um, far below any object
+#: and still ~100 float32 steps of a coordinate of 1 m, so the normalised cloud keeps its shape
+MIN_EXTENT = 1e-6
+
+
 @dataclass(frozen=True)
 class Similarity:
     """Per-cloud translation + isotropic scale: ``normalised = (points - center) / scale``.
@@ -59,7 +64,13 @@ def _frame(points: Tensor, name: str, n_valid: Tensor | None = None) -> Similari
         mask = (torch.arange(points.shape[1], device=points.device)[None, :] < n_valid[:, None]).to(points.dtype)
         center = (points * mask[..., None]).sum(dim=1, keepdim=True) / mask.sum(dim=1)[:, None, None]
         scale = ((points - center).norm(dim=-1) * mask).amax(dim=1)
-    return Similarity(center, scale.clamp_min(1e-9)[:, None, None])
+    tiny = scale < MIN_EXTENT
+    if bool(tiny.any()):
+        which = torch.nonzero(tiny).reshape(-1).tolist()
+        raise ValueError(f"{name} cloud(s) {which[:8]} span less than {MIN_EXTENT:g} (largest distance from the "
+                         f"centroid: {float(scale[tiny].max()):.3g}): the points (nearly) coincide, so there is no "
+                         "scale to normalise by; clouds are in metres")
+    return Similarity(center, scale[:, None, None])
 
 
 def partial_frame(partial: Tensor, n_valid: Tensor | None = None) -> Similarity:

@@ -37,3 +37,20 @@ def test_reference_frame_puts_the_complete_cloud_in_the_unit_ball_and_rejects_ba
         reference_frame(torch.full((1, 4, 3), float("nan")))
     with pytest.raises(ValueError, match=r"\[B, N, 3\]"):
         partial_frame(torch.zeros(4, 3))
+
+
+def test_a_cloud_without_extent_is_refused_instead_of_mis_scaled():
+    from hgac.normalize import MIN_EXTENT, partial_frame, reference_frame
+
+    g = torch.Generator().manual_seed(0)
+    cloud = torch.randn(3, 50, 3, generator=g) * 0.05 + 0.4
+    cloud[1] = cloud[1, :1] + torch.randn(50, 3, generator=g) * 1e-9  # a 1 nm blob
+    with pytest.raises(ValueError, match=r"partial cloud\(s\) \[1\] span less than 1e-06"):
+        partial_frame(cloud)
+    with pytest.raises(ValueError, match=r"complete cloud\(s\) \[1\]"):
+        reference_frame(cloud)
+    small = cloud[[0]] * 1e-4  # a ~10 um object: tiny, but it has a scale, and keeps it
+    f = partial_frame(small)
+    assert float(f.scale) > MIN_EXTENT
+    assert torch.allclose(f.invert(f.apply(small)), small, rtol=0, atol=1e-9)
+    assert float(f.apply(small).norm(dim=-1).amax()) == pytest.approx(1.0, abs=1e-5)
