@@ -194,7 +194,7 @@ def test_a_damaged_install_is_caught_naming_the_file_and_repaired_by_install(tmp
     for name in meta["files_sha256"]:
         good = (folder / name).read_bytes()
         (folder / name).write_bytes(good[: len(good) // 2])
-        with pytest.raises(AssetError, match=rf"{BOX.key}.*damaged.*{name}.*install --force"):
+        with pytest.raises(AssetError, match=rf"{BOX.key}.*damaged.*{name}.*install .*--force"):
             verify_installed(BOX.key)
         (folder / name).write_bytes(good)
     verify_installed(BOX.key)
@@ -230,3 +230,29 @@ def test_list_and_load_name_a_damaged_catalog_object(tmp_path, monkeypatch, caps
     assert "DAMAGED" in line and "visual.obj" in line
     with pytest.raises(AssetError, match=r"061_foam_brick.*damaged.*visual.obj"):
         load_object("061_foam_brick")
+
+
+@pytest.mark.ycb
+def test_verify_command_names_damaged_and_missing_objects_and_the_repair(tmp_path, monkeypatch, capsys):
+    import json
+    import shutil
+
+    from sim.assets.cache import ycb_install_dir
+
+    real = ycb_install_dir() / "061_foam_brick"
+    if "files_sha256" not in json.loads((real / "meta.json").read_text()):
+        pytest.skip("the installed foam brick predates recorded hashes: run `python -m sim.assets install`")
+    monkeypatch.setenv("HGAC_CACHE_DIR", str(tmp_path / "cache"))
+    copy = ycb_install_dir() / "061_foam_brick"
+    shutil.copytree(real, copy)
+    assert assets_main(["verify", "--objects", "061_foam_brick"]) == 0
+    assert "061_foam_brick             ok" in capsys.readouterr().out
+    raw = bytearray((copy / "collision.npz").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF  # one flipped byte
+    (copy / "collision.npz").write_bytes(bytes(raw))
+    assert assets_main(["verify", "--objects", "061_foam_brick", "025_mug"]) == 1
+    out, err = capsys.readouterr()
+    assert "DAMAGED" in out and "collision.npz" in out and "025_mug                    missing" in out
+    assert "0 of 2 objects intact" in out
+    assert "install --from DIR --objects 061_foam_brick 025_mug --force" in err
+    assert assets_main(["verify", "--objects", "not_an_object"]) == 2

@@ -238,12 +238,13 @@ def verify_installed(key: str, install_root: Path | None = None) -> dict:
     for name in INSTALLED_FILES:
         path = folder / name
         if not path.is_file():
-            raise AssetError(f"installed object {key!r} is incomplete: {path} is missing; re-run "
-                             "`python -m sim.assets install --force`")
+            raise AssetError(f"installed object {key!r} is incomplete: {path} is missing; repair it with "
+                             f"`python -m sim.assets install --from DIR --objects {key} --force`")
         if name in recorded and sha256_file_cached(path) != recorded[name]:
             raise AssetError(f"installed object {key!r} is damaged: {path} is not the file its import wrote "
-                             f"(sha256 {sha256_file_cached(path)[:16]}..., recorded {recorded[name][:16]}...); re-run "
-                             "`python -m sim.assets install --force`")
+                             f"(sha256 {sha256_file_cached(path)[:16]}..., recorded {recorded[name][:16]}...); repair "
+                             f"it with `python -m sim.assets install --from DIR --objects {key} --force` "
+                             "(`python -m sim.assets verify` checks the others)")
     return meta
 
 
