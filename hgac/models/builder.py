@@ -49,21 +49,8 @@ def model_config_for(name: str, overrides: dict[str, Any] | None = None,
 
 def build_model(name_or_config: str | HGACNetConfig | dict[str, Any], seed: int | None = None, *,
                 portable_image_init: bool = True, **overrides: Any) -> nn.Module:
-    """Build the model of a named config (see :func:`list_models`) or of a config / config dict.
-
-    Args:
-        name_or_config: registered name, :class:`HGACNetConfig`, or ``config.to_dict()`` output.
-        seed: if given, the weights are initialised from ``torch.manual_seed(seed)`` inside a forked RNG
-            state, so the global RNG is left untouched and equal seeds give equal weights on one machine. A
-            frozen random image encoder gets CPU-independent weights from the same seed
-            (:mod:`hgac.models.portable_init`): equal on every machine, so checkpoints can store the seed.
-        portable_image_init: False rebuilds a frozen random encoder from torch's RNG instead, as hgac 0.1
-            checkpoints (recipe kind ``"seed"``) were made; those weights depend on the CPU's instruction set.
-        **overrides: config fields to change, e.g. ``fusion="channels"``, ``use_image=False``.
-
-    Returns: an :class:`~hgac.models.hgacnet.HGACNet` or :class:`~hgac.models.xmfnet.XMFNet` in train mode
-    (``model.config`` is the resolved config).
-    """
+    """A freshly initialised model of a named config or a config / config dict, in train mode: what
+    :func:`hgac.models.create_model` returns without ``pretrained`` (its docstring has the arguments)."""
     config = resolve_config(name_or_config, **overrides)
     cls = _ARCH_CLASSES[config.arch]
     if seed is None:
