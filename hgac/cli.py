@@ -126,6 +126,8 @@ def exit_code(exc: BaseException) -> int | None:
     """The exit code of a command that failed with ``exc`` (module docstring), None for a bug (re-raise it)."""
     if isinstance(exc, (ValueError, KeyError)):
         return EXIT_INPUT
+    if isinstance(exc, (FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError, PermissionError)):
+        return EXIT_INPUT  # also when raised with a message only (no errno)
     if isinstance(exc, OSError):
         return EXIT_INPUT if exc.errno in _PATH_ERRNOS else EXIT_RUNTIME
     if isinstance(exc, (RuntimeError, FloatingPointError)):  # FloatingPointError: a training run that diverged

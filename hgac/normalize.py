@@ -21,7 +21,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-
 #: smallest largest-distance-from-the-centroid a cloud may have (its units: metres): 1 um, far below any object
 #: and still ~100 float32 steps of a coordinate of 1 m, so the normalised cloud keeps its shape
 MIN_EXTENT = 1e-6

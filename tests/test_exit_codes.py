@@ -14,7 +14,7 @@ from hgac.io import read_json, read_json_lines
 
 @pytest.mark.parametrize("exc, code", [
     (ValueError("bad"), EXIT_INPUT), (KeyError("unknown YCB object 'x'"), EXIT_INPUT),
-    (FileNotFoundError(errno.ENOENT, "No such file"), EXIT_INPUT),
+    (FileNotFoundError(errno.ENOENT, "No such file"), EXIT_INPUT), (FileNotFoundError("no dataset.json"), EXIT_INPUT),
     (PermissionError(errno.EACCES, "Permission denied"), EXIT_INPUT),
     (OSError(errno.EROFS, "Read-only file system"), EXIT_INPUT),
     (NotADirectoryError(errno.ENOTDIR, "Not a directory"), EXIT_INPUT),

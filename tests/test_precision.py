@@ -17,7 +17,8 @@ from hgac.models import create_model
 from hgac.models.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from hgac.ops import chamfer_distance
 from hgac.precision import autocast, check_precision, outputs_to_float32
-from hgac.train import TrainConfig, _forward, config_from_args, read_metrics, train
+from hgac.train import TrainConfig, config_from_args, read_metrics, train
+from hgac.train.loop import _forward
 
 pytestmark = pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA is not available")
