@@ -26,14 +26,18 @@ import io
 import json
 import sys
 from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from hgac.cli import CLI_ERRORS, report_error
 from hgac.environment import environment, warn_if_different
-from hgac.io import atomic_write, config_identity, folder_lock
+from hgac.io import atomic_write, config_identity, folder_lock, read_json, sha256_file, sha256_parts, write_json_atomic
+from sim.assets import installed_meta, load_catalog, require_installed, ycb_install_dir
+from sim.geometry.camera import object_crop
 from sim.parallel import (
     BackendConfig,
     add_backend_arguments,
@@ -43,9 +47,12 @@ from sim.parallel import (
     ray_map_shards,
     shards_of,
 )
+from sim.physics.scene import Scene, SceneConfig, SimulationError
 from sim.physics.settings import PhysicsConfig
 from sim.sensors.noise import DepthNoiseConfig
-from sim.sensors.views import SAMPLER_VERSION, ViewDistribution, ycb_occluder_pool
+from sim.sensors.observe import complete_cloud, resample_to
+from sim.sensors.render import RenderConfig, SceneRenderer, one_rasteriser_thread_per_worker
+from sim.sensors.views import SAMPLER_VERSION, ViewDistribution, sample_view, ycb_occluder_pool
 
 POOL_RUN = 8
 """Samples per task of the local process pool (one object's, in index order): long enough for the
@@ -151,9 +158,6 @@ class SampleWriter:
 
     def scene_for(self, task: SampleTask):
         """The scene and renderer of ``task``'s object (built on first use, reused after)."""
-        from sim.physics.scene import Scene, SceneConfig
-        from sim.sensors.render import RenderConfig, SceneRenderer
-
         if self._key != task.key:
             self.close()
             c = self.config
@@ -176,9 +180,6 @@ class SampleWriter:
 
     def observe(self, task: SampleTask) -> _Observed:
         """The part of a sample that needs the scene: drop, settle, view search, observation."""
-        from sim.physics.scene import SimulationError
-        from sim.sensors.views import sample_view
-
         c = self.config
         scene, renderer = self.scene_for(task)
         rng = np.random.default_rng([c.seed, task.class_index, task.index])
@@ -194,10 +195,6 @@ class SampleWriter:
     def finish(self, observed: _Observed) -> dict[str, np.ndarray]:
         """The rest of a sample, from what :meth:`observe` kept: it reads no scene state (only the target's
         mesh), so it may run while the scene already sets up the next sample."""
-        from sim.assets import load_catalog
-        from sim.geometry.camera import object_crop
-        from sim.sensors.observe import complete_cloud, resample_to
-
         c = self.config
         task, view, rng, pos, quat = observed.task, observed.view, observed.rng, observed.pos, observed.quat
         obs = view.observation
@@ -251,8 +248,6 @@ class SampleWriter:
         and the second half reads no scene state. Settling and rendering release the GIL, which is what the
         overlap runs in. A failing sample raises after the samples before it have been yielded.
         """
-        from concurrent.futures import ThreadPoolExecutor
-
         with ThreadPoolExecutor(1, thread_name_prefix="sample-finish") as pool:
             pending = None
             for task in tasks:
@@ -318,8 +313,6 @@ _WORKER: SampleWriter | None = None
 def _worker_init(config: GenerateConfig) -> None:
     """Pool initializer; the pool's workers die with the driver, so no sample is written after it (and its
     folder lock) is gone."""
-    from sim.sensors.render import one_rasteriser_thread_per_worker
-
     global _WORKER
     one_rasteriser_thread_per_worker()
     _WORKER = SampleWriter(config)
@@ -334,8 +327,6 @@ def _worker_write(tasks: list[SampleTask]) -> int:
 def _encode_shard(config: GenerateConfig, tasks: list[SampleTask]) -> list[tuple[str, int, bytes]]:
     """Ray task: the encoded samples of one shard (one object). The writer (and its compiled scene) is
     kept between tasks that the same worker process runs for the same config."""
-    from sim.sensors.render import one_rasteriser_thread_per_worker
-
     global _WORKER
     if _WORKER is None or _WORKER.config != config:
         if _WORKER is not None:
@@ -347,9 +338,6 @@ def _encode_shard(config: GenerateConfig, tasks: list[SampleTask]) -> list[tuple
 
 def asset_fingerprint(key: str) -> str:
     """Hash of what an installed object contributes to samples: source mesh, mass properties, hulls."""
-    from hgac.io import sha256_file, sha256_parts
-    from sim.assets import installed_meta, ycb_install_dir
-
     meta = installed_meta(key) or {}
     hulls = ycb_install_dir() / key / "collision.npz"
     return sha256_parts(json.dumps([meta.get("source_sha256"), meta.get("mass_kg"), meta.get("com_m"),
@@ -358,7 +346,6 @@ def asset_fingerprint(key: str) -> str:
 
 def _dataset_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> dict:
     from hgac.data.ycb_complete import SCHEMA_VERSION  # here, not at the top: workers need no torch
-    from sim.assets import load_catalog
 
     catalog = load_catalog()
     objects = []
@@ -393,8 +380,6 @@ _ABSENT = object()
 
 def _check_or_write_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> None:
     """Write ``dataset.json``, or check that an existing one was made with the same settings and assets."""
-    from hgac.io import read_json, write_json_atomic
-
     path = config.out / "dataset.json"
     new = _dataset_header(config, tasks)
     if path.is_file():
@@ -439,8 +424,6 @@ def remove_stale_temporaries(out: Path) -> int:
 
 
 def plan_tasks(config: GenerateConfig) -> list[SampleTask]:
-    from sim.assets import load_catalog
-
     catalog = load_catalog()
     keys = catalog.keys
     tasks = []
@@ -456,8 +439,6 @@ def generate(config: GenerateConfig, progress: bool = True) -> list[Path]:
 
     Holds an exclusive lock on ``out/.lock`` while it runs: two runs cannot share a folder.
     """
-    from sim.assets import require_installed
-
     tasks = plan_tasks(config)
     require_installed(sorted({t.key for t in tasks} | {k for t in tasks for k in t.occluders}))
     with folder_lock(config.out, f"another sim.generate run is writing to {config.out}"):
@@ -465,8 +446,6 @@ def generate(config: GenerateConfig, progress: bool = True) -> list[Path]:
 
 
 def _generate_locked(config: GenerateConfig, tasks: list[SampleTask], progress: bool) -> list[Path]:
-    from tqdm import tqdm
-
     preflight(config.backend)  # before the header: a wrong --address leaves nothing behind
     _check_or_write_header(config, tasks)
     remove_stale_temporaries(config.out)
@@ -520,7 +499,6 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
     p.add_argument("--search-downscale", type=int, default=d.view.search_downscale,
                    help="occluder placements are estimated at 1/N resolution first (1: always full resolution)")
     a = p.parse_args(None if argv is None else list(argv))
-    from sim.assets import load_catalog
 
     objects = tuple(load_catalog().get(k).key for k in a.objects)
     try:

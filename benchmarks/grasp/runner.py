@@ -16,12 +16,22 @@ import os
 import time
 import traceback
 from collections.abc import Callable
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from benchmarks.grasp.config import BenchmarkConfig, Condition
+from hgac.environment import environment, warn_if_different
+from hgac.io import atomic_write, folder_lock, read_json, read_json_lines
+from sim.assets import load_catalog
+from sim.parallel import local_map_unordered, ray_map_shards, shards_of
+from sim.planning import make_planner
+from sim.sensors.render import one_rasteriser_thread_per_worker
+from sim.tasks.feasibility import grasp_feasibility
+from sim.tasks.trials import TrialWorld
 
 CRASHED = "crashed"
 
@@ -49,7 +59,6 @@ class TrialRunner:
 
     def __init__(self, config: BenchmarkConfig):
         from benchmarks.grasp.sources import make_source
-        from sim.planning import make_planner
 
         self.config = config
         sources = dict.fromkeys(c.source for c in config.conditions)
@@ -75,8 +84,6 @@ class TrialRunner:
         self._forks: list = []
 
     def world(self, key: str):
-        from sim.tasks.trials import TrialWorld
-
         if self._world is None or self._world.key != key:
             self._close_world()
             self._world = TrialWorld(key, self.config.trial)
@@ -98,8 +105,6 @@ class TrialRunner:
 
     def run(self, key: str, index: int, record_motion: bool = False) -> tuple[dict, TrialTrace | None]:
         """One trial: its record (JSON-ready) and, with ``record_motion``, what a recording needs."""
-        from sim.assets import load_catalog
-
         record = {"object": key, "split": load_catalog().get(key).split, "trial": int(index),
                   "seed": self.config.trial.seed, "status": "ok", "conditions": {}, "timings": {}}
         try:
@@ -117,7 +122,6 @@ class TrialRunner:
                                    "rotation": obs.T_world_object[:3, :3].tolist()},
                       camera={"distance": setup.view.camera.distance, "azimuth_deg": setup.view.camera.azimuth_deg,
                               "elevation_deg": setup.view.camera.elevation_deg})
-        from sim.tasks.feasibility import grasp_feasibility
 
         t_feasible = time.perf_counter()  # from the true mesh at the settled pose: what no planner here sees
         asset = world.scene.target_asset
@@ -131,8 +135,6 @@ class TrialRunner:
                                setup.partial[: setup.partial_unique], setup.complete)
         groups = [(group, self._forks[i] if self.threads > 1 else world.scene) for i, group in enumerate(self.groups)]
         if self.threads > 1:
-            from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
-
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="condition")
             futures = [self._pool.submit(self._group, world, setup, group, scene, trace is not None)
@@ -225,7 +227,6 @@ class Journal:
         """Records written so far; a last line cut short by a crash is removed from the file."""
         if not self.path.is_file():
             return {}
-        from hgac.io import read_json_lines
 
         raw = self.path.read_bytes()
         good_end = raw.rfind(b"\n") + 1
@@ -256,9 +257,6 @@ def check_or_write_identity(config: BenchmarkConfig) -> None:
     resuming elsewhere is allowed with a warning, since trials of two machines agree only where
     docs/portability.md says they are bitwise equal.
     """
-    from hgac.environment import environment, warn_if_different
-    from hgac.io import atomic_write, read_json
-
     path = config.out / "run.json"
     ident = config.identity()
     if path.is_file():
@@ -279,8 +277,6 @@ _RUNNER: TrialRunner | None = None
 
 
 def _init_worker(config: BenchmarkConfig) -> None:
-    from sim.sensors.render import one_rasteriser_thread_per_worker
-
     global _RUNNER
     one_rasteriser_thread_per_worker()
     _RUNNER = TrialRunner(config)
@@ -301,7 +297,6 @@ def _run_shard(context: tuple[BenchmarkConfig, bool], shard: list[tuple[str, int
     if _RUNNER is None or _RUNNER.config != config:
         if _RUNNER is not None:
             _RUNNER.close()
-        from sim.sensors.render import one_rasteriser_thread_per_worker
 
         one_rasteriser_thread_per_worker()
         _RUNNER = TrialRunner(config)
@@ -316,8 +311,6 @@ def is_finished(record: dict) -> bool:
 
 def output_lock(out: Path):
     """An exclusive lock on ``OUT/.lock``: two runs cannot write one folder."""
-    from hgac.io import folder_lock
-
     return folder_lock(out, f"another benchmark run is writing to {out}")
 
 
@@ -338,8 +331,6 @@ def run_trials_holding_lock(config: BenchmarkConfig,
                             on_trial: Callable[[dict, TrialTrace | None], None] | None = None,
                             record_motion: bool = False) -> list[dict]:
     """:func:`run_trials` for a caller that already holds :func:`output_lock` of ``config.out``."""
-    from tqdm import tqdm
-
     check_or_write_identity(config)
     journal = Journal(config.out / "trials.jsonl")
     done = {k: r for k, r in journal.load().items() if is_finished(r)}
@@ -356,8 +347,6 @@ def run_trials_holding_lock(config: BenchmarkConfig,
         bar.update()
 
     if config.backend.name == "ray" and todo:
-        from sim.parallel import ray_map_shards, shards_of
-
         _validate_sources(config)
         shards = shards_of(todo, lambda t: t[0], config.backend.shard_size)
         for _, results in ray_map_shards(_run_shard, (config, record_motion), shards, config.backend,
@@ -372,8 +361,6 @@ def run_trials_holding_lock(config: BenchmarkConfig,
         finally:
             runner.close()
     elif todo:
-        from sim.parallel import local_map_unordered
-
         _validate_sources(config)  # a bad checkpoint fails here, not as workers that keep dying
         jobs = [(k, i, record_motion) for k, i in todo]
         try:

@@ -11,18 +11,25 @@ failure is always about the grasp and never about an obstacle the planner was no
 
 from __future__ import annotations
 
+import dataclasses
 import time
+import typing
 import zlib
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sim.assets import load_catalog
+from sim.geometry.camera import object_crop
 from sim.physics.gripper import GripperConfig
+from sim.physics.scene import Scene, SceneConfig
 from sim.physics.settings import PhysicsConfig
 from sim.planning.grasp import Grasp
 from sim.sensors.noise import DepthNoiseConfig
-from sim.sensors.views import View, ViewDistribution, ycb_occluder_pool
+from sim.sensors.observe import complete_cloud, resample_to
+from sim.sensors.render import RenderConfig, SceneRenderer
+from sim.sensors.views import View, ViewDistribution, random_rotation, sample_view, upright_rotation, ycb_occluder_pool
 from sim.tasks.execution import ExecutionConfig, FailureMode, GraspOutcome, StepCallback, execute_grasp
 
 if TYPE_CHECKING:
@@ -124,10 +131,6 @@ class TrialWorld:
     """One object's scene (with the gripper) and renderer, reused for all of its trials."""
 
     def __init__(self, key: str, config: TrialConfig = TrialConfig()):
-        from sim.assets import load_catalog
-        from sim.physics.scene import Scene, SceneConfig
-        from sim.sensors.render import RenderConfig, SceneRenderer
-
         self.key, self.config = key, config
         self.class_index = load_catalog().index(key)
         self.occluders = trial_occluders(config, key)
@@ -152,10 +155,6 @@ class TrialWorld:
 
         Raises :class:`sim.physics.scene.SimulationError` when no acceptable view is found.
         """
-        from sim.geometry.camera import object_crop
-        from sim.sensors.observe import complete_cloud, resample_to
-        from sim.sensors.views import random_rotation, sample_view, upright_rotation
-
         c = self.config
         rng = np.random.default_rng([c.seed, self.class_index, index])
         t0 = time.perf_counter()
@@ -213,8 +212,6 @@ class TrialWorld:
 
 def trial_occluders(config: TrialConfig, key: str) -> tuple[str, ...]:
     """The YCB objects in ``key``'s trial scene as possible occluders (``config.n_ycb_occluders`` of them)."""
-    from sim.assets import load_catalog
-
     catalog = load_catalog()
     return ycb_occluder_pool(config.seed, catalog.index(key), catalog.keys, config.n_ycb_occluders)
 
@@ -228,9 +225,6 @@ def with_occluders(config: TrialConfig, probability: float) -> TrialConfig:
 
 def _from_dict(cls, data: dict):
     """Rebuild a (nested, frozen) config dataclass from its ``asdict`` JSON form (lists back to tuples)."""
-    import dataclasses
-    import typing
-
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for f in dataclasses.fields(cls):
