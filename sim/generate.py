@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import json
 import sys
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -35,8 +34,8 @@ from tqdm import tqdm
 
 from hgac.cli import CLI_ERRORS, report_error
 from hgac.environment import environment, warn_if_different
-from hgac.io import atomic_write, config_identity, folder_lock, read_json, sha256_file, sha256_parts, write_json_atomic
-from sim.assets import installed_meta, load_catalog, require_installed, ycb_install_dir
+from hgac.io import atomic_write, config_identity, folder_lock, read_json, write_json_atomic
+from sim.assets import asset_fingerprint, load_catalog, require_installed
 from sim.geometry.camera import object_crop
 from sim.parallel import (
     BackendConfig,
@@ -334,14 +333,6 @@ def _encode_shard(config: GenerateConfig, tasks: list[SampleTask]) -> list[tuple
         one_rasteriser_thread_per_worker()
         _WORKER = SampleWriter(config)
     return [(t.key, t.index, data) for t, data in _WORKER.encode_many(tasks)]
-
-
-def asset_fingerprint(key: str) -> str:
-    """Hash of what an installed object contributes to samples: source mesh, mass properties, hulls."""
-    meta = installed_meta(key) or {}
-    hulls = ycb_install_dir() / key / "collision.npz"
-    return sha256_parts(json.dumps([meta.get("source_sha256"), meta.get("mass_kg"), meta.get("com_m"),
-                                    meta.get("inertia_kgm2")]), sha256_file(hulls) if hulls.is_file() else "")
 
 
 def _dataset_header(config: GenerateConfig, tasks: Sequence[SampleTask]) -> dict:

@@ -248,6 +248,25 @@ def test_other_settings_cannot_resume_into_a_results_folder(run_two, tmp_path):
         run_trials(other)
 
 
+
+def test_other_assets_cannot_resume_into_a_results_folder(run_two, tmp_path, monkeypatch):
+    """run.json records a hash of every installed object a trial uses (the object and its occluders): results
+    simulated on other meshes, masses or hulls are refused instead of being mixed with the new ones."""
+    import sim.assets
+    from benchmarks.grasp.runner import run_trials
+    from sim.tasks.trials import trial_occluders
+
+    config, _ = run_two
+    ident = config.identity()
+    assert set(ident["assets_sha256"]) == {KEY, *trial_occluders(config.trial, KEY)}
+    out = tmp_path / "copy"
+    shutil.copytree(config.out, out)
+    real = sim.assets.asset_fingerprint
+    monkeypatch.setattr(sim.assets, "asset_fingerprint", lambda k: real(k) if k != KEY else "0" * 64)
+    with pytest.raises(ValueError, match="another configuration.*assets_sha256"):
+        run_trials(replace(config, out=out, rerun=None))
+
+
 def test_a_crashing_condition_is_recorded_and_the_run_goes_on(run_two, tmp_path):
     from benchmarks.grasp.runner import TrialRunner
 

@@ -99,6 +99,12 @@ class BenchmarkConfig:
 
         out = config_identity(self, (*self.RUN_FIELDS, "conditions"))
         out["conditions"] = [c.label for c in self.conditions]
+        # the installed objects (and their occluders) the trials are made of: other assets cannot resume here
+        from sim.assets import asset_fingerprint
+        from sim.tasks.trials import trial_occluders
+
+        keys = dict.fromkeys(k for key in self.objects for k in (key, *trial_occluders(self.trial, key)))
+        out["assets_sha256"] = {k: asset_fingerprint(k) for k in sorted(keys)}
         if self.model is not None:  # a retrained shipped model must not resume into old results
             from benchmarks.grasp.sources import checkpoint_fingerprint
 

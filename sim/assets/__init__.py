@@ -3,7 +3,7 @@
 from sim.assets.cache import cache_root, ycb_install_dir
 from sim.assets.catalog import Catalog, CatalogEntry, load_catalog
 from sim.assets.errors import AssetError, AssetNotInstalledError, DownloadError
-from sim.assets.importer import ImportConfig, import_object, installed_meta
+from sim.assets.importer import ImportConfig, asset_fingerprint, import_object, installed_meta
 from sim.assets.objects import ObjectAsset, load_object, missing_objects, require_installed
 
 __all__ = [
@@ -14,6 +14,7 @@ __all__ = [
     "DownloadError",
     "ImportConfig",
     "ObjectAsset",
+    "asset_fingerprint",
     "cache_root",
     "import_object",
     "installed_meta",

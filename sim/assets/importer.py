@@ -221,6 +221,15 @@ def installed_meta(key: str, install_root: Path | None = None) -> dict | None:
     return data
 
 
+def asset_fingerprint(key: str, install_root: Path | None = None) -> str:
+    """Hash of what an installed object contributes to a simulation: its source mesh, mass properties and collision
+    hulls (recorded by datasets and benchmark runs, so that a rerun on other assets is refused)."""
+    meta = installed_meta(key, install_root) or {}
+    hulls = (install_root or ycb_install_dir()) / key / "collision.npz"
+    return sha256_parts(json.dumps([meta.get("source_sha256"), meta.get("mass_kg"), meta.get("com_m"),
+                                    meta.get("inertia_kgm2")]), sha256_file(hulls) if hulls.is_file() else "")
+
+
 def verify_installed(key: str, install_root: Path | None = None) -> dict:
     """Check an installed object's files against the SHA-256s its import recorded; returns its meta.
 
