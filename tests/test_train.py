@@ -308,6 +308,17 @@ def test_a_damaged_test_sample_stops_training_before_step_one(small_dataset, tmp
     assert not (tmp_path / "run" / "last.pt").exists() and not (tmp_path / "run" / "metrics.jsonl").exists()
 
 
+def test_a_second_run_into_a_busy_folder_is_refused(small_dataset, tmp_path):
+    from hgac.io import folder_lock
+
+    out = tmp_path / "run"
+    with folder_lock(out, "held"), pytest.raises(ValueError, match="another hgac.train run is writing to"):
+        train(config(small_dataset, out, max_steps=1))
+    assert not (out / "metrics.jsonl").exists()
+    [s] = train(config(small_dataset, out, max_steps=1))  # free again once the other run is gone
+    assert s.step == 1
+
+
 def test_yaw_augmentation_changes_the_run_and_resumes_exactly(small_dataset, tmp_path):
     n = 5  # 3 steps per epoch: the stop at step 2 is mid-epoch 0, the run goes on into epoch 1 (new angles)
     straight = config(small_dataset, tmp_path / "straight", max_steps=n, yaw_augmentation=True)

@@ -22,7 +22,7 @@ from hgac.data.ycb_complete import YCBCompleteDataset
 from hgac.distributed import DistContext, global_batch_losses, init_distributed, shard, shard_sizes, wrap_model
 from hgac.environment import warn_if_different
 from hgac.features import CachedImageFeatures
-from hgac.io import atomic_write
+from hgac.io import atomic_write, folder_lock
 from hgac.losses import total_loss
 from hgac.metrics import completion_metrics
 from hgac.models import create_model, model_config_for, resample_partial
@@ -374,6 +374,15 @@ class _Run:
         self._save(LAST)
 
     def run(self) -> RunSummary:
+        """Train to the end (or ``max_steps``), holding ``OUT/.lock``: a second run into the same folder is refused
+        instead of overwriting its checkpoints. (Under torchrun the ranks share the folder and do not lock it.)"""
+        if self.ctx is not None:
+            return self._run()
+        with folder_lock(self.out, f"another hgac.train run is writing to {self.out}: wait for it, or choose "
+                                   "another --out"):
+            return self._run()
+
+    def _run(self) -> RunSummary:
         cfg = self.cfg
         self.out.mkdir(parents=True, exist_ok=True)
         resumed = cfg.resume and self.resume()
