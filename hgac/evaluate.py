@@ -41,6 +41,7 @@ import hgac
 from hgac.cli import CLI_ERRORS, option, parsed_fields, report_error
 from hgac.cli import build_parser as build_config_parser
 from hgac.environment import environment
+from hgac.io import atomic_write, check_writable
 from hgac.metrics import METRICS, completion_metrics, mean_metrics
 from hgac.precision import PRECISIONS
 
@@ -253,6 +254,8 @@ def evaluate(config: EvaluateConfig, command: str | None = None,
     from hgac.data.ycb_complete import check_sample_file
 
     started = time.time()
+    if config.out is not None:  # before hours of computing whose results could not be written
+        check_writable(config.out)
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {config.device} requested but CUDA is not available (torch {torch.__version__})")
     if not Path(config.data).exists():
@@ -387,11 +390,13 @@ def write_outputs(result: dict[str, Any], out: str | Path) -> tuple[Path, Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     js, md = out / "metrics.json", out / "metrics.md"
-    js.write_text(json.dumps(result, indent=1) + "\n")
+    with atomic_write(js, "w") as fh:
+        fh.write(json.dumps(result, indent=1) + "\n")
     notes = ("CD x10^-3: L_CD2 x 1000 in the ground truth's unit-ball reference frame; F@0.001: F-Score there, "
              "squared distance < 0.001; CD mm^2 and F@5mm (Euclidean): the clouds in metres. Group rows "
              "(known / unknown / all) are means over samples; `metrics.json` also has the means over objects.")
-    md.write_text(f"{_describe(result)}\n\n{format_table(result)}\n\n{notes}\n")
+    with atomic_write(md, "w") as fh:
+        fh.write(f"{_describe(result)}\n\n{format_table(result)}\n\n{notes}\n")
     return js, md
 
 

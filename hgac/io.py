@@ -64,6 +64,20 @@ def write_json_atomic(path: str | Path, obj, **dumps_kwargs) -> None:
         fh.write(json.dumps(obj, **({"indent": 1, "sort_keys": True} | dumps_kwargs)))
 
 
+def check_writable(folder: str | Path) -> Path:
+    """Create ``folder`` and check that a file can be written in it, before any long computation whose results
+    go there; the ``OSError`` (read-only, permission denied, not a directory) names the folder."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise type(exc)(exc.errno, f"cannot write into {folder}: {exc.strerror or exc}") from exc
+    return folder
+
+
 def read_json(path: str | Path, kind: type | None = dict, fix: str = "") -> Any:
     """The JSON document in ``path``; a damaged or foreign file is a ``ValueError`` that names the file, where
     it breaks (line, column) and, when given, what to do (``fix``). ``kind``: the type the document must have

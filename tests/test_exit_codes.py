@@ -78,3 +78,15 @@ def test_a_damaged_dataset_header_is_named(tmp_path):
     (tmp_path / "dataset.json").write_text('{"schema_version": 1, "objects": [')
     with pytest.raises(ValueError, match=r"dataset.json is damaged: not valid JSON .*sim.generate"):
         YCBCompleteDataset(tmp_path)
+
+
+def test_evaluate_refuses_an_unwritable_out_before_it_computes(tmp_path, capsys):
+    from hgac.evaluate import main
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    data = tmp_path / "no_data_needed"  # the write check comes first: the missing dataset is not reached
+    assert main(["--model", "partial", "--data", str(data), "--out", str(blocker / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "cannot write into" in err and str(blocker) in err
+    assert blocker.read_text() == "not a folder"
