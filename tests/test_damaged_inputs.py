@@ -1,0 +1,101 @@
+"""Every command, fed a damaged version of each kind of file it reads, exits 2 with one ``error:`` line naming
+that file, and leaves its output folder as it found it.
+
+Damage kinds: truncated, empty, random bytes, and (for JSON files) valid JSON of the wrong shape."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from tiny_config import TINY_TRAIN
+
+pytestmark = [pytest.mark.ycb,
+              pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")]
+
+DAMAGE = {
+    "truncated": lambda raw: raw[: max(1, len(raw) // 3)],
+    "empty": lambda raw: b"",
+    "random bytes": lambda raw: bytes((i * 131 + 7) % 256 for i in range(max(64, len(raw) // 4))),
+}
+JSON_DAMAGE = {**DAMAGE, "wrong shape": lambda raw: b"[1, 2, 3]\n"}
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()} \
+        if folder.exists() else {}
+
+
+def _run(main, argv, capsys) -> tuple[int, str]:
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse
+        rc = exc.code
+    return rc, capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def workspace(small_dataset, tmp_path_factory):
+    """A copy of the small dataset and a trained tiny checkpoint next to it."""
+    from hgac.train import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("damaged")
+    data = root / "data"
+    shutil.copytree(small_dataset, data)
+    train(TrainConfig(data=data, out=root / "run", model_overrides=TINY_TRAIN, epochs=1, batch_size=4,
+                      progress=False, max_steps=1))
+    return root
+
+
+def _cases():
+    for kind in JSON_DAMAGE:
+        yield "train", "dataset.json", kind
+        yield "evaluate", "dataset.json", kind
+        yield "features", "dataset.json", kind
+    for kind in DAMAGE:
+        yield "train", "sample", kind
+        yield "evaluate", "sample", kind
+        yield "evaluate", "checkpoint", kind
+        yield "train-resume", "checkpoint", kind
+
+
+@pytest.mark.parametrize("command, target, kind", list(_cases()))
+def test_a_damaged_input_is_one_error_line_naming_it(workspace, tmp_path, capsys, command, target, kind):
+    from hgac.evaluate import main as evaluate_main
+    from hgac.features import cli as features_cli
+    from hgac.train import cli as train_cli
+
+    data = tmp_path / "data"
+    shutil.copytree(workspace / "data", data)
+    run = tmp_path / "run"
+    shutil.copytree(workspace / "run", run)
+    if target == "dataset.json":
+        victim = data / "dataset.json"
+    elif target == "sample":
+        victim = sorted((data / "samples" / "061_foam_brick").glob("*.npz"))[4]  # a test sample
+    else:
+        victim = run / "last.pt"
+    raw = victim.read_bytes()
+    victim.write_bytes((JSON_DAMAGE if target == "dataset.json" else DAMAGE)[kind](raw))
+    out = tmp_path / "out"
+    tiny = json.dumps(TINY_TRAIN)
+    argv = {
+        "train": (train_cli, ["--data", str(data), "--model-overrides", tiny, "--out", str(out), "--no-progress"]),
+        "train-resume": (train_cli, ["--data", str(data), "--model-overrides", tiny, "--epochs", "1", "--batch-size",
+                                     "4", "--max-steps", "2", "--out", str(run), "--resume", "--no-progress"]),
+        "evaluate": (evaluate_main, ["--checkpoint", str(run / "last.pt"),
+                                     "--data", str(data), "--out", str(out), "--no-progress"]),
+        "features": (features_cli, ["--data", str(data), "--out", str(out), "--no-progress"]),
+    }[command]
+    watched = run if command == "train-resume" else out
+    before = _snapshot(watched)
+    rc, err = _run(*argv, capsys)
+    assert rc == 2, (command, target, kind, err)
+    lines = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert len(lines) == 1 and victim.name in lines[0], (command, target, kind, err)
+    assert "Traceback" not in err
+    after = _snapshot(watched)
+    assert {k: v for k, v in after.items() if k != ".lock"} == {k: v for k, v in before.items() if k != ".lock"}, \
+        f"{command} changed {watched} after refusing a damaged {target}"
