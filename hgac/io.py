@@ -99,13 +99,13 @@ def read_json(path: str | Path, kind: type | None = dict, fix: str = "") -> Any:
     return doc
 
 
-def read_json_lines(path: str | Path, fix: str = "") -> list[tuple[int, dict]]:
-    """``(line number, object)`` of every non-blank line of a JSON-lines file whose lines are all complete
-    (ending in a newline); a line that is not a JSON object is a ``ValueError`` naming the file and line."""
+def read_json_lines(path: str | Path, fix: str = "", data: bytes | None = None) -> list[tuple[int, dict]]:
+    """``(line number, object)`` of every non-blank line of a JSON-lines file (or of ``data``, its bytes as read);
+    a line that is not a JSON object is a ``ValueError`` naming the file and line."""
     path = Path(path)
     hint = f"; {fix}" if fix else ""
     out = []
-    for n, line in enumerate(path.read_bytes().splitlines(), start=1):
+    for n, line in enumerate((path.read_bytes() if data is None else data).splitlines(), start=1):
         if not line.strip():
             continue
         try:

@@ -99,3 +99,50 @@ def test_a_damaged_input_is_one_error_line_naming_it(workspace, tmp_path, capsys
     after = _snapshot(watched)
     assert {k: v for k, v in after.items() if k != ".lock"} == {k: v for k, v in before.items() if k != ".lock"}, \
         f"{command} changed {watched} after refusing a damaged {target}"
+
+
+@pytest.fixture(scope="module")
+def bench_run(tmp_path_factory):
+    """A finished one-trial benchmark folder (partial cloud only) and a generated dataset folder, to damage."""
+    from benchmarks.grasp.__main__ import main as grasp_main
+    from sim.generate import main as generate_main
+
+    root = tmp_path_factory.mktemp("damaged_sim")
+    assert grasp_main(["--model", "partial", "--objects", "061_foam_brick", "--trials", "1", "--no-rerun", "--no-progress",
+                       "--out", str(root / "bench")]) == 0
+    assert generate_main(["--out", str(root / "data"), "--objects", "061_foam_brick", "--samples-per-object",
+                          "1"]) == 0
+    return root
+
+
+def _sim_cases():
+    for kind in JSON_DAMAGE:
+        yield "grasp", "run.json", kind
+        yield "generate", "dataset.json", kind
+    for kind in (*DAMAGE, "wrong shape"):
+        yield "grasp", "trials.jsonl", kind
+
+
+@pytest.mark.parametrize("command, target, kind", list(_sim_cases()))
+def test_a_damaged_results_or_dataset_folder_is_one_error_line_naming_it(bench_run, tmp_path, capsys, command,
+                                                                          target, kind):
+    from benchmarks.grasp.__main__ import main as grasp_main
+    from sim.generate import main as generate_main
+
+    folder = tmp_path / ("bench" if command == "grasp" else "data")
+    shutil.copytree(bench_run / folder.name, folder)
+    victim = folder / target
+    victim.write_bytes(JSON_DAMAGE[kind](victim.read_bytes()))
+    if target == "trials.jsonl" and kind in ("truncated", "empty"):
+        pytest.skip("a journal cut at a line end is a valid shorter journal: the run resumes from it")
+    argv = {"grasp": (grasp_main, ["--model", "partial", "--objects", "061_foam_brick", "--trials", "1",
+                                   "--no-rerun", "--no-progress", "--out", str(folder)]),
+            "generate": (generate_main, ["--out", str(folder), "--objects", "061_foam_brick",
+                                         "--samples-per-object", "1"])}[command]
+    before = _snapshot(folder)
+    rc, err = _run(*argv, capsys)
+    assert rc == 2, (command, target, kind, err)
+    lines = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert len(lines) == 1 and victim.name in lines[0], (command, target, kind, err)
+    assert {k: v for k, v in _snapshot(folder).items() if k != ".lock"} == \
+        {k: v for k, v in before.items() if k != ".lock"}

@@ -230,16 +230,16 @@ class Journal:
 
         raw = self.path.read_bytes()
         good_end = raw.rfind(b"\n") + 1
-        if good_end != len(raw):
-            with open(self.path, "r+b") as fh:
-                fh.truncate(good_end)
         fix = "move the folder aside (or delete the line) and rerun"
         records = {}
-        for n, r in read_json_lines(self.path, fix):
+        for n, r in read_json_lines(self.path, fix, data=raw[:good_end]):
             try:
                 records[(str(r["object"]), int(r["trial"]))] = r
             except (KeyError, TypeError, ValueError):
                 raise ValueError(f"{self.path}, line {n}, is not a trial record (no object and trial); {fix}") from None
+        if good_end != len(raw):  # only once the complete lines are known good: a refused journal stays as it was
+            with open(self.path, "r+b") as fh:
+                fh.truncate(good_end)
         return records
 
     def append(self, record: dict) -> None:
