@@ -68,6 +68,9 @@ def plot(runs: list[Path], out: Path, labels: list[str] | None = None, x: str = 
             kernel = np.ones(per_epoch) / per_epoch
             if len(cd) >= per_epoch:
                 ax_train.plot(steps[per_epoch - 1:], np.convolve(cd, kernel, mode="valid"), label=label)
+    if not ax_f.lines:
+        ax_f.text(0.5, 0.5, "no run logged fscore@5mm\n(made before the trainer reported it)", ha="center",
+                  va="center", transform=ax_f.transAxes, color="grey")
     for name, value in (references or {}).items():
         ax_val.axhline(value, color="grey", ls="--", lw=1)
         ax_val.annotate(name, (ax_val.get_xlim()[0], value), fontsize=8, color="grey", va="bottom")
