@@ -1,0 +1,102 @@
+"""Completion metrics of several evaluations side by side, each also as the fraction of the way from the partial
+cloud (no completion) to the resampling ceiling (a perfect completion scored the same way) that it covers.
+
+    python -m benchmarks.completion_table EVAL [EVAL ...] --partial EVAL --ceiling EVAL [--split known]
+        [--out table.md]
+
+Each ``EVAL`` is an ``hgac.evaluate`` output folder (``metrics.json``); ``--partial`` is one of
+``hgac.evaluate --model partial`` and ``--ceiling`` one of ``python -m sim.ceiling`` on the same samples (the
+command refuses evaluations of other samples: the same dataset, split and sample count). For a metric m,
+
+    fraction = (m - m_partial) / (m_ceiling - m_partial)
+
+is 0 for a model no better than the raw partial cloud, 1 at the ceiling, and negative when it is worse than
+the partial cloud (the F-Scores of the 0.1 models). Rows are the means over samples of one object split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from hgac.metrics import METRIC_LABELS, METRICS
+
+SHOWN = tuple(m for m in METRICS if m != "cd_m2")
+
+
+def read_eval(folder: Path) -> dict:
+    path = Path(folder) / "metrics.json"
+    if not path.is_file():
+        raise ValueError(f"{folder} holds no metrics.json: not an hgac.evaluate output folder")
+    from hgac.io import read_json
+
+    return read_json(path, fix="rerun the evaluation")
+
+
+def label(m: dict) -> str:
+    model = m.get("model", {})
+    return model.get("model_label") or model.get("baseline") or model.get("model_name") or "?"
+
+
+def samples_key(m: dict) -> tuple:
+    d = m["data"]
+    return d["dataset_json_sha256"], d["split"], d["n_samples"]
+
+
+def table(evals: list[dict], partial: dict, ceiling: dict, split: str, labels: list[str] | None = None) -> str:
+    if labels is not None and len(labels) != len(evals):
+        raise ValueError(f"{len(labels)} labels for {len(evals)} evaluations")
+    names = {id(m): name for m, name in zip(evals, labels or [], strict=False)}
+    for m in (*evals, ceiling):
+        if samples_key(m) != samples_key(partial):
+            raise ValueError(f"{label(m)} was evaluated on other samples than the partial baseline "
+                             f"({samples_key(m)[1:]} vs {samples_key(partial)[1:]}, or another dataset)")
+    if split not in partial["aggregates"]["object_splits"]:
+        raise ValueError(f"no {split!r} objects in these evaluations "
+                         f"(have {', '.join(partial['aggregates']['object_splits'])})")
+
+    def means(m):
+        return m["aggregates"]["object_splits"][split]["mean"]
+
+    lo, hi = means(partial), means(ceiling)
+    head = "| model | " + " | ".join(f"{METRIC_LABELS[k]} (fraction)" for k in SHOWN) + " |"
+    rows = [head, "|" + "---|" * (len(SHOWN) + 1)]
+    for m in (partial, *evals, ceiling):
+        v = means(m)
+        cells = []
+        for k in SHOWN:
+            span = hi[k] - lo[k]
+            frac = (v[k] - lo[k]) / span if span else float("nan")
+            f = f"{frac:+.2f}".replace("-0.00", "+0.00")
+            cells.append(f"{v[k]:.3f} ({f})" if "fscore" in k else f"{v[k]:.1f} ({f})")
+        rows.append(f"| {names.get(id(m), label(m))} | " + " | ".join(cells) + " |")
+    n = partial["aggregates"]["object_splits"][split]["n"]
+    return "\n".join(rows) + f"\n\n{split} objects, {n} samples; fraction: 0 = the partial cloud, 1 = the ceiling.\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.completion_table", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("evals", type=Path, nargs="+", help="hgac.evaluate output folders")
+    p.add_argument("--partial", type=Path, required=True, help="hgac.evaluate --model partial on the same samples")
+    p.add_argument("--ceiling", type=Path, required=True, help="python -m sim.ceiling on the same samples")
+    p.add_argument("--split", choices=("known", "unknown"), default="known")
+    p.add_argument("--labels", nargs="*", default=None, help="one row name per EVAL (default: the model's name)")
+    p.add_argument("--out", type=Path, default=None, help="also write the table here")
+    a = p.parse_args(argv)
+    from hgac.cli import CLI_ERRORS, report_error
+
+    try:
+        text = table([read_eval(e) for e in a.evals], read_eval(a.partial), read_eval(a.ceiling), a.split,
+                     a.labels)
+    except CLI_ERRORS as exc:
+        return report_error(exc)
+    print(text)
+    if a.out is not None:
+        a.out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
