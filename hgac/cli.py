@@ -116,8 +116,9 @@ def config_to_dict(config: Any) -> dict[str, Any]:
 
 EXIT_RUNTIME = 1
 EXIT_INPUT = 2
-#: what a command catches and hands to :func:`report_error`
-CLI_ERRORS = (ValueError, KeyError, OSError, RuntimeError, FloatingPointError)
+#: what a command catches and hands to :func:`report_error` (not KeyError: a command catches that only where it
+#: means an unknown name, such as a catalog key, so that a KeyError bug keeps its traceback)
+CLI_ERRORS = (ValueError, OSError, RuntimeError, FloatingPointError)
 _PATH_ERRNOS = {errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.EACCES, errno.EPERM, errno.EROFS,
                 errno.ENAMETOOLONG}
 

@@ -507,7 +507,7 @@ def parse_args(argv: Iterable[str] | None = None) -> GenerateConfig:
 def main(argv: Iterable[str] | None = None) -> int:
     try:
         config = parse_args(argv)
-    except CLI_ERRORS as exc:  # an unknown --objects key
+    except (KeyError, *CLI_ERRORS) as exc:  # KeyError: an unknown --objects key
         return report_error(exc)
     try:
         paths = generate(config)
