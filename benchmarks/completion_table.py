@@ -2,7 +2,7 @@
 cloud (no completion) to the resampling ceiling (a perfect completion scored the same way) that it covers.
 
     python -m benchmarks.completion_table EVAL [EVAL ...] --partial EVAL --ceiling EVAL [--split known]
-        [--out table.md]
+        [--labels NAME ...] [--paired] [--out table.md]
 
 Each ``EVAL`` is an ``hgac.evaluate`` output folder (``metrics.json``); ``--partial`` is one of
 ``hgac.evaluate --model partial`` and ``--ceiling`` one of ``python -m sim.ceiling`` on the same samples (the
@@ -12,6 +12,11 @@ command refuses evaluations of other samples: the same dataset, split and sample
 
 is 0 for a model no better than the raw partial cloud, 1 at the ceiling, and negative when it is worse than
 the partial cloud (the F-Scores of the 0.1 models). Rows are the means over samples of one object split.
+
+``--paired``: for each EVAL after the first, its per-sample difference to the first on the same samples (matched
+by object and sample index) in CD mm^2 and F@5mm, with a 95% bootstrap interval (2000 resamples of the samples,
+seed 0): an interval that excludes 0 says the difference is more than sample noise (it says nothing about
+another training seed).
 """
 
 from __future__ import annotations
@@ -75,6 +80,37 @@ def table(evals: list[dict], partial: dict, ceiling: dict, split: str, labels: l
     return "\n".join(rows) + f"\n\n{split} objects, {n} samples; fraction: 0 = the partial cloud, 1 = the ceiling.\n"
 
 
+def paired(base: dict, other: dict, split: str, key: str, n_boot: int = 2000, seed: int = 0
+           ) -> tuple[float, float, float, int]:
+    """Mean of ``other - base`` of metric ``key`` over the samples of ``split`` both evaluated, and its 95%
+    bootstrap interval: ``(mean, low, high, n)``."""
+    import numpy as np
+
+    def rows(m):
+        return {(r["object_key"], r["sample_index"]): r[key] for r in m["samples"] if r["object_split"] == split}
+
+    a, b = rows(base), rows(other)
+    common = sorted(set(a) & set(b))
+    if not common:
+        raise ValueError(f"no {split} samples evaluated by both {label(base)} and {label(other)}")
+    d = np.array([b[k] - a[k] for k in common])
+    rng = np.random.default_rng(seed)
+    boots = d[rng.integers(0, len(d), (n_boot, len(d)))].mean(axis=1)
+    low, high = np.percentile(boots, [2.5, 97.5])
+    return float(d.mean()), float(low), float(high), len(d)
+
+
+def paired_table(evals: list[dict], split: str, labels: list[str] | None = None) -> str:
+    names = labels or [label(m) for m in evals]
+    lines = [f"| {names[0]} vs | CD mm^2 difference [95% CI] | F@5mm difference [95% CI] | samples |",
+             "|---|---|---|---|"]
+    for m, name in zip(evals[1:], names[1:], strict=True):
+        cd, f5 = paired(evals[0], m, split, "cd_mm2"), paired(evals[0], m, split, "fscore@5mm")
+        lines.append(f"| {name} | {cd[0]:+.1f} [{cd[1]:+.1f}, {cd[2]:+.1f}] | {f5[0]:+.3f} [{f5[1]:+.3f}, "
+                     f"{f5[2]:+.3f}] | {cd[3]} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.completion_table", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -83,13 +119,16 @@ def main(argv=None) -> int:
     p.add_argument("--ceiling", type=Path, required=True, help="python -m sim.ceiling on the same samples")
     p.add_argument("--split", choices=("known", "unknown"), default="known")
     p.add_argument("--labels", nargs="*", default=None, help="one row name per EVAL (default: the model's name)")
+    p.add_argument("--paired", action="store_true", help="also: each EVAL against the first, per sample")
     p.add_argument("--out", type=Path, default=None, help="also write the table here")
     a = p.parse_args(argv)
     from hgac.cli import CLI_ERRORS, report_error
 
     try:
-        text = table([read_eval(e) for e in a.evals], read_eval(a.partial), read_eval(a.ceiling), a.split,
-                     a.labels)
+        evals = [read_eval(e) for e in a.evals]
+        text = table(evals, read_eval(a.partial), read_eval(a.ceiling), a.split, a.labels)
+        if a.paired and len(evals) > 1:
+            text += "\n" + paired_table(evals, a.split, a.labels)
     except CLI_ERRORS as exc:
         return report_error(exc)
     print(text)

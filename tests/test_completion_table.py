@@ -34,3 +34,23 @@ def test_evaluations_of_other_samples_are_refused(tmp_path, capsys):
     rc = main([str(tmp_path / "m"), "--partial", str(tmp_path / "p"), "--ceiling", str(tmp_path / "c")])
     assert rc == 2 and "other samples" in capsys.readouterr().err
     assert main([str(tmp_path / "nothing"), "--partial", str(tmp_path / "p"), "--ceiling", str(tmp_path / "p")]) == 2
+
+
+def test_paired_differences_match_samples_by_object_and_index():
+    from benchmarks.completion_table import paired
+
+    def with_samples(values, order):
+        m = _eval("m", 0.0, 0.0)
+        m["samples"] = [{"object_key": "o", "sample_index": i, "object_split": "known", "cd_mm2": values[i],
+                         "fscore@5mm": 0.5} for i in order]
+        m["samples"].append({"object_key": "u", "sample_index": 0, "object_split": "unknown", "cd_mm2": 1e9,
+                             "fscore@5mm": 0.0})
+        return m
+
+    base = with_samples([10.0, 20.0, 30.0, 40.0], [0, 1, 2, 3])
+    other = with_samples([12.0, 22.0, 32.0, 42.0], [3, 1, 0, 2])  # another order: matched by index, not position
+    mean, low, high, n = paired(base, other, "known", "cd_mm2")
+    assert (mean, low, high, n) == (2.0, 2.0, 2.0, 4)  # every difference is +2: the interval has no width
+    noisy = with_samples([5.0, 30.0, 25.0, 60.0], [0, 1, 2, 3])
+    mean, low, high, _ = paired(base, noisy, "known", "cd_mm2")
+    assert mean == 5.0 and low < mean < high
