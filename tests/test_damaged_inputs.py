@@ -108,8 +108,8 @@ def bench_run(tmp_path_factory):
     from sim.generate import main as generate_main
 
     root = tmp_path_factory.mktemp("damaged_sim")
-    assert grasp_main(["--model", "partial", "--objects", "061_foam_brick", "--trials", "1", "--no-rerun", "--no-progress",
-                       "--out", str(root / "bench")]) == 0
+    assert grasp_main(["--model", "partial", "--objects", "061_foam_brick", "--trials", "1", "--no-rerun",
+                       "--no-progress", "--out", str(root / "bench")]) == 0
     assert generate_main(["--out", str(root / "data"), "--objects", "061_foam_brick", "--samples-per-object",
                           "1"]) == 0
     return root
@@ -119,7 +119,8 @@ def _sim_cases():
     for kind in JSON_DAMAGE:
         yield "grasp", "run.json", kind
         yield "generate", "dataset.json", kind
-    for kind in (*DAMAGE, "wrong shape"):
+    # a journal cut at a line end (truncated, empty) is a valid shorter journal that a run resumes from
+    for kind in ("random bytes", "wrong shape"):
         yield "grasp", "trials.jsonl", kind
 
 
@@ -133,8 +134,6 @@ def test_a_damaged_results_or_dataset_folder_is_one_error_line_naming_it(bench_r
     shutil.copytree(bench_run / folder.name, folder)
     victim = folder / target
     victim.write_bytes(JSON_DAMAGE[kind](victim.read_bytes()))
-    if target == "trials.jsonl" and kind in ("truncated", "empty"):
-        pytest.skip("a journal cut at a line end is a valid shorter journal: the run resumes from it")
     argv = {"grasp": (grasp_main, ["--model", "partial", "--objects", "061_foam_brick", "--trials", "1",
                                    "--no-rerun", "--no-progress", "--out", str(folder)]),
             "generate": (generate_main, ["--out", str(folder), "--objects", "061_foam_brick",
