@@ -21,7 +21,7 @@ BASELINE_SOURCES = ("partial", "oracle")
 
 #: ``--model`` names and the shipped model (:mod:`hgac.models.pretrained`) each stands for: the benchmark's
 #: columns say ``hgacnet``, the weights are those of the CPU-sized config ``hgacnet-cpu``
-SHIPPED_CHECKPOINTS = {alias: name for name in PRETRAINED for alias in (name.removesuffix("-cpu"), name)}
+SHIPPED_MODEL_NAMES = {alias: name for name in PRETRAINED for alias in (name.removesuffix("-cpu"), name)}
 """The shipped models are the CPU-sized configs (``*-cpu``), trained on this project's own data; the paper-sized
 configs need a GPU to train (docs/training.md) and are passed with ``--checkpoint``."""
 
@@ -83,11 +83,11 @@ def resolve_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
         if not path.is_file():
             raise ValueError(f"checkpoint {path} does not exist")
         return path
-    if model not in SHIPPED_CHECKPOINTS:
-        shipped = ", ".join(k for k in SHIPPED_CHECKPOINTS if not k.endswith("-cpu"))
+    if model not in SHIPPED_MODEL_NAMES:
+        shipped = ", ".join(k for k in SHIPPED_MODEL_NAMES if not k.endswith("-cpu"))
         raise ValueError(f"no checkpoint is shipped for --model {model!r} (shipped: {shipped});"
                          " pass --checkpoint PATH (a checkpoint written by python -m hgac.train)")
-    return pretrained_path(SHIPPED_CHECKPOINTS[model], verify=False)
+    return pretrained_path(SHIPPED_MODEL_NAMES[model], verify=False)
 
 
 def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
@@ -103,7 +103,7 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
 
     path = resolve_checkpoint(model, checkpoint)
     if checkpoint is None:  # a shipped model: its provenance records the file's hash
-        pretrained_path(SHIPPED_CHECKPOINTS[model])
+        pretrained_path(SHIPPED_MODEL_NAMES[model])
     name = read_checkpoint(path).get("model_name")  # None: saved without a config name, nothing to check
     config, _, tag = model.partition("@")
     if name is not None and name.removesuffix("-cpu") != config.removesuffix("-cpu"):
