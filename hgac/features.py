@@ -94,8 +94,7 @@ def rgb_sha256(rgb: Tensor) -> str:
 
 
 def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(path) as fh:
+    with atomic_write(path) as fh:  # creates the folder
         write(fh)
 
 
