@@ -57,8 +57,7 @@ import torch.distributed as dist
 from torch import Tensor, nn
 from torch.nn.parallel import DistributedDataParallel
 
-from hgac.losses import contrastive_loss
-from hgac.ops import chamfer_distance
+from hgac.losses import chamfer_loss, contrastive_loss
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
@@ -268,8 +267,7 @@ def global_batch_losses(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACN
     """
     n_global = sum(sizes)
     n_local = sizes[ctx.rank]
-    cd_each = chamfer_distance(outputs["completion"], gt, reduction="none",
-                               metric=config.cd_loss)[:n_local]  # a stand-in has weight 0
+    cd_each = chamfer_loss(outputs, gt, config, reduction="none")[:n_local]  # a stand-in has weight 0
     cd_sum = cd_each.sum()
     backprop = config.lambda_cd * cd_sum * (ctx.world_size / n_global)
     [cd_total] = ctx.all_reduce_sum([cd_sum])

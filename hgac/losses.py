@@ -14,7 +14,18 @@ from hgac.ops import chamfer_distance
 if TYPE_CHECKING:
     from hgac.models.config import HGACNetConfig
 
-__all__ = ["completion_loss", "contrastive_loss", "total_loss"]
+__all__ = ["CD_TARGETS", "chamfer_loss", "completion_loss", "contrastive_loss", "total_loss"]
+
+CD_TARGETS = ("completion", "predicted", "both")
+"""What the training Chamfer compares with the ground truth (``HGACNetConfig.cd_target``):
+
+* ``"completion"``: the whole output (predicted points and the copied FPS input points), the paper's L_CD2;
+* ``"predicted"``: the decoder's predicted points alone (``outputs["coarse"]``), so every ground-truth point,
+  hidden or seen, needs a predicted point near it;
+* ``"both"``: the sum of the two.
+
+A ground-truth point near the copied input points costs the predicted points nothing under ``"completion"``; a
+hidden one whose nearest output point is a copied input point passes no gradient to the decoder either."""
 
 
 def contrastive_loss(point_emb: Tensor, image_emb: Tensor, temperature: float = 0.07) -> Tensor:
@@ -57,8 +68,26 @@ def completion_loss(pred: Tensor, gt: Tensor, metric: str = "l2") -> Tensor:
     return chamfer_distance(pred, gt, reduction="mean", metric=metric)
 
 
+def chamfer_loss(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfig,
+                 reduction: str = "mean") -> Tensor:
+    """The Chamfer term of the training loss as ``config.cd_target`` and ``config.cd_loss`` choose it (network
+    frame, squared units for ``"l2"``): a scalar, or ``[B]`` with ``reduction="none"``."""
+    if config.cd_target not in CD_TARGETS:
+        raise ValueError(f"cd_target must be one of {CD_TARGETS}, got {config.cd_target!r}")
+    terms = []
+    if config.cd_target in ("completion", "both"):
+        terms.append(chamfer_distance(outputs["completion"], gt, reduction=reduction, metric=config.cd_loss))
+    if config.cd_target in ("predicted", "both"):
+        if "coarse" not in outputs:
+            raise ValueError(f"cd_target={config.cd_target!r} needs the predicted points (outputs['coarse'])")
+        terms.append(chamfer_distance(outputs["coarse"], gt, reduction=reduction, metric=config.cd_loss))
+    return terms[0] if len(terms) == 1 else terms[0] + terms[1]
+
+
 def total_loss(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfig) -> dict[str, Tensor]:
     """``loss = lambda_cd * L_CD2(completion, gt) + lambda_contrast * L_contrast`` (paper: 0.8 / 0.2).
+
+    ``L_CD2`` is :func:`chamfer_loss` (``config.cd_target``, ``config.cd_loss``); the logged ``cd`` is it too.
 
     The contrast term is dropped (not computed, ``contrast`` absent) when ``config.use_closs`` or
     ``config.use_image`` is off; the CD term keeps its 0.8 weight then.
@@ -70,7 +99,7 @@ def total_loss(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfig)
 
     Returns: ``{"loss": scalar, "cd": L_CD2, "contrast": L_contrast (when active)}``.
     """
-    cd = completion_loss(outputs["completion"], gt, config.cd_loss)
+    cd = chamfer_loss(outputs, gt, config)
     parts = {"cd": cd}
     loss = config.lambda_cd * cd
     if config.use_closs and config.use_image:

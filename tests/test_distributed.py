@@ -31,7 +31,7 @@ pytestmark = [pytest.mark.ycb,
 
 REPO = Path(__file__).resolve().parents[1]
 LOSS_TOL = dict(rel=1e-4, abs=1e-7)
-NO_CLOSS = {**TINY, "use_closs": False}
+NO_CLOSS = {**TINY, "use_closs": False, "cd_target": "both"}  # also the loss on the predicted points
 
 
 # ---------------------------------------------------------------------------------------------- no processes

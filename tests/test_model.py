@@ -32,6 +32,7 @@ from hgac.models import (
     list_models,
     resample_partial,
 )
+from hgac.models.decoder import DecoderBranch
 from hgac.models.hga_encoder import knn_graph, neighbour_max, neighbour_sum_max
 from hgac.models.mscf import AttentionLayer, CrossAttention, SelfAttention
 from hgac.ops import chamfer_distance, farthest_point_sample
@@ -254,6 +255,45 @@ def test_decoder_attention_maps_sum_to_one_over_tokens():
     a = branch.attention_maps(branch.mlp(torch.randn(2, 30, 16)))  # maps are computed from the mapped tokens
     assert a.shape == (2, 30, 5)
     torch.testing.assert_close(a.sum(dim=1), torch.ones(2, 5))
+
+
+def _equal_maps_branch(offset_dim: int) -> DecoderBranch:
+    """A branch whose ``P`` attention maps are all the same (the last attention layer is zero)."""
+    torch.manual_seed(0)
+    branch = DecoderBranch(16, mlp_dims=(16, 8), attn_dim=8, n_points=6, offset_dim=offset_dim, code_dim=4)
+    last = branch.attention[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+    return branch
+
+
+def test_decoder_offsets_start_at_zero_and_spread_points_that_share_a_token():
+    tokens = torch.randn(2, 10, 16)
+    plain, with_offsets = _equal_maps_branch(0), _equal_maps_branch(32)
+    assert with_offsets.point_codes.shape == (6, 4)
+    # the offset MLP's last layer starts at zero: the same points as the plain decoder of the same weights
+    with_offsets.load_state_dict(plain.state_dict(), strict=False)
+    torch.testing.assert_close(with_offsets(tokens), plain(tokens))
+    same = plain(tokens)
+    assert torch.allclose(same, same[:, :1].expand_as(same))  # equal maps -> one place for all 6 points
+    # once trained (here: the last layer set), points that share their attention get apart by their codes
+    with torch.no_grad():
+        with_offsets.offset.net[-1].weight.normal_()
+    spread = with_offsets(tokens)
+    assert torch.cdist(spread[0], spread[0]).add(torch.eye(6) * 1e9).min() > 1e-4
+    # and the offsets learn: the zero-initialised layer gets a gradient from the first loss
+    fresh = _equal_maps_branch(32)
+    fresh(tokens).square().sum().backward()
+    assert fresh.offset.net[-1].weight.grad.abs().sum() > 0
+    assert fresh.point_codes.grad is not None
+
+
+def test_decoder_without_offsets_has_no_offset_parameters():
+    names = {n for n, _ in AttentionDecoder(16, 2, 5, (8,), 8, 4).named_parameters()}
+    assert not any("offset" in n or "point_codes" in n for n in names)
+    names = {n for n, _ in AttentionDecoder(16, 2, 5, (8,), 8, 4, offset_dim=12).named_parameters()}
+    assert "branches.1.point_codes" in names and "branches.1.offset.net.0.weight" in names
 
 
 # ------------------------------------------------------------------------------------------- full model

@@ -663,3 +663,26 @@ def test_the_model_config_chooses_the_training_chamfer():
     assert float(total_loss(out, gt, config.replace(cd_loss="l1"))["cd"]) == pytest.approx(4.25)
     with pytest.raises(ValueError, match="cd_loss must be 'l2' or 'l1'"):
         config.replace(cd_loss="huber")
+
+
+def test_the_model_config_chooses_what_the_training_chamfer_scores():
+    import torch
+
+    from hgac.losses import total_loss
+    from hgac.models.config import HGACNetConfig
+
+    config = HGACNetConfig(use_image=False, use_closs=False)
+    # one predicted point (the decoder's) and one copied input point
+    out = {"completion": torch.tensor([[[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]]),
+           "coarse": torch.tensor([[[3.0, 0.0, 0.0]]])}
+    gt = torch.tensor([[[0.0, 4.0, 0.0]]])
+    completion, predicted = 36.5, 25.0 + 25.0  # the predicted point alone: 25 each way
+    assert float(total_loss(out, gt, config)["cd"]) == pytest.approx(completion)
+    assert float(total_loss(out, gt, config.replace(cd_target="predicted"))["cd"]) == pytest.approx(predicted)
+    parts = total_loss(out, gt, config.replace(cd_target="both"))
+    assert float(parts["cd"]) == pytest.approx(completion + predicted)
+    assert float(parts["loss"]) == pytest.approx(0.8 * (completion + predicted))
+    with pytest.raises(ValueError, match="needs the predicted points"):
+        total_loss({"completion": out["completion"]}, gt, config.replace(cd_target="both"))
+    with pytest.raises(ValueError, match="cd_target must be"):
+        config.replace(cd_target="hidden")

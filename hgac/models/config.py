@@ -101,6 +101,9 @@ class HGACNetConfig:
     decoder_points: int = 128  # points per branch
     decoder_mlp_dims: tuple[int, ...] = (512, 512, 512, 64)  # per-token MLP after the input width
     decoder_attn_dim: int = 256  # hidden width of the 1x1-conv stack producing the attention maps
+    # > 0: each predicted point also gets a learned code and a per-point offset MLP of this hidden width (0: off)
+    decoder_offset_dim: int = 0
+    decoder_code_dim: int = 16  # width of that learned per-point code
 
     # --- C-Loss
     closs_dim: int = 128  # embedding width of the contrastive heads
@@ -108,6 +111,7 @@ class HGACNetConfig:
     lambda_cd: float = 0.8
     lambda_contrast: float = 0.2
     cd_loss: str = "l2"  # training loss's Chamfer: "l2" (L_CD2, the paper's) | "l1"; validation stays L_CD2
+    cd_target: str = "completion"  # what that Chamfer scores: "completion" | "predicted" | "both" (hgac.losses)
 
     # --- image encoder
     image_encoder: str = "swin_tiny_patch4_window7_224"
@@ -183,6 +187,10 @@ class HGACNetConfig:
              f"latent_dim={self.latent_dim} must be divisible by num_heads={self.num_heads}")
         need(self.closs_temperature > 0, f"closs_temperature must be > 0, got {self.closs_temperature}")
         need(self.cd_loss in ("l2", "l1"), f"cd_loss must be 'l2' or 'l1', got {self.cd_loss!r}")
+        need(self.cd_target in ("completion", "predicted", "both"),
+             f"cd_target must be 'completion', 'predicted' or 'both', got {self.cd_target!r}")
+        need(self.decoder_offset_dim >= 0, f"decoder_offset_dim must be >= 0, got {self.decoder_offset_dim}")
+        need(self.decoder_code_dim >= 1, f"decoder_code_dim must be >= 1, got {self.decoder_code_dim}")
         need(len(self.image_stages) >= 1 and all(0 <= s <= 3 for s in self.image_stages)
              and tuple(sorted(set(self.image_stages))) == self.image_stages,
              f"image_stages must be increasing Swin stage indices in 0..3, got {self.image_stages}")
@@ -212,7 +220,7 @@ class HGACNetConfig:
         return cls(**dict(data))
 
 
-TRAINING_ONLY_FIELDS = ("cd_loss", "lambda_cd", "lambda_contrast")
+TRAINING_ONLY_FIELDS = ("cd_loss", "cd_target", "lambda_cd", "lambda_contrast")
 """Fields of the loss, not of the network: a checkpoint trained with other values is still the expected model."""
 
 

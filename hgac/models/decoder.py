@@ -9,6 +9,12 @@ Each of the ``branches`` branches reads all tokens ``[B, T, C]``:
   (computed from the mapped features, as XMFNet's AXform does);
 * each map's weighted sum of token features ``A^T H`` ``[B, P, 64]`` is mapped linearly to xyz ``[B, P, 3]``.
 
+Every predicted point is thus a convex combination of ``T`` per-token points (the linear map of each ``h_t``):
+sharp maps put many points on the same few places. With ``offset_dim > 0`` each of the ``P`` points also has a
+learned code ``[code_dim]``, and an MLP ``[A^T H, code] -> offset_dim -> offset_dim -> 3`` adds a per-point offset
+that can spread points sharing one token apart (a folding step; not in XMFNet). Its last layer starts at zero, so
+the decoder starts as the plain one.
+
 The branches' points are concatenated (``branches * P`` predicted points, 1024 at paper scale) and the FPS
 subsample of the partial input (1024 points, ``hgac.ops.farthest_point_sample``) is appended: exactly
 ``branches * P + n_fps`` output points (2048), no resampling afterwards.
@@ -48,15 +54,25 @@ class DecoderBranch(nn.Module):
 
     Args:
         in_dim: token width ``C``; mlp_dims: per-token MLP widths; attn_dim: hidden width of the attention-map
-        stack; n_points: ``P`` attention maps = points.
+        stack; n_points: ``P`` attention maps = points; offset_dim: hidden width of the per-point offset MLP (0:
+        none); code_dim: width of the learned per-point code it reads.
     """
 
-    def __init__(self, in_dim: int, mlp_dims: tuple[int, ...], attn_dim: int, n_points: int) -> None:
+    def __init__(self, in_dim: int, mlp_dims: tuple[int, ...], attn_dim: int, n_points: int,
+                 offset_dim: int = 0, code_dim: int = 16) -> None:
         super().__init__()
         self.mlp = TokenMLP(in_dim, mlp_dims)
         self.attention = nn.Sequential(nn.Linear(mlp_dims[-1], attn_dim), nn.LayerNorm(attn_dim), nn.ReLU(),
                                        nn.Linear(attn_dim, n_points))
         self.to_xyz = nn.Linear(mlp_dims[-1], 3)
+        self.point_codes: nn.Parameter | None = None
+        self.offset: TokenMLP | None = None
+        if offset_dim > 0:
+            self.point_codes = nn.Parameter(torch.randn(n_points, code_dim))
+            self.offset = TokenMLP(mlp_dims[-1] + code_dim, (offset_dim, offset_dim, 3))
+            last = self.offset.net[-1]
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
 
     def attention_maps(self, h: Tensor) -> Tensor:
         """Mapped token features ``[B, T, F] -> [B, T, P]``, each map (column) sums to 1 over the tokens."""
@@ -65,7 +81,12 @@ class DecoderBranch(nn.Module):
     def forward(self, tokens: Tensor) -> Tensor:
         h = self.mlp(tokens)  # [B, T, F]
         a = self.attention_maps(h)  # [B, T, P]
-        return self.to_xyz(a.transpose(1, 2) @ h)  # [B, P, 3]
+        pooled = a.transpose(1, 2) @ h  # [B, P, F]
+        xyz = self.to_xyz(pooled)  # [B, P, 3]
+        if self.offset is None:
+            return xyz
+        codes = self.point_codes.to(pooled.dtype).expand(pooled.shape[0], -1, -1)
+        return xyz + self.offset(torch.cat([pooled, codes], dim=-1))
 
 
 class DecoderOutput(NamedTuple):
@@ -81,14 +102,16 @@ class AttentionDecoder(nn.Module):
 
     Args:
         in_dim: token width; branches: number of branches; points_per_branch: ``P``; mlp_dims, attn_dim: branch
-        sizes; n_fps: points of the partial input appended (FPS).
+        sizes; n_fps: points of the partial input appended (FPS); offset_dim, code_dim: the per-point offsets
+        (:class:`DecoderBranch`, 0: none).
     """
 
     def __init__(self, in_dim: int, branches: int, points_per_branch: int, mlp_dims: tuple[int, ...],
-                 attn_dim: int, n_fps: int) -> None:
+                 attn_dim: int, n_fps: int, offset_dim: int = 0, code_dim: int = 16) -> None:
         super().__init__()
         self.branches = nn.ModuleList(
-            DecoderBranch(in_dim, mlp_dims, attn_dim, points_per_branch) for _ in range(branches))
+            DecoderBranch(in_dim, mlp_dims, attn_dim, points_per_branch, offset_dim, code_dim)
+            for _ in range(branches))
         self.n_fps = n_fps
 
     def forward(self, tokens: Tensor, partial: Tensor, fps_index: Tensor | None = None) -> DecoderOutput:

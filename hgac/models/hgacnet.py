@@ -221,7 +221,8 @@ class HGACNet(CompletionModel):
         else:
             self.closs_point_head = self.closs_image_head = None
         self.decoder = AttentionDecoder(self.fusion.out_dim, config.decoder_branches, config.decoder_points,
-                                        config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points)
+                                        config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points,
+                                        config.decoder_offset_dim, config.decoder_code_dim)
 
     def forward(self, partial: Tensor, rgb: Tensor | None = None, image_tokens: ImageTokens | None = None,
                 fps_index: Tensor | None = None) -> dict[str, Tensor]:

@@ -108,7 +108,8 @@ class XMFNet(CompletionModel):
         image_dims = self._build_image_encoder(image_seed)
         self.fusion = XMFFusion(config, self.point_encoder.out_dim, image_dims)
         self.decoder = AttentionDecoder(self.fusion.out_dim, config.decoder_branches, config.decoder_points,
-                                        config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points)
+                                        config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points,
+                                        config.decoder_offset_dim, config.decoder_code_dim)
 
     def forward(self, partial: Tensor, rgb: Tensor | None = None, image_tokens: ImageTokens | None = None,
                 fps_index: Tensor | None = None) -> dict[str, Tensor]:
