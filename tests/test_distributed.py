@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -87,15 +88,24 @@ def _assert_same_curve(ddp: Path, single: Path) -> None:
                 assert ra[k] == pytest.approx(rb[k], **LOSS_TOL), (k, ra, rb)
 
 
-def _assert_close_weights(ddp: Path, single: Path) -> None:
+GRADIENT_FREE = re.compile(r"decoder\.branches\.\d+\.attention\.3\.bias$")
+"""The biases of the decoder's attention logits: the softmax over the tokens ignores a shift of one map, so their
+gradient is zero in exact arithmetic and only rounding noise reaches them."""
+
+
+def _assert_close_weights(ddp: Path, single: Path, steps: int, lr: float = 3e-3) -> None:
     """Weights agree to a fraction of one Adam step (lr 3e-3). Not tighter: parameters whose gradient is zero in
-    exact arithmetic (attention key biases, biases of the decoder's softmax logits: a softmax ignores a constant
-    shift) get rounding noise as gradient, which Adam's normalisation turns into steps of up to ~lr whose sign
-    depends on the summation order (measured: up to 2.6e-4; every other weight within 1.2e-6)."""
+    exact arithmetic (attention key biases, :data:`GRADIENT_FREE`) get rounding noise as gradient, which Adam's
+    normalisation turns into steps of up to ~lr whose sign depends on the summation order (measured: up to
+    2.6e-4, and 2.1e-3 for the decoder's logit biases with ``cd_target="both"``; every other weight within
+    1.2e-6). Those biases are only held to Adam's bound, ``steps * lr`` each way."""
     pa, pb = read_checkpoint(ddp / "last.pt"), read_checkpoint(single / "last.pt")
     assert pa["model_state"].keys() == pb["model_state"].keys()  # no "module." prefix
     for k, v in pa["model_state"].items():
-        torch.testing.assert_close(v, pb["model_state"][k], rtol=1e-3, atol=1e-3, msg=k)
+        if GRADIENT_FREE.search(k):
+            assert float((v - pb["model_state"][k]).abs().max()) <= 2 * steps * lr * 1.01, k
+        else:
+            torch.testing.assert_close(v, pb["model_state"][k], rtol=1e-3, atol=1e-3, msg=k)
 
 
 def test_two_processes_give_the_single_process_run(small_dataset, tmp_path):
@@ -131,14 +141,14 @@ def test_two_processes_give_the_single_process_run(small_dataset, tmp_path):
     assert [r["step"] for r in read_metrics(ddp / "closs" / "metrics.jsonl") if r["kind"] == "train"] == [1, 2, 3,
                                                                                                           4, 5, 6]
     assert all("contrast" in r for r in read_metrics(ddp / "closs" / "metrics.jsonl") if r["kind"] == "train")
-    _assert_close_weights(ddp / "closs", single / "closs")
+    _assert_close_weights(ddp / "closs", single / "closs", steps=6)
     # a last batch of 1 on 2 ranks (rank 1 runs a stand-in sample with weight 0); one process resumes the
     # 2-process checkpoint (weights, Adam state, rank 0's RNG) and ends where the single-process run ends
     assert read_checkpoint(ddp / "odd" / "last.pt")["training"]["step"] == 3
     [s] = train(_config(small_dataset, ddp / "odd", NO_CLOSS, epochs=2, batch_size=11, resume=True))
     assert s.step == 4
     _assert_same_curve(ddp / "odd", single / "odd")
-    _assert_close_weights(ddp / "odd", single / "odd")
+    _assert_close_weights(ddp / "odd", single / "odd", steps=4)
 
     # the 2-process checkpoint is a plain one: it loads in one process and gives the logged validation CD
     t = read_checkpoint(ddp / "closs" / "last.pt")["training"]
