@@ -428,12 +428,13 @@ def test_a_completion_model_condition(tmp_path, ycb_all):
 
 
 @pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
-def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
+def test_ship_copies_the_best_or_the_last_checkpoint_with_its_provenance(tmp_path):
+    import torch
     from tiny_config import TINY
 
     from hgac.io import sha256_file
     from hgac.models import create_model
-    from hgac.models.checkpoint import save_checkpoint
+    from hgac.models.checkpoint import load_model, read_checkpoint, save_checkpoint
     from hgac.models.ship import main as ship
 
     run, data = tmp_path / "run", tmp_path / "data"
@@ -454,7 +455,26 @@ def test_ship_copies_the_best_checkpoint_with_its_provenance(tmp_path):
     assert prov["best_validation"]["step"] == 4 and prov["steps"] == 6
     assert prov["dataset"]["generator"]["seed"] == 7 and prov["dataset"]["objects"] == ["025_mug"]
     assert "--lr-milestones 0.6 0.85" in prov["train_command"] and "--per-object" not in prov["train_command"]
+    assert prov["shipped_checkpoint"] == "best" and prov["shipped_validation"]["step"] == 4
     assert ship([str(tmp_path / "nothing"), "--name", "x", "--out", str(tmp_path / "models")]) == 2
+
+    # --checkpoint last: the end of training, without what only --resume reads
+    assert ship([str(run), "--name", "tiny-last", "--checkpoint", "last", "--out", str(tmp_path / "models")]) == 2
+    save_checkpoint(run / "last.pt", model, model.config.to_dict(), model_name="tiny",
+                    training={"step": 6, "optimizer": {"state": {}}, "scheduler": {}, "rng": {"torch": 1}})
+    assert ship([str(run), "--name", "tiny-last", "--checkpoint", "last", "--out", str(tmp_path / "models")]) == 0
+    last = tmp_path / "models" / "tiny-last.pt"
+    prov = json.loads((tmp_path / "models" / "tiny-last.json").read_text())
+    assert prov["sha256"] == sha256_file(last) and prov["shipped_checkpoint"] == "last"
+    assert prov["shipped_validation"]["step"] == 6 and prov["best_validation"]["step"] == 4
+    payload = read_checkpoint(last)
+    assert payload["training"] == {"step": 6}
+    loaded, _ = load_model(last)
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[k], v)
+    (run / "last.pt").write_bytes((run / "last.pt").read_bytes()[:5000])
+    assert ship([str(run), "--name", "tiny-cut", "--checkpoint", "last", "--out", str(tmp_path / "models")]) == 2
+    assert not (tmp_path / "models" / "tiny-cut.pt").exists()
 
 
 def test_compare_joins_runs_of_the_same_trials_and_refuses_others(run_two, tmp_path):

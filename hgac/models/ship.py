@@ -1,27 +1,38 @@
 """Package a trained run as a shipped model: ``assets/models/<name>.pt`` and its provenance.
 
-    python -m hgac.models.ship RUN_DIR --name hgacnet-cpu [--evaluation EVAL_DIR ...]
+    python -m hgac.models.ship RUN_DIR --name hgacnet-cpu [--checkpoint best|last] [--evaluation EVAL_DIR ...]
 
-Copies ``RUN_DIR/best.pt`` (weights only, without the frozen image encoder when it can be rebuilt)
-and writes ``assets/models/<name>.json``: the training command and config, the dataset's generator
-settings and seed, the best validation metrics, the evaluation summaries given, the file's SHA-256
-and the git commit at shipping time (the checkpoint records the trainer's own config and data fingerprint).
+Copies ``RUN_DIR/best.pt`` (weights only, without the frozen image encoder when it can be rebuilt), or with
+``--checkpoint last`` the run's ``last.pt`` without its optimizer, scheduler and RNG state. ``last`` is the
+honest choice when the run validated on the split it is scored on: ``best.pt`` is picked on those samples.
+Writes ``assets/models/<name>.json``: the training command and config, the dataset's generator settings and
+seed, the shipped checkpoint's step and validation, the best validation metrics, the evaluation summaries
+given, the file's SHA-256 and the git commit at shipping time (the checkpoint records the trainer's own config
+and data fingerprint).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import io
 import json
 import shlex
-import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import torch
+
 from hgac.cli import config_from_args, option
 from hgac.io import atomic_write, sha256_file
+from hgac.models.checkpoint import CheckpointError, read_checkpoint
 from hgac.models.pretrained import weights_dir
+
+CHECKPOINTS = ("best", "last")
+RESUME_ONLY_KEYS = ("optimizer", "scheduler", "rng", "last_loss")
+"""Entries of ``last.pt``'s ``training`` record that only ``--resume`` reads: left out of a shipped model."""
 
 
 def _git_commit() -> str | None:
@@ -49,11 +60,26 @@ def _train_command(cfg: dict) -> str:
     return shlex.join(args)
 
 
-def provenance(run: Path, name: str, evaluations: list[Path]) -> dict:
+def shipped_bytes(run: Path, checkpoint: str) -> bytes:
+    """The file to ship: ``best.pt`` as written, or ``last.pt`` without what only ``--resume`` needs."""
+    if checkpoint == "best":
+        return (run / "best.pt").read_bytes()
+    payload = read_checkpoint(run / "last.pt")
+    training = payload.get("training") or {}
+    payload["training"] = {k: v for k, v in training.items() if k not in RESUME_ONLY_KEYS}
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    return buffer.getvalue()
+
+
+def provenance(run: Path, name: str, evaluations: list[Path], checkpoint: str = "best",
+               sha256: str | None = None) -> dict:
     cfg = json.loads((run / "train_config.json").read_text())
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     val = [r for r in rows if r.get("kind") == "val"]
     best = min(val, key=lambda r: r["cd"]) if val else None
+    steps = max((r.get("step", 0) for r in rows), default=0)
+    shipped_val = best if checkpoint == "best" else next((r for r in reversed(val) if r.get("step") == steps), None)
     data = Path(cfg["data"])
     dataset = json.loads((data / "dataset.json").read_text()) if (data / "dataset.json").is_file() else {}
     keys = [o["key"] for o in dataset.get("objects", [])]
@@ -65,9 +91,10 @@ def provenance(run: Path, name: str, evaluations: list[Path]) -> dict:
         evals[str(e)] = {"command": m.get("run", {}).get("command"), "split": m.get("run", {}).get(
             "config", {}).get("split"), "object_splits": agg.get("object_splits"), "overall": agg.get("overall")}
     return {
-        "name": name, "file": f"{name}.pt", "sha256": sha256_file(run / "best.pt"),
+        "name": name, "file": f"{name}.pt", "sha256": sha256 or sha256_file(run / f"{checkpoint}.pt"),
         "train_command": _train_command(cfg), "train_config": cfg,
-        "steps": max((r.get("step", 0) for r in rows), default=0), "best_validation": best,
+        "steps": steps, "shipped_checkpoint": checkpoint, "shipped_validation": shipped_val,
+        "best_validation": best,
         "dataset": {"path": cfg["data"], "generator": dataset.get("generator"),
                     "objects": [o["key"] for o in dataset.get("objects", [])],
                     "samples_per_object": per_object,
@@ -84,6 +111,8 @@ def provenance(run: Path, name: str, evaluations: list[Path]) -> dict:
 class ShipCommand:
     run: Path = option(None, "training output folder (best.pt, train_config.json, metrics.jsonl)", positional=True)
     name: str = option(None, "shipped name, e.g. hgacnet-cpu", required=True)
+    checkpoint: str = option("best", "which checkpoint of the run: best (lowest validation CD) or last (the end of "
+                             "training; use it when validation ran on the evaluation split)", choices=CHECKPOINTS)
     evaluation: tuple[Path, ...] = option((), "hgac.evaluate output folders")
     out: Path | None = option(None, "folder of the shipped models (default: the package's weights, assets/models in "
                               "a checkout)")
@@ -93,13 +122,19 @@ def main(argv=None) -> int:
     a = config_from_args(ShipCommand, argv, "python -m hgac.models.ship", __doc__,
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     a = replace(a, out=a.out or weights_dir())
-    if not (a.run / "best.pt").is_file():
-        print(f"error: {a.run} has no best.pt", file=sys.stderr)
+    source = a.run / f"{a.checkpoint}.pt"
+    if not source.is_file():
+        print(f"error: {a.run} has no {source.name}", file=sys.stderr)
         return 2
-    prov = provenance(a.run, a.name, a.evaluation)
+    try:
+        data = shipped_bytes(a.run, a.checkpoint)
+    except CheckpointError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    prov = provenance(a.run, a.name, a.evaluation, a.checkpoint, hashlib.sha256(data).hexdigest())
     a.out.mkdir(parents=True, exist_ok=True)
-    with atomic_write(a.out / f"{a.name}.pt") as fh, open(a.run / "best.pt", "rb") as src:
-        shutil.copyfileobj(src, fh)
+    with atomic_write(a.out / f"{a.name}.pt") as fh:
+        fh.write(data)
     with atomic_write(a.out / f"{a.name}.json", "w") as fh:
         json.dump(prov, fh, indent=1)
     shipped = (a.out / f"{a.name}.pt").resolve()  # through the package's symlink: the file git tracks
