@@ -169,6 +169,26 @@ def test_gad_score_receives_gradient():
     assert gad.score_conv.bias.grad.abs().sum() > 0
 
 
+def test_gad_point_score_is_the_papers_psi_of_the_point_feature_alone():
+    torch.manual_seed(0)
+    gad = GraphAttentionDownsampling(16, n_keep=10, score="point")
+    assert not hasattr(gad, "score_conv")
+    xyz, feats = cloud(2, 40), torch.randn(2, 40, 16)
+    idx = knn_graph(xyz, 4)
+    out = gad(xyz, feats, idx)
+    torch.testing.assert_close(out.scores, (feats @ gad.score_linear.weight.t() + gad.score_linear.bias).squeeze(-1))
+    # the neighbours do not matter: another graph gives the same scores and the same kept points
+    assert torch.equal(gad(xyz, feats, knn_graph(xyz, 7)).indices, out.indices)
+    out.features.square().sum().backward()
+    assert gad.score_linear.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="GAD score must be one of"):
+        GraphAttentionDownsampling(16, n_keep=10, score="mean")
+    with pytest.raises(ValueError, match="gad_score must be"):
+        HGACNetConfig(gad_score="mean")
+    model = create_model("hgacnet", seed=0, **{**TINY, "use_image": False, "use_closs": False, "gad_score": "point"})
+    assert model.point_encoder.gad1.score_kind == "point" == model.point_encoder.gad2.score_kind
+
+
 def test_positional_encoding():
     pe = PositionalEncoding(16, 24, n_freq=3, groups=4)
     xyz = cloud(2, 10)

@@ -83,6 +83,7 @@ class HGACNetConfig:
     shared_mlp_dims: tuple[int, ...] = (64, 64)  # xyz -> F_p
     gd_dims: tuple[int, int, int] = (128, 256, 512)  # GD widths at 2048, 512 and 128 points
     gad_points: tuple[int, int] = (512, 128)  # GAD 2048 -> 512 (local set) -> 128 (global set)
+    gad_score: str = "edge"  # GAD's score: "edge" (XMFNet's EdgePooling) | "point" (the paper's psi(f_i)); HGACNet only
     pe_frequencies: int = 6  # sinusoidal gamma(p): sin/cos(2^f * pi * p), f < pe_frequencies
     local_dim: int = 256  # D_l of F_l (independent projection of the 512-point level)
     global_dim: int = 512  # D_g of F_g (independent projection of the 128-point level)
@@ -189,6 +190,7 @@ class HGACNetConfig:
         need(self.cd_loss in ("l2", "l1"), f"cd_loss must be 'l2' or 'l1', got {self.cd_loss!r}")
         need(self.cd_target in ("completion", "predicted", "both"),
              f"cd_target must be 'completion', 'predicted' or 'both', got {self.cd_target!r}")
+        need(self.gad_score in ("edge", "point"), f"gad_score must be 'edge' or 'point', got {self.gad_score!r}")
         need(self.decoder_offset_dim >= 0, f"decoder_offset_dim must be >= 0, got {self.decoder_offset_dim}")
         need(self.decoder_code_dim >= 1, f"decoder_code_dim must be >= 1, got {self.decoder_code_dim}")
         need(len(self.image_stages) >= 1 and all(0 <= s <= 3 for s in self.image_stages)

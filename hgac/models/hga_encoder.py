@@ -260,26 +260,37 @@ class GADOutput(NamedTuple):
     scores: Tensor  # [B, N] scores of all input points
 
 
+GAD_SCORES = ("edge", "point")
+
+
 class GraphAttentionDownsampling(nn.Module):
     """Graph Attention Downsampling (GAD): learned score per point, keep the ``n_keep`` top-scoring points.
 
-    Score ``w_i = psi(f_i) = max_j score_conv([f_j - f_i, f_i])`` over the ``k`` graph neighbours ``j`` of ``i``
-    (the edge-feature score of XMFNet's EdgePooling), ``score_conv`` a 1x1 convolution ``2 C -> 1``. Being linear
-    it is evaluated as ``v . f_i + b + max_j u . f_j`` (``u`` / ``v`` = the two weight halves recombined).
+    ``score="edge"`` (default, XMFNet's EdgePooling): ``w_i = max_j score_conv([f_j - f_i, f_i])`` over the ``k``
+    graph neighbours ``j`` of ``i``, ``score_conv`` a 1x1 convolution ``2 C -> 1``. Being linear it is evaluated
+    as ``v . f_i + b + max_j u . f_j`` (``u`` / ``v`` = the two weight halves recombined).
+    ``score="point"`` (the paper's ``w_i = psi(f_i)``): a linear ``C -> 1`` of the point's own feature.
     The kept features are multiplied by ``tanh(w_i)`` so the scoring function receives gradient through the
     selection.
 
     Args:
-        in_dim: ``C``; n_keep: ``M`` points kept.
+        in_dim: ``C``; n_keep: ``M`` points kept; score: ``"edge"`` or ``"point"``.
     """
 
-    def __init__(self, in_dim: int, n_keep: int) -> None:
+    def __init__(self, in_dim: int, n_keep: int, score: str = "edge") -> None:
         super().__init__()
-        self.in_dim, self.n_keep = in_dim, n_keep
-        self.score_conv = nn.Conv2d(2 * in_dim, 1, kernel_size=1)
+        if score not in GAD_SCORES:
+            raise ValueError(f"GAD score must be one of {GAD_SCORES}, got {score!r}")
+        self.in_dim, self.n_keep, self.score_kind = in_dim, n_keep, score
+        if score == "edge":
+            self.score_conv = nn.Conv2d(2 * in_dim, 1, kernel_size=1)
+        else:
+            self.score_linear = nn.Linear(in_dim, 1)
 
     def score(self, feats: Tensor, idx: Tensor) -> Tensor:
         """``[B, N, C]`` features and ``[B, N, k]`` graph -> ``[B, N]`` scores."""
+        if self.score_kind == "point":
+            return self.score_linear(feats).squeeze(-1)
         w = self.score_conv.weight.flatten()  # [2C]: w_d on (f_j - f_i), w_c on f_i
         w_d, w_c = w[: self.in_dim], w[self.in_dim :]
         u = feats @ w_d  # [B, N]
@@ -359,10 +370,10 @@ class HGAEncoder(nn.Module):
         n_local, n_global = c.gad_points
         self.shared_mlp = SharedMLP(3, c.shared_mlp_dims, g, s)
         self.gd1 = GraphDescriptor(d0, d1, c.k, g, s)
-        self.gad1 = GraphAttentionDownsampling(d1, n_local)
+        self.gad1 = GraphAttentionDownsampling(d1, n_local, c.gad_score)
         self.pe1 = PositionalEncoding(d1, d1, c.pe_frequencies, g, s)
         self.gd2 = GraphDescriptor(d1, d2, c.k, g, s)
-        self.gad2 = GraphAttentionDownsampling(d2, n_global)
+        self.gad2 = GraphAttentionDownsampling(d2, n_global, c.gad_score)
         self.pe2 = PositionalEncoding(d2, d2, c.pe_frequencies, g, s)
         self.gd3 = GraphDescriptor(d2, d3, c.k, g, s)
         self.local_proj = FeatureProjection(d2, c.local_dim, g, s) if c.use_local else None
