@@ -1,4 +1,5 @@
-"""benchmarks.completion_coverage and benchmarks.occluder_mix: what a completion covers, which occluders a view has."""
+"""benchmarks.completion_coverage, occluder_mix and gad_duplicates: what a completion covers, which occluders a view
+has, which copies GAD keeps."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ import numpy as np
 import pytest
 
 from benchmarks.completion_coverage import coverage
+
+N_COPIES = 120  # points copied once in the padded cloud of the GAD test
 
 
 def _sphere(n: int, seed: int) -> np.ndarray:
@@ -39,3 +42,39 @@ def test_the_occluder_mix_counts_each_kind_with_its_camera_elevations():
                                                                                      "cylinder", "ycb"]
     lines = mix_table([("none", 30.0), ("box", 40.0), ("box", 60.0), ("ycb", 20.0)])
     assert "| box | 2 | 0.50 | 42 / 50 / 58 |" in lines and "| cylinder | 0 | 0.00 | - |" in lines
+
+
+def test_gad_keeps_copies_together_and_ranks_them_last_only_inside_the_block():
+    import torch
+    from tiny_config import TINY
+
+    from benchmarks.gad_duplicates import copies_ranked_last, duplicate_share, first_occurrences, gad_modules, in_bin
+    from hgac.models import create_model
+
+    torch.manual_seed(0)
+    unique = torch.randn(300, 3) * 0.3
+    cloud = torch.cat([unique, unique[:N_COPIES]])  # the first N_COPIES points twice, as padding makes them
+    order = torch.randperm(len(cloud))
+    cloud = cloud[order]
+    first = first_occurrences(cloud[None])[0]
+    assert int((~first).sum()) == N_COPIES and duplicate_share(cloud.numpy()) == pytest.approx(N_COPIES / len(cloud))
+    assert torch.equal(torch.unique(cloud[first], dim=0), torch.unique(cloud, dim=0))  # one of each kept
+
+    model = create_model("hgacnet", seed=0, **{**TINY, "use_image": False, "use_closs": False}).eval()
+    partial = cloud[torch.arange(model.config.num_points) % len(cloud)][None]
+    kept = []
+    hook = gad_modules(model)[0].register_forward_hook(lambda _m, _i, out: kept.append(out.xyz[0]))
+    with torch.no_grad():
+        as_is = model(partial)["completion"]
+        with copies_ranked_last(model):
+            changed = model(partial)["completion"]
+        again = model(partial)["completion"]
+    hook.remove()
+    n_unique = len(torch.unique(partial[0], dim=0))
+    n_keep = model.config.gad_points[0]
+    assert n_unique >= n_keep  # enough distinct points: ranked last, no copy is kept
+    assert duplicate_share(kept[1].numpy()) == 0.0 and duplicate_share(kept[0].numpy()) > 0.0
+    assert torch.equal(again, as_is) and not torch.equal(changed, as_is)  # the change ends with the block
+    assert [in_bin(v, 0.0, 0.0) for v in (0.0, 0.01)] == [True, False]
+    assert in_bin(0.05, 0.05, 0.25) and not in_bin(0.05, 0.0, 0.05) and in_bin(1.0, 0.25, 1.0)
+
