@@ -35,7 +35,7 @@ from hgac.models import (
 from hgac.models.decoder import DecoderBranch
 from hgac.models.hga_encoder import knn_graph, neighbour_max, neighbour_sum_max
 from hgac.models.mscf import AttentionLayer, CrossAttention, SelfAttention
-from hgac.ops import chamfer_distance, farthest_point_sample
+from hgac.ops import chamfer_distance, farthest_point_sample, gather_points
 
 pytestmark = pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
 
@@ -187,6 +187,24 @@ def test_gad_point_score_is_the_papers_psi_of_the_point_feature_alone():
         HGACNetConfig(gad_score="mean")
     model = create_model("hgacnet", seed=0, **{**TINY, "use_image": False, "use_closs": False, "gad_score": "point"})
     assert model.point_encoder.gad1.score_kind == "point" == model.point_encoder.gad2.score_kind
+
+
+def test_gad_sigmoid_gate_never_flips_a_kept_feature():
+    torch.manual_seed(0)
+    xyz, feats = cloud(2, 40), torch.randn(2, 40, 16)
+    idx = knn_graph(xyz, 4)
+    tanh_gad = GraphAttentionDownsampling(16, n_keep=40)  # keep all: some scores are negative
+    sigmoid_gad = GraphAttentionDownsampling(16, n_keep=40, gate="sigmoid")
+    sigmoid_gad.load_state_dict(tanh_gad.state_dict())
+    a, b = tanh_gad(xyz, feats, idx), sigmoid_gad(xyz, feats, idx)
+    assert torch.equal(a.indices, b.indices) and (a.scores < 0).any()
+    kept = gather_points(feats, b.indices)
+    torch.testing.assert_close(b.features, kept * torch.sigmoid(b.scores.gather(1, b.indices)).unsqueeze(-1))
+    assert ((b.features * kept) >= 0).all() and ((a.features * kept) < 0).any()
+    with pytest.raises(ValueError, match="GAD gate must be one of"):
+        GraphAttentionDownsampling(16, n_keep=10, gate="relu")
+    with pytest.raises(ValueError, match="gad_gate must be"):
+        HGACNetConfig(gad_gate="relu")
 
 
 def test_positional_encoding():

@@ -84,6 +84,7 @@ class HGACNetConfig:
     gd_dims: tuple[int, int, int] = (128, 256, 512)  # GD widths at 2048, 512 and 128 points
     gad_points: tuple[int, int] = (512, 128)  # GAD 2048 -> 512 (local set) -> 128 (global set)
     gad_score: str = "edge"  # GAD's score: "edge" (XMFNet's EdgePooling) | "point" (the paper's psi(f_i)); HGACNet only
+    gad_gate: str = "tanh"  # gate of the kept features: "tanh" (XMFNet's, may flip a sign) | "sigmoid"; HGACNet only
     pe_frequencies: int = 6  # sinusoidal gamma(p): sin/cos(2^f * pi * p), f < pe_frequencies
     local_dim: int = 256  # D_l of F_l (independent projection of the 512-point level)
     global_dim: int = 512  # D_g of F_g (independent projection of the 128-point level)
@@ -191,6 +192,7 @@ class HGACNetConfig:
         need(self.cd_target in ("completion", "predicted", "both"),
              f"cd_target must be 'completion', 'predicted' or 'both', got {self.cd_target!r}")
         need(self.gad_score in ("edge", "point"), f"gad_score must be 'edge' or 'point', got {self.gad_score!r}")
+        need(self.gad_gate in ("tanh", "sigmoid"), f"gad_gate must be 'tanh' or 'sigmoid', got {self.gad_gate!r}")
         need(self.decoder_offset_dim >= 0, f"decoder_offset_dim must be >= 0, got {self.decoder_offset_dim}")
         need(self.decoder_code_dim >= 1, f"decoder_code_dim must be >= 1, got {self.decoder_code_dim}")
         need(len(self.image_stages) >= 1 and all(0 <= s <= 3 for s in self.image_stages)

@@ -261,6 +261,7 @@ class GADOutput(NamedTuple):
 
 
 GAD_SCORES = ("edge", "point")
+GAD_GATES = ("tanh", "sigmoid")
 
 
 class GraphAttentionDownsampling(nn.Module):
@@ -270,18 +271,22 @@ class GraphAttentionDownsampling(nn.Module):
     graph neighbours ``j`` of ``i``, ``score_conv`` a 1x1 convolution ``2 C -> 1``. Being linear it is evaluated
     as ``v . f_i + b + max_j u . f_j`` (``u`` / ``v`` = the two weight halves recombined).
     ``score="point"`` (the paper's ``w_i = psi(f_i)``): a linear ``C -> 1`` of the point's own feature.
-    The kept features are multiplied by ``tanh(w_i)`` so the scoring function receives gradient through the
-    selection.
+    The kept features are multiplied by a gate of their score so the scoring function receives gradient through
+    the selection: ``tanh(w_i)`` (default, XMFNet's; a negative score flips the feature's sign) or
+    ``sigmoid(w_i)`` (in (0, 1): never flips it).
 
     Args:
-        in_dim: ``C``; n_keep: ``M`` points kept; score: ``"edge"`` or ``"point"``.
+        in_dim: ``C``; n_keep: ``M`` points kept; score: ``"edge"`` or ``"point"``; gate: ``"tanh"`` or
+        ``"sigmoid"``.
     """
 
-    def __init__(self, in_dim: int, n_keep: int, score: str = "edge") -> None:
+    def __init__(self, in_dim: int, n_keep: int, score: str = "edge", gate: str = "tanh") -> None:
         super().__init__()
         if score not in GAD_SCORES:
             raise ValueError(f"GAD score must be one of {GAD_SCORES}, got {score!r}")
-        self.in_dim, self.n_keep, self.score_kind = in_dim, n_keep, score
+        if gate not in GAD_GATES:
+            raise ValueError(f"GAD gate must be one of {GAD_GATES}, got {gate!r}")
+        self.in_dim, self.n_keep, self.score_kind, self.gate_kind = in_dim, n_keep, score, gate
         if score == "edge":
             self.score_conv = nn.Conv2d(2 * in_dim, 1, kernel_size=1)
         else:
@@ -303,7 +308,8 @@ class GraphAttentionDownsampling(nn.Module):
             raise ValueError(f"GAD cannot keep {self.n_keep} of {feats.shape[1]} points")
         scores = self.score(feats, idx)
         keep = scores.topk(self.n_keep, dim=1, sorted=True).indices  # [B, M]
-        gate = torch.tanh(scores.gather(1, keep)).unsqueeze(-1)
+        kept_scores = scores.gather(1, keep)
+        gate = (torch.sigmoid(kept_scores) if self.gate_kind == "sigmoid" else torch.tanh(kept_scores)).unsqueeze(-1)
         return GADOutput(gather_points(xyz, keep), gather_points(feats, keep) * gate, keep, scores)
 
 
@@ -370,10 +376,10 @@ class HGAEncoder(nn.Module):
         n_local, n_global = c.gad_points
         self.shared_mlp = SharedMLP(3, c.shared_mlp_dims, g, s)
         self.gd1 = GraphDescriptor(d0, d1, c.k, g, s)
-        self.gad1 = GraphAttentionDownsampling(d1, n_local, c.gad_score)
+        self.gad1 = GraphAttentionDownsampling(d1, n_local, c.gad_score, c.gad_gate)
         self.pe1 = PositionalEncoding(d1, d1, c.pe_frequencies, g, s)
         self.gd2 = GraphDescriptor(d1, d2, c.k, g, s)
-        self.gad2 = GraphAttentionDownsampling(d2, n_global, c.gad_score)
+        self.gad2 = GraphAttentionDownsampling(d2, n_global, c.gad_score, c.gad_gate)
         self.pe2 = PositionalEncoding(d2, d2, c.pe_frequencies, g, s)
         self.gd3 = GraphDescriptor(d2, d3, c.k, g, s)
         self.local_proj = FeatureProjection(d2, c.local_dim, g, s) if c.use_local else None
