@@ -43,6 +43,15 @@ class CoverageCommand:
     json: Path | None = option(None, "also write the numbers here")
 
 
+def sample_arrays(sample: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A dataset sample (world frame) as a completer takes it: partial and complete ``[N, 3]`` float64 metres,
+    and the RGB image ``[H, W, 3]`` uint8."""
+    partial = sample["partial"].numpy().astype(np.float64)
+    complete = sample["complete"].numpy().astype(np.float64)
+    rgb = (sample["rgb"].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+    return partial, complete, rgb
+
+
 def predicted_points(completer, n_fps: int, partial: np.ndarray, rgb: np.ndarray | None) -> np.ndarray:
     """The points a model predicts for one sample (its completion without the copied FPS input points)."""
     completion = completer(partial, rgb)
@@ -82,8 +91,7 @@ def measure(config: CoverageCommand) -> dict[str, dict[str, float]]:
         n_fps = completer.model.decoder.n_fps
         rows = []
         for s in samples:
-            partial, complete = s["partial"].numpy().astype(np.float64), s["complete"].numpy().astype(np.float64)
-            rgb = (s["rgb"].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+            partial, complete, rgb = sample_arrays(s)
             rows.append(coverage(predicted_points(completer, n_fps, partial, rgb), partial, complete))
         results[str(path)] = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
     return results

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.completion_coverage import sample_arrays
 from hgac.cli import CLI_ERRORS, config_from_args, option, report_error
 from hgac.io import write_json_atomic
 
@@ -127,8 +128,7 @@ def measure_model(path: Path, samples: list[dict], config: GADDuplicatesCommand)
     rows, paired = [], []
     try:
         for s in samples:
-            partial, complete = s["partial"].numpy().astype(np.float64), s["complete"].numpy().astype(np.float64)
-            rgb = (s["rgb"].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+            partial, complete, rgb = sample_arrays(s)
             share = duplicate_share(partial)
             completion = completer(partial, rgb)
             rows.append((share, duplicate_share(kept[0]), duplicate_share(kept[1])))
