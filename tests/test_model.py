@@ -267,6 +267,32 @@ def test_attention_layer_rows_and_attend(cls):
         torch.testing.assert_close(layer.attend(q, context), layer.attn(q, context, context, need_weights=False)[0])
 
 
+@pytest.mark.parametrize("cls", [SelfAttention, CrossAttention])
+def test_post_norm_attention_layer_is_xmfnets(cls):
+    """``post_norm``: ``LN(q + MHA(q, c, c))`` on the raw sets, no FFN; ``rows`` still picks rows of the output."""
+    torch.manual_seed(0)
+    layer = cls(16, 2, post_norm=True).eval()
+    assert layer.ffn is None and layer.norm_ffn is None and layer.norm_context is None
+    x, ctx = torch.randn(2, 40, 16), torch.randn(2, 25, 16)
+    kv = ctx if layer.cross else x
+    ref = layer.norm_q(x + layer.attn(x, kv, kv, need_weights=False)[0])
+    torch.testing.assert_close(layer(x, ctx), ref)
+    rows = torch.stack([torch.randperm(40)[:12] for _ in range(2)])
+    torch.testing.assert_close(layer(x, ctx, rows=rows), torch.stack([ref[b, rows[b]] for b in range(2)]))
+
+
+def test_xmfnet_attention_switch_builds_post_norm_layers_without_ffn():
+    base = {**TINY, "use_image": False, "use_closs": False}
+    pre = create_model("xmfnet", seed=0, **base)
+    post = create_model("xmfnet", seed=0, **base, xmf_attention="post-norm")
+    assert all(layer.post_norm for layer in [*post.fusion.self_attn, post.fusion.skip_attn])
+    assert not any(layer.post_norm for layer in [*pre.fusion.self_attn, pre.fusion.skip_attn])
+    assert sum(p.numel() for p in post.parameters()) < sum(p.numel() for p in pre.parameters())
+    assert post(cloud(2, TINY["num_points"]))["completion"].shape == (2, N_OUT, 3)
+    with pytest.raises(ValueError, match="xmf_attention must be"):
+        HGACNetConfig(xmf_attention="sandwich")
+
+
 def test_mscf_paper_token_count():
     """Paper scale, token layout: 128 + 128 + 512 + 128 + 512 = 1408 decoder tokens of width 256."""
     cfg = get_config("hgacnet")

@@ -133,6 +133,7 @@ class HGACNetConfig:
 
     # --- XMFNet-style baseline only (arch="xmfnet" ignores fusion, use_mscf, use_local, pe_frequencies, xmf_points)
     xmf_layers: int = 2  # stacked (cross-attention to image, self-attention) blocks
+    xmf_attention: str = "pre-norm"  # "pre-norm": HGACNet's layers, with FFN | "post-norm": XMFNet's, no FFN
     xmf_points: int = 128  # unused since the baseline pools by edge scores (gad_points); kept for old checkpoints
 
     def __post_init__(self) -> None:
@@ -192,6 +193,8 @@ class HGACNetConfig:
         need(self.cd_target in ("completion", "predicted", "both"),
              f"cd_target must be 'completion', 'predicted' or 'both', got {self.cd_target!r}")
         need(self.gad_score in ("edge", "point"), f"gad_score must be 'edge' or 'point', got {self.gad_score!r}")
+        need(self.xmf_attention in ("pre-norm", "post-norm"),
+             f"xmf_attention must be 'pre-norm' or 'post-norm', got {self.xmf_attention!r}")
         need(self.gad_gate in ("tanh", "sigmoid"), f"gad_gate must be 'tanh' or 'sigmoid', got {self.gad_gate!r}")
         need(self.decoder_offset_dim >= 0, f"decoder_offset_dim must be >= 0, got {self.decoder_offset_dim}")
         need(self.decoder_code_dim >= 1, f"decoder_code_dim must be >= 1, got {self.decoder_code_dim}")

@@ -75,21 +75,28 @@ class AttentionLayer(nn.Module):
     Self-attention when ``cross=False`` (the context is the query set itself), cross-attention to ``context``
     otherwise.
 
+    ``post_norm=True`` is XMFNet's layer instead: ``x = LN(q + MHA(q, c, c))``, no FFN (``norm_q`` is then the
+    output norm; ``ffn_ratio`` is unused).
+
     Args:
         dim: token width ``D``; num_heads: heads (``D % num_heads == 0``); ffn_ratio: FFN hidden = ``ratio * D``;
-        dropout: attention dropout; cross: whether the layer attends to a separate context set.
+        dropout: attention dropout; cross: whether the layer attends to a separate context set; post_norm:
+        XMFNet's post-norm layer without FFN.
     """
 
     def __init__(self, dim: int, num_heads: int, ffn_ratio: float = 2.0, dropout: float = 0.0,
-                 cross: bool = False) -> None:
+                 cross: bool = False, post_norm: bool = False) -> None:
         super().__init__()
-        self.cross = cross
+        self.cross, self.post_norm = cross, post_norm
         self.norm_q = nn.LayerNorm(dim)
-        self.norm_context = nn.LayerNorm(dim) if cross else None
+        self.norm_context = nn.LayerNorm(dim) if cross and not post_norm else None
         self.attn = nn.MultiheadAttention(dim, num_heads, dropout=dropout, batch_first=True)
-        hidden = int(round(dim * ffn_ratio))
-        self.norm_ffn = nn.LayerNorm(dim)
-        self.ffn = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        self.norm_ffn: nn.LayerNorm | None = None
+        self.ffn: nn.Sequential | None = None
+        if not post_norm:
+            hidden = int(round(dim * ffn_ratio))
+            self.norm_ffn = nn.LayerNorm(dim)
+            self.ffn = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
 
     def forward(self, query: Tensor, context: Tensor | None = None, rows: Tensor | None = None) -> Tensor:
         """``query`` ``[B, T_q, D]``, ``context`` ``[B, T_c, D]`` (cross only) -> ``[B, T_q, D]``.
@@ -99,6 +106,11 @@ class AttentionLayer(nn.Module):
         self-attention layer still attends to ALL of ``query``)."""
         if self.cross and context is None:
             raise ValueError("CrossAttention needs a context set")
+        if self.post_norm:
+            kv = context if self.cross else query
+            if rows is not None:
+                query = query.gather(1, rows.unsqueeze(-1).expand(-1, -1, query.shape[-1]))
+            return self.norm_q(query + self.attend(query, kv))
         if rows is None:
             q = self.norm_q(query)
             kv = self.norm_context(context) if self.cross else q
@@ -134,8 +146,9 @@ class AttentionLayer(nn.Module):
 class SelfAttention(AttentionLayer):
     """Self-attention layer within one set (``F_gg``, ``F_ll``)."""
 
-    def __init__(self, dim: int, num_heads: int, ffn_ratio: float = 2.0, dropout: float = 0.0) -> None:
-        super().__init__(dim, num_heads, ffn_ratio, dropout, cross=False)
+    def __init__(self, dim: int, num_heads: int, ffn_ratio: float = 2.0, dropout: float = 0.0,
+                 post_norm: bool = False) -> None:
+        super().__init__(dim, num_heads, ffn_ratio, dropout, cross=False, post_norm=post_norm)
 
     def forward(self, query: Tensor, context: Tensor | None = None, rows: Tensor | None = None) -> Tensor:
         return super().forward(query, rows=rows)
@@ -144,8 +157,9 @@ class SelfAttention(AttentionLayer):
 class CrossAttention(AttentionLayer):
     """Cross-attention layer: queries from one set, keys / values from another (``F_gl``, ``F_Ig``, ``F_Il``)."""
 
-    def __init__(self, dim: int, num_heads: int, ffn_ratio: float = 2.0, dropout: float = 0.0) -> None:
-        super().__init__(dim, num_heads, ffn_ratio, dropout, cross=True)
+    def __init__(self, dim: int, num_heads: int, ffn_ratio: float = 2.0, dropout: float = 0.0,
+                 post_norm: bool = False) -> None:
+        super().__init__(dim, num_heads, ffn_ratio, dropout, cross=True, post_norm=post_norm)
 
 
 class MSCFOutput(NamedTuple):

@@ -76,12 +76,13 @@ class XMFFusion(nn.Module):
     def __init__(self, config: HGACNetConfig, point_dim: int, image_dims: Sequence[int] | None) -> None:
         super().__init__()
         d, h, r, p = config.latent_dim, config.num_heads, config.ffn_ratio, config.attn_dropout
+        post = config.xmf_attention == "post-norm"
         self.psi_points = LatentProjection(point_dim, d)
         self.psi_image = nn.ModuleList(LatentProjection(c, d) for c in image_dims) if image_dims else None
-        self.cross = nn.ModuleList(CrossAttention(d, h, r, p) for _ in range(config.xmf_layers)) \
+        self.cross = nn.ModuleList(CrossAttention(d, h, r, p, post) for _ in range(config.xmf_layers)) \
             if image_dims else None
-        self.self_attn = nn.ModuleList(SelfAttention(d, h, r, p) for _ in range(config.xmf_layers))
-        self.skip_attn = CrossAttention(d, h, r, p)
+        self.self_attn = nn.ModuleList(SelfAttention(d, h, r, p, post) for _ in range(config.xmf_layers))
+        self.skip_attn = CrossAttention(d, h, r, p, post)
         self.out_dim = d
 
     def forward(self, points: Tensor, image_tokens: Sequence[Tensor] | None) -> Tensor:
