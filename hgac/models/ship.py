@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 
 from hgac.cli import config_from_args, option
-from hgac.io import atomic_write, sha256_file
+from hgac.io import atomic_write
 from hgac.models.checkpoint import CheckpointError, read_checkpoint
 from hgac.models.pretrained import weights_dir
 
@@ -72,8 +72,8 @@ def shipped_bytes(run: Path, checkpoint: str) -> bytes:
     return buffer.getvalue()
 
 
-def provenance(run: Path, name: str, evaluations: list[Path], checkpoint: str = "best",
-               sha256: str | None = None) -> dict:
+def provenance(run: Path, name: str, evaluations: list[Path], checkpoint: str, sha256: str) -> dict:
+    """The ``<name>.json`` of a shipped model; ``sha256`` is that of the bytes shipped (:func:`shipped_bytes`)."""
     cfg = json.loads((run / "train_config.json").read_text())
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     val = [r for r in rows if r.get("kind") == "val"]
@@ -91,7 +91,7 @@ def provenance(run: Path, name: str, evaluations: list[Path], checkpoint: str = 
         evals[str(e)] = {"command": m.get("run", {}).get("command"), "split": m.get("run", {}).get(
             "config", {}).get("split"), "object_splits": agg.get("object_splits"), "overall": agg.get("overall")}
     return {
-        "name": name, "file": f"{name}.pt", "sha256": sha256 or sha256_file(run / f"{checkpoint}.pt"),
+        "name": name, "file": f"{name}.pt", "sha256": sha256,
         "train_command": _train_command(cfg), "train_config": cfg,
         "steps": steps, "shipped_checkpoint": checkpoint, "shipped_validation": shipped_val,
         "best_validation": best,
