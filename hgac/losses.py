@@ -3,29 +3,15 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from hgac.models.config import CD_TARGETS, HGACNetConfig
 from hgac.ops import chamfer_distance
 
-if TYPE_CHECKING:
-    from hgac.models.config import HGACNetConfig
-
 __all__ = ["CD_TARGETS", "chamfer_loss", "completion_loss", "contrastive_loss", "total_loss"]
-
-CD_TARGETS = ("completion", "predicted", "both")
-"""What the training Chamfer compares with the ground truth (``HGACNetConfig.cd_target``):
-
-* ``"completion"``: the whole output (predicted points and the copied FPS input points), the paper's L_CD2;
-* ``"predicted"``: the decoder's predicted points alone (``outputs["coarse"]``), so every ground-truth point,
-  hidden or seen, needs a predicted point near it;
-* ``"both"``: the sum of the two.
-
-A ground-truth point near the copied input points costs the predicted points nothing under ``"completion"``; a
-hidden one whose nearest output point is a copied input point passes no gradient to the decoder either."""
 
 
 def contrastive_loss(point_emb: Tensor, image_emb: Tensor, temperature: float = 0.07) -> Tensor:
@@ -71,7 +57,18 @@ def completion_loss(pred: Tensor, gt: Tensor, metric: str = "l2") -> Tensor:
 def chamfer_loss(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfig,
                  reduction: str = "mean") -> Tensor:
     """The Chamfer term of the training loss as ``config.cd_target`` and ``config.cd_loss`` choose it (network
-    frame, squared units for ``"l2"``): a scalar, or ``[B]`` with ``reduction="none"``."""
+    frame, squared units for ``"l2"``): a scalar, or ``[B]`` with ``reduction="none"``.
+
+    ``cd_target`` (one of :data:`CD_TARGETS`) is what is compared with the ground truth:
+
+    * ``"completion"``: the whole output (predicted points and the copied FPS input points), the paper's L_CD2;
+    * ``"predicted"``: the decoder's predicted points alone (``outputs["coarse"]``), so every ground-truth point,
+      hidden or seen, needs a predicted point near it;
+    * ``"both"``: the sum of the two.
+
+    A ground-truth point near the copied input points costs the predicted points nothing under ``"completion"``;
+    a hidden one whose nearest output point is a copied input point passes no gradient to the decoder either.
+    """
     if config.cd_target not in CD_TARGETS:
         raise ValueError(f"cd_target must be one of {CD_TARGETS}, got {config.cd_target!r}")
     terms = []

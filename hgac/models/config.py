@@ -30,8 +30,12 @@ from typing import Any
 
 __all__ = [
     "ARCHS",
+    "CD_TARGETS",
     "FUSION_LAYOUTS",
+    "GAD_GATES",
+    "GAD_SCORES",
     "IMAGE_FALLBACKS",
+    "XMF_ATTENTIONS",
     "HGACNetConfig",
     "get_config",
     "list_configs",
@@ -41,6 +45,10 @@ __all__ = [
 ARCHS = ("hgacnet", "xmfnet")
 FUSION_LAYOUTS = ("tokens", "channels")
 IMAGE_FALLBACKS = ("frozen-random", "trainable-small")
+GAD_SCORES = ("edge", "point")  # hgac.models.hga_encoder.GraphAttentionDownsampling
+GAD_GATES = ("tanh", "sigmoid")
+XMF_ATTENTIONS = ("pre-norm", "post-norm")  # hgac.models.mscf.AttentionLayer(post_norm=...)
+CD_TARGETS = ("completion", "predicted", "both")  # hgac.losses.chamfer_loss
 KwargPairs = tuple[tuple[str, Any], ...]
 
 # reduced Swin of image_fallback="trainable-small": half of Swin-T's width (embed 48 instead of 96, same head
@@ -190,12 +198,11 @@ class HGACNetConfig:
              f"latent_dim={self.latent_dim} must be divisible by num_heads={self.num_heads}")
         need(self.closs_temperature > 0, f"closs_temperature must be > 0, got {self.closs_temperature}")
         need(self.cd_loss in ("l2", "l1"), f"cd_loss must be 'l2' or 'l1', got {self.cd_loss!r}")
-        need(self.cd_target in ("completion", "predicted", "both"),
-             f"cd_target must be 'completion', 'predicted' or 'both', got {self.cd_target!r}")
-        need(self.gad_score in ("edge", "point"), f"gad_score must be 'edge' or 'point', got {self.gad_score!r}")
-        need(self.xmf_attention in ("pre-norm", "post-norm"),
-             f"xmf_attention must be 'pre-norm' or 'post-norm', got {self.xmf_attention!r}")
-        need(self.gad_gate in ("tanh", "sigmoid"), f"gad_gate must be 'tanh' or 'sigmoid', got {self.gad_gate!r}")
+        need(self.cd_target in CD_TARGETS, f"cd_target must be one of {CD_TARGETS}, got {self.cd_target!r}")
+        need(self.gad_score in GAD_SCORES, f"gad_score must be one of {GAD_SCORES}, got {self.gad_score!r}")
+        need(self.xmf_attention in XMF_ATTENTIONS,
+             f"xmf_attention must be one of {XMF_ATTENTIONS}, got {self.xmf_attention!r}")
+        need(self.gad_gate in GAD_GATES, f"gad_gate must be one of {GAD_GATES}, got {self.gad_gate!r}")
         need(self.decoder_offset_dim >= 0, f"decoder_offset_dim must be >= 0, got {self.decoder_offset_dim}")
         need(self.decoder_code_dim >= 1, f"decoder_code_dim must be >= 1, got {self.decoder_code_dim}")
         need(len(self.image_stages) >= 1 and all(0 <= s <= 3 for s in self.image_stages)

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from hgac.ops import gather_points, knn_indices
 
-from .config import HGACNetConfig
+from .config import GAD_GATES, GAD_SCORES, HGACNetConfig
 
 __all__ = [
     "FeatureProjection",
@@ -258,10 +258,6 @@ class GADOutput(NamedTuple):
     features: Tensor  # [B, M, C] kept features times tanh(score)
     indices: Tensor  # [B, M] int64 indices of the kept points in the input, by descending score
     scores: Tensor  # [B, N] scores of all input points
-
-
-GAD_SCORES = ("edge", "point")
-GAD_GATES = ("tanh", "sigmoid")
 
 
 class GraphAttentionDownsampling(nn.Module):
