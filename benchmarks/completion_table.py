@@ -26,7 +26,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from hgac.cli import CLI_ERRORS, config_from_args, option, report_error
+from hgac.io import read_json
 from hgac.metrics import METRIC_LABELS, METRICS
 
 SHOWN = tuple(m for m in METRICS if m != "cd_m2")
@@ -36,7 +39,6 @@ def read_eval(folder: Path) -> dict:
     path = Path(folder) / "metrics.json"
     if not path.is_file():
         raise ValueError(f"{folder} holds no metrics.json: not an hgac.evaluate output folder")
-    from hgac.io import read_json
 
     return read_json(path, fix="rerun the evaluation")
 
@@ -86,8 +88,6 @@ def paired(base: dict, other: dict, split: str, key: str, n_boot: int = 2000, se
            ) -> tuple[float, float, float, int]:
     """Mean of ``other - base`` of metric ``key`` over the samples of ``split`` both evaluated, and its 95%
     bootstrap interval: ``(mean, low, high, n)``."""
-    import numpy as np
-
     def rows(m):
         return {(r["object_key"], r["sample_index"]): r[key] for r in m["samples"] if r["object_split"] == split}
 

@@ -39,6 +39,9 @@ from pathlib import Path
 import numpy as np
 
 from hgac.cli import config_from_args, option
+from sim.assets import load_catalog
+from sim.generate import GenerateConfig, SampleTask, SampleWriter, occluder_pool
+from sim.sensors.views import ViewDistribution
 
 PATHS = ("old", "new")
 
@@ -66,10 +69,6 @@ def _floor(renderer) -> tuple[float, float]:
 
 
 def run(objects: list[str], samples: int, search_downscale: int = 4) -> dict:
-    from sim.assets import load_catalog
-    from sim.generate import GenerateConfig, SampleTask, SampleWriter, occluder_pool
-    from sim.sensors.views import ViewDistribution
-
     catalog = load_catalog()
     views = {"old": ViewDistribution(), "new": ViewDistribution(search_downscale=search_downscale)}
     configs = {p: GenerateConfig(out=Path("unused"), objects=tuple(objects), samples_per_object=samples, view=v)

@@ -18,7 +18,12 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from benchmarks.grasp.config import BenchmarkConfig, Condition
+from benchmarks.grasp.report import markdown, write_outputs
+from benchmarks.grasp.runner import run_trials
 from hgac.cli import config_from_args, option
+from sim.assets import AssetError, load_catalog, require_installed
+from sim.tasks.trials import TrialConfig, with_occluders
 
 CONDITIONS = ("oracle/antipodal", "partial/antipodal", "partial/one-sided", "oracle/one-sided")
 
@@ -39,12 +44,6 @@ class PlannersCommand:
 
 
 def main(argv=None) -> int:
-    from benchmarks.grasp.config import BenchmarkConfig, Condition
-    from benchmarks.grasp.report import write_outputs
-    from benchmarks.grasp.runner import run_trials
-    from sim.assets import AssetError, load_catalog, require_installed
-    from sim.tasks.trials import TrialConfig, with_occluders
-
     a = config_from_args(PlannersCommand, argv, "python -m benchmarks.planners", __doc__,
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     try:
@@ -60,7 +59,6 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     summary = write_outputs(config, records)
-    from benchmarks.grasp.report import markdown
 
     print(markdown(summary))
     print(f"outputs in {config.out}")

@@ -29,8 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from benchmarks.legacy.planner import plan_reference
 from hgac.cli import config_from_args, option
+from sim.assets import load_object
+from sim.planning import PLANNERS, make_planner
 from sim.planning.synthetic import box_surface, cylinder_surface
+from sim.sensors.observe import sample_surface
 
 CAMERA = np.array([0.4, 0.25, 0.35])
 
@@ -51,9 +55,6 @@ def clouds(n: int) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
 def ycb_clouds(keys, n: int) -> dict[str, tuple[np.ndarray, None]]:
     """Name -> complete cloud of ``n`` points uniform on each installed YCB mesh (OBJ frame, moved so that it
     stands on z = 0 centred on the z axis), normals estimated: what an oracle trial plans on."""
-    from sim.assets import load_object
-    from sim.sensors.observe import sample_surface
-
     out = {}
     for key in keys:
         a = load_object(key)
@@ -90,9 +91,6 @@ class PlanningSpeedCommand:
 def main(argv=None) -> int:
     a = config_from_args(PlanningSpeedCommand, argv, "python -m benchmarks.planning_speed", __doc__,
                          formatter_class=argparse.RawDescriptionHelpFormatter)
-
-    from benchmarks.legacy.planner import plan_reference
-    from sim.planning import PLANNERS, make_planner
 
     load0 = os.getloadavg()
     rows = []

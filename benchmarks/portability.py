@@ -30,10 +30,16 @@ import os
 import subprocess
 import sys
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from benchmarks.grasp.__main__ import main as grasp_main
 from hgac.cli import build_parser, option, parsed_fields
+from hgac.models.pretrained import weights_dir
+from sim.generate import main as generate_main
 
 VARIANTS = {
     "native": {},
@@ -46,18 +52,12 @@ METRICS = ("cd_mm2", "fscore@5mm", "cd_ref_x1e3", "fscore_ref@0.001")
 
 def child(work: Path, objects: list[str], data: Path | None, limit: int) -> dict:
     """The jobs of one variant (this process's environment is the variant)."""
-    import warnings
-
-    import numpy as np
     import torch
 
     warnings.simplefilter("ignore")
     if os.environ.get("HGAC_PORTABILITY_THREADS"):
         torch.set_num_threads(int(os.environ["HGAC_PORTABILITY_THREADS"]))
-    from benchmarks.grasp.__main__ import main as grasp_main
     from hgac.completer import Completer
-    from hgac.models.pretrained import weights_dir
-    from sim.generate import main as generate_main
 
     out: dict = {"capability": str(torch.backends.cpu.get_cpu_capability()), "threads": torch.get_num_threads()}
     rc = generate_main(["--out", str(work / "data"), "--objects", *objects, "--samples-per-object", "2",
@@ -84,8 +84,6 @@ def child(work: Path, objects: list[str], data: Path | None, limit: int) -> dict
 
 
 def _samples(folder: Path) -> dict[str, dict]:
-    import numpy as np
-
     found = {}
     for f in sorted((folder / "samples").glob("*/*.npz")):
         with np.load(f) as z:
@@ -108,8 +106,6 @@ def _trials(folder: Path) -> dict:
 
 def compare(base: Path, other: Path, base_out: dict, other_out: dict) -> dict[str, str]:
     """Output -> ``"bitwise"`` or a description of the largest difference."""
-    import numpy as np
-
     rows = {}
     a, b = _samples(base / "data"), _samples(other / "data")
     if a.keys() != b.keys():
@@ -147,8 +143,6 @@ def compare(base: Path, other: Path, base_out: dict, other_out: dict) -> dict[st
 def provenance_check(native_out: dict, data: Path) -> dict[str, str]:
     """Each shipped model's mean metrics in one variant vs its provenance JSON's, where it was evaluated on
     ``data`` (the shipping evaluation ran natively on the machine that trained it)."""
-    from hgac.models.pretrained import weights_dir
-
     rows = {}
     for name, m in (native_out.get("evaluate") or {}).items():
         info = json.loads((weights_dir() / f"{name}.json").read_text())

@@ -26,17 +26,28 @@ after are printed: the machine may be shared.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import statistics
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.grasp.config import BenchmarkConfig, Condition
+from benchmarks.grasp.report import write_outputs
+from benchmarks.grasp.runner import run_trials
+from benchmarks.planning_speed import clouds
 from hgac.cli import config_from_args, option
+from sim.assets import installed_meta
+from sim.generate import GenerateConfig, generate
+from sim.parallel import BackendConfig, ensure_ray
+from sim.planning import make_planner
+from sim.tasks.trials import TrialConfig
 
 POINTS = (512, 1024, 2048, 4096, 8192)
 COMPLETION_POINTS = (1024, 2048, 8192, 32768)
@@ -62,13 +73,6 @@ def _tree_bytes(root: Path) -> dict[str, bytes]:
 
 def workers_scaling(tmp: Path) -> dict:
     import ray
-
-    from benchmarks.grasp.config import BenchmarkConfig, Condition
-    from benchmarks.grasp.report import write_outputs
-    from benchmarks.grasp.runner import run_trials
-    from sim.generate import GenerateConfig, generate
-    from sim.parallel import BackendConfig, ensure_ray
-    from sim.tasks.trials import TrialConfig
 
     t0 = time.perf_counter()
     ensure_ray(BackendConfig(name="ray"), workers=2)
@@ -106,10 +110,8 @@ def workers_scaling(tmp: Path) -> dict:
 def points_scaling(runs: int) -> dict:
     import torch
 
-    from benchmarks.planning_speed import clouds
     from hgac.completer import Completer
     from hgac.ops import chamfer_distance
-    from sim.planning import make_planner
 
     torch.manual_seed(0)
     planners = {name: make_planner(name) for name in ("antipodal", "one-sided")}
@@ -128,7 +130,6 @@ def points_scaling(runs: int) -> dict:
         row["chamfer_ms"] = _median_ms(lambda a=a, b=b: chamfer_distance(a, b), runs)
         rows.append(row)
         print(f"{n:>6} points  " + "  ".join(f"{k} {v:7.1f}" for k, v in row.items() if k != "points"), flush=True)
-    import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the random frozen Swin warns; its cost is a pretrained one's
@@ -145,10 +146,6 @@ def points_scaling(runs: int) -> dict:
 
 
 def objects_scaling(timings: Path) -> dict:
-    import csv
-
-    from sim.assets import installed_meta
-
     per_object: dict[str, list[float]] = {}
     with open(timings) as fh:
         for r in csv.DictReader(fh):

@@ -30,12 +30,15 @@ import json
 import os
 import statistics
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from benchmarks.grasp.config import PROTOCOLS, protocol_settings
+from benchmarks.grasp.sources import make_source
 from hgac.cli import build_parser, option, parsed_fields
+from sim.planning import make_planner
+from sim.tasks.trials import TrialWorld
 
 PATHS = {
     "full": {},
@@ -52,12 +55,6 @@ def _load() -> str:
 
 def run(objects, trials: int, trial_config, sources, planner_name: str, paths, repeat: int = 1,
         progress: bool = True) -> dict:
-    from dataclasses import replace
-
-    from benchmarks.grasp.sources import make_source
-    from sim.planning import make_planner
-    from sim.tasks.trials import TrialWorld
-
     planner = make_planner(planner_name, gripper=trial_config.gripper,
                            pregrasp_distance=trial_config.execution.pregrasp_distance)
     execution = {p: replace(trial_config.execution, **PATHS[p]) for p in paths}

@@ -27,17 +27,16 @@ import statistics
 import sys
 from dataclasses import dataclass, replace
 
+from tqdm import tqdm
+
+from benchmarks.grasp.__main__ import conditions_for
+from benchmarks.grasp.config import BenchmarkConfig, protocol_settings
+from benchmarks.grasp.runner import TrialRunner
 from hgac.cli import build_parser, option, parsed_fields
 
 
 def run(model: str, protocol: str, objects, trials: int | None, thread_counts: list[int], progress: bool = True
         ) -> dict:
-    from tqdm import tqdm
-
-    from benchmarks.grasp.__main__ import conditions_for
-    from benchmarks.grasp.config import BenchmarkConfig, protocol_settings
-    from benchmarks.grasp.runner import TrialRunner
-
     proto = protocol_settings(protocol)
     objects = tuple(objects or proto["objects"])
     trials = trials if trials is not None else proto["trials_per_object"]

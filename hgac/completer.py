@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from PIL import Image
 from torch import Tensor, nn
 
 from hgac.normalize import partial_frame
@@ -181,8 +182,6 @@ class Completer:
             hint = " (multiply a [0, 1] float image by 255 and round)" if np.issubdtype(arr.dtype, np.floating) else ""
             raise ValueError(f"expected {want}, got dtype {arr.dtype}{hint}")
         if arr.shape[:2] != (s, s):
-            from PIL import Image
-
             arr = np.asarray(Image.fromarray(np.ascontiguousarray(arr)).resize((s, s), Image.BILINEAR))
         return torch.from_numpy(np.ascontiguousarray(arr.transpose(2, 0, 1))).float() / 255.0
 

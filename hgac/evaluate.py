@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 import hgac
 from hgac.cli import CLI_ERRORS, option, parsed_fields, report_error
@@ -288,8 +289,6 @@ def evaluate(config: EvaluateConfig, command: str | None = None,
     rows: list[dict[str, Any]] = []
     bar = None
     if config.progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(source), desc="evaluate", unit="sample", file=sys.stderr)
     root = Path(config.data).resolve()
     for batch in loader:

@@ -8,14 +8,19 @@ power cut. Torch-free on purpose (the simulator imports it).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import math
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
+
+from hgac.environment import environment, warn_if_different
 
 
 def default_file_mode() -> int:
@@ -89,8 +94,6 @@ def check_writable(folder: str | Path) -> Path:
 def write_error(path: str | Path, exc: OSError, next_step: str) -> OSError:
     """``exc`` (a failed write of ``path``) as an error that names the file, the free space on its disk and what
     to do next, for a command's one ``error:`` line; the errno is kept (a full disk stays ENOSPC)."""
-    import shutil
-
     path = Path(path)
     folder = next((p for p in (path.parent, *path.parents) if p.exists()), Path("."))
     try:
@@ -195,8 +198,6 @@ def folder_lock(folder: str | Path, busy_message: str) -> Iterator[None]:
 
 def json_safe(x):
     """``x`` with NaN/inf floats replaced by None, recursively through dicts, lists and tuples (strict JSON)."""
-    import math
-
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, dict):
@@ -209,9 +210,6 @@ def json_safe(x):
 def config_identity(config, skip: tuple[str, ...] = ()) -> dict:
     """The fields of a (nested) config dataclass, except ``skip``, as JSON-ready values (tuples become lists):
     what a run's output folder records so that a resume with other settings can be refused."""
-    import dataclasses
-    import json
-
     return {f.name: json.loads(json.dumps(dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v))
             for f in dataclasses.fields(config) if f.name not in skip for v in [getattr(config, f.name)]}
 
@@ -231,8 +229,6 @@ def check_or_write_identity(path: str | Path, identity: dict, *, what: str, fix:
     ``refused(recorded, differing)`` (default: a ``ValueError`` naming them); the recorded dict is returned.
     ``what`` names the folder's contents in the warning ("the run in runs/x").
     """
-    from hgac.environment import environment, warn_if_different
-
     path, record = Path(path), record or {}
     if path.is_file():
         old = read_json(path, fix=fix)

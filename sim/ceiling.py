@@ -22,6 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from hgac.cli import CLI_ERRORS, build_parser, parsed_fields, report_error
+from sim.assets import load_catalog, load_object
+from sim.geometry.camera import transform_points
+from sim.sensors.observe import sample_surface, spread_indices
 
 RESAMPLE_SALT = 7_777_777  # keeps the ceiling's draws apart from any generator stream of the same seed
 
@@ -31,9 +34,6 @@ def resample_predictor(seed: int = 0, oversample: int = 8):
     import torch
 
     from hgac.data import load_sample
-    from sim.assets import load_catalog, load_object
-    from sim.geometry.camera import transform_points
-    from sim.sensors.observe import sample_surface, spread_indices
 
     catalog = load_catalog()
 

@@ -20,10 +20,16 @@ Ray itself is imported only when the Ray backend is asked for.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import multiprocessing as mp
 import os
 import signal
+import socket
+import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -68,12 +74,7 @@ def die_with_parent(parent_pid: int) -> None:
     lock. On Linux the kernel sends the worker SIGKILL when its parent exits (``prctl(PR_SET_PDEATHSIG)``);
     a parent that died before that call is caught by its pid. Elsewhere only the pid check applies.
     """
-    import signal
-    import sys
-
     if sys.platform.startswith("linux"):
-        import ctypes
-
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
     if os.getppid() != parent_pid:  # the parent is already gone (the worker was re-parented)
@@ -97,10 +98,6 @@ def local_map_unordered(fn: Callable[[Item], Any], items: Sequence[Item], worker
     callers journal or write them as they come, so the job resumes). ``fn``, ``initializer`` and the items must
     be picklable (module-level functions).
     """
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
-
     if not items:
         return
     ctx = mp.get_context("spawn")
@@ -200,8 +197,6 @@ def preflight(backend: BackendConfig) -> None:
 def check_reachable(address: str, timeout_s: float = 5.0) -> None:
     """Fail fast when nothing listens at a ``HOST:PORT`` or ``ray://HOST:PORT`` address: ``ray.init`` would
     otherwise retry for as long as the job runs. ``auto`` is left to Ray (it reads the local cluster's file)."""
-    import socket
-
     target = address.removeprefix("ray://")
     host, sep, port = target.rpartition(":")
     if address == "auto" or not sep or not port.isdigit():

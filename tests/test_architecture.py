@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 import pytest
@@ -62,3 +63,201 @@ def test_sim_rooms_import_only_the_rooms_below_them():
             if parts[0] == "sim" and len(parts) > 1 and parts[1] not in allowed:
                 bad.append(f"{path.relative_to(REPO)} ({room}) imports {module}")
     assert not bad, "\n".join(bad)
+
+
+# --- Imports inside functions ------------------------------------------------------------------------------
+# An import inside a function hides an edge of the dependency graph, so it is allowed only where it keeps a
+# heavy or platform-specific module off the paths that do not need it. Each such module is named here with the
+# reason; a project module may be imported late only if importing it loads one of them (computed below).
+DEFERRED = {
+    "torch": "2-3 s and ~500 MB per process: simulator workers and partial-only benchmark runs never load it",
+    "timm": "loads torch, and ~3 s more",
+    "triton": "loads torch; imported before the GL context only where torch.compile may need it",
+    "matplotlib": "~1 s; only the commands that draw figures need it",
+    "rerun": "~1 s; only runs that write or replay a recording need it",
+    "ray": "~1 s; only the Ray backend needs it",
+    "trimesh": "~1 s; mesh import and checks, not needed to load an installed object",
+    "coacd": "native convex decomposition; only importing a new object needs it",
+    "fcntl": "POSIX only: the lock that uses it says so instead of `import hgac.io` failing elsewhere",
+}
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+PROJECT = {_module_name(p): p for package in ("hgac", "sim", "benchmarks") for p in sources(package)}
+
+
+def _absolute(node: ast.ImportFrom, importer: str) -> str:
+    if not node.level:
+        return node.module or ""
+    package = importer if PROJECT[importer].name == "__init__.py" else importer.rpartition(".")[0]
+    for _ in range(node.level - 1):
+        package = package.rpartition(".")[0]
+    return ".".join(p for p in (package, node.module) if p)
+
+
+def _is_type_checking(node: ast.AST) -> bool:
+    return isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+
+
+def _targets(node: ast.Import | ast.ImportFrom, importer: str) -> set[str]:
+    """Modules whose code an import statement runs (not counting the parents' ``__init__``)."""
+    if isinstance(node, ast.Import):
+        return {a.name for a in node.names}
+    module = _absolute(node, importer)
+    targets = {module}
+    for alias in node.names:
+        sub = f"{module}.{alias.name}"
+        if sub in PROJECT:
+            targets.add(sub)
+        elif module in PROJECT:
+            targets |= _lazy_exports(module).get(alias.name, set())
+    return targets
+
+
+def _lazy_exports(package: str) -> dict[str, set[str]]:
+    """A PEP 562 ``__getattr__`` package's lazy names -> the submodules that looking one up loads."""
+    tree = ast.parse(PROJECT[package].read_text())
+    exports: dict[str, set[str]] = {}
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "_EXPORTS" for t in node.targets):
+            for submodule, names in ast.literal_eval(node.value).items():
+                for name in names:
+                    exports[name] = {f"{package}.{submodule}"}
+        elif isinstance(node, ast.FunctionDef) and node.name == "__getattr__":
+            loaded = {t for inner in ast.walk(node) if isinstance(inner, (ast.Import, ast.ImportFrom))
+                      for t in _targets(inner, package)} | {f"{package}.{a.name}" for inner in ast.walk(node)
+                                                             if isinstance(inner, ast.ImportFrom)
+                                                             for a in inner.names}
+            for compare in ast.walk(node):  # `if name in ("a", "b"):` names the lazy attributes
+                if isinstance(compare, ast.Compare) and isinstance(compare.comparators[0], ast.Tuple):
+                    for name in ast.literal_eval(compare.comparators[0]):
+                        exports.setdefault(name, set()).update(m for m in loaded if m in PROJECT)
+    return exports
+
+
+def _imports(module: str) -> tuple[set[str], list[tuple[int, str, set[str]]]]:
+    """(what the module's own code imports when it is imported, [(line, function, targets) inside functions])."""
+    tree = ast.parse(PROJECT[module].read_text())
+    top: set[str] = set()
+    inner: list[tuple[int, str, set[str]]] = []
+
+    def visit(node: ast.AST, function: str | None) -> None:
+        for child in ast.iter_child_nodes(node):
+            if _is_type_checking(child):
+                continue
+            if isinstance(child, (ast.Import, ast.ImportFrom)):
+                targets = _targets(child, module)
+                if function is None:
+                    top.update(targets)
+                elif not (module in ("hgac", "hgac.models") and function == "__getattr__"):
+                    inner.append((child.lineno, function, targets))
+            scope = child.name if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) else function
+            visit(child, scope)
+
+    visit(tree, None)
+    return top, inner
+
+
+def _parents(module: str) -> set[str]:
+    parts = module.split(".")
+    return {".".join(parts[:i]) for i in range(1, len(parts))}
+
+
+def _heavy_project_modules() -> set[str]:
+    """Project modules whose import loads a DEFERRED module, through the module-level imports of any module."""
+    edges = {m: _imports(m)[0] for m in PROJECT}
+    heavy: set[str] = set()
+    changed = True
+    while changed:
+        changed = False
+        for module, targets in edges.items():
+            if module in heavy:
+                continue
+            loaded = targets | {p for t in targets for p in _parents(t)}
+            if any(t.split(".")[0] in DEFERRED or t in heavy for t in loaded):
+                heavy.add(module)
+                changed = True
+    return heavy
+
+
+def _light_imports_inside_functions() -> list[str]:
+    heavy = _heavy_project_modules()
+    bad = []
+    for module in sorted(PROJECT):
+        for line, function, targets in _imports(module)[1]:
+            if not any(t.split(".")[0] in DEFERRED or t in heavy for t in targets):
+                bad.append(f"{PROJECT[module].name}:{line} ({function}) imports {', '.join(sorted(targets))}")
+    return bad
+
+
+def test_imports_inside_functions_only_defer_heavy_modules():
+    heavy = _heavy_project_modules()
+    assert {"hgac.models.hgacnet", "hgac.completer", "benchmarks.grasp.recording"} <= heavy
+    assert not {"hgac.io", "hgac.models", "hgac.models.pretrained", "sim.tasks.trials"} & heavy
+    bad = _light_imports_inside_functions()
+    assert not bad, "import these at the top of the module:\n" + "\n".join(bad)
+
+
+def _fake_project(monkeypatch, tmp_path, files: dict[str, str]) -> None:
+    paths = {}
+    for name, text in files.items():
+        path = tmp_path / (name.replace(".", "/") + ("/__init__.py" if name == "pkg" else ".py"))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+        paths[name] = path
+    monkeypatch.setattr(sys.modules[__name__], "PROJECT", paths)
+
+
+def test_the_import_rules_find_what_they_forbid(monkeypatch, tmp_path):
+    _fake_project(monkeypatch, tmp_path, {
+        "pkg": "",
+        "pkg.light": "import os\ndef f():\n    import json\n    from . import heavy\n",
+        "pkg.heavy": "import torch\nfrom pkg import light\n",
+        "pkg.lazy": "def f():\n    from pkg.light import f\n    import matplotlib\n",
+        "pkg.a": "from pkg import b\n",
+        "pkg.b": "from pkg.a import x\n",
+    })
+    assert _heavy_project_modules() == {"pkg.heavy"}
+    assert _light_imports_inside_functions() == ["lazy.py:2 (f) imports pkg.light", "light.py:3 (f) imports json"]
+    assert _import_cycles() == [["pkg.a", "pkg.b"]]  # light imports heavy back only inside a function
+
+def _import_cycles() -> list[list[str]]:
+    """Cycles of the module-level import graph between project modules (a package's ``__init__`` counted as
+    its own module), found with Tarjan's algorithm."""
+    edges = {m: sorted(t for t in _imports(m)[0] if t in PROJECT and t != m) for m in PROJECT}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+
+    def connect(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in edges[v]:
+            if w not in index:
+                connect(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in sorted(edges):
+        if v not in index:
+            connect(v)
+    return cycles
+
+
+def test_no_import_cycles():
+    assert not _import_cycles(), "modules that import each other at the top level: " + repr(_import_cycles())

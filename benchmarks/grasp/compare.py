@@ -18,6 +18,7 @@ from pathlib import Path
 
 from benchmarks.grasp.report import gap_text, paired_comparisons, paired_table, plot_success, success_table
 from hgac.cli import CLI_ERRORS, config_from_args, option, report_error
+from hgac.environment import describe_differences
 from hgac.io import read_json
 
 
@@ -78,8 +79,6 @@ def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
 
 def machine_notes(outs: list[Path]) -> list[str]:
     """One line per run made in another environment than the first (versions, CPU capability: run.json)."""
-    from hgac.environment import describe_differences
-
     def env(out: Path) -> dict | None:
         path = Path(out) / "run.json"
         return read_json(path, fix="it records the run's settings: restore it").get("environment") \

@@ -34,6 +34,7 @@ import errno
 import hashlib
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -342,8 +343,6 @@ def recording_parts(path: Path) -> list[Path]:
 
 def is_cut_short(path: Path) -> bool:
     """Whether a recording file lacks its footer (its writer stopped before finishing it: a full disk, a kill)."""
-    import warnings
-
     from rerun.chunk import RrdReader
 
     with warnings.catch_warnings(record=True) as caught:

@@ -13,6 +13,8 @@ import numpy as np
 
 from benchmarks.grasp.config import BenchmarkConfig
 from benchmarks.grasp.stats import gap_closed_interval, paired_difference
+from hgac.io import atomic_write, json_safe
+from sim.tasks.feasibility import REASONS
 
 Z95 = 1.959963984540054
 
@@ -254,8 +256,6 @@ def markdown(summary: dict) -> str:
     unreachable = {k: o["feasibility"] for k, o in summary["objects"].items()
                    if "feasibility" in o and o["feasibility"]["feasible"] == 0}
     if any("feasibility" in o for o in summary["objects"].values()):
-        from sim.tasks.feasibility import REASONS
-
         n_feasible = sum(o["feasibility"]["feasible"] for o in summary["objects"].values() if "feasibility" in o)
         lines += ["", f"Feasible trials (some grasp of this gripper passes the geometric checks on the true mesh at "
                   f"the settled pose, `sim/tasks/feasibility.py`): {n_feasible} of {summary['n_trials']}."]
@@ -286,8 +286,6 @@ def markdown(summary: dict) -> str:
 
 def write_outputs(config: BenchmarkConfig, records: list[dict]) -> dict:
     """Write trials.json (sorted, no timings), trials.csv, timings.csv, summary.json/md, plots; return the summary."""
-    from hgac.io import atomic_write, json_safe
-
     out = config.out
     labels = [c.label for c in config.conditions]
     results = [{k: v for k, v in r.items() if k != "timings"} for r in records]

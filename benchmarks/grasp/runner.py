@@ -24,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from benchmarks.grasp.config import BenchmarkConfig, Condition
+from benchmarks.grasp.sources import make_source
 from hgac import io as hgac_io
 from hgac.io import folder_lock, read_json_lines, write_error
 from sim.assets import AssetError, load_catalog
@@ -61,8 +62,6 @@ class TrialRunner:
     """Runs trials of one configuration in one process: scenes, planners and models are built once."""
 
     def __init__(self, config: BenchmarkConfig):
-        from benchmarks.grasp.sources import make_source
-
         self.config = config
         sources = dict.fromkeys(c.source for c in config.conditions)
         if set(sources) - {"partial", "oracle"}:
@@ -378,7 +377,5 @@ def run_trials_holding_lock(config: BenchmarkConfig,
 
 
 def _validate_sources(config: BenchmarkConfig) -> None:
-    from benchmarks.grasp.sources import make_source
-
     for s in dict.fromkeys(c.source for c in config.conditions):
         make_source(s, config.checkpoint, config.device)

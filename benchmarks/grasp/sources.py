@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hgac.io import sha256_file
 from hgac.models.pretrained import PRETRAINED, pretrained_path
 from sim.tasks.trials import TrialSetup
 
@@ -116,8 +117,6 @@ def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
 
 def checkpoint_fingerprint(model: str, checkpoint: str | Path | None) -> str | None:
     """SHA-256 of the checkpoint ``--model`` resolves to (None when it cannot be resolved)."""
-    from hgac.io import sha256_file
-
     try:
         return sha256_file(resolve_checkpoint(model, checkpoint))
     except ValueError:

@@ -233,8 +233,6 @@ def _contact_pairs(planner, prepared: PreparedCloud, rng: np.random.Generator
 
 
 def _corridors_free(planner, pts: np.ndarray, p1: np.ndarray, p2: np.ndarray, u: np.ndarray) -> np.ndarray:
-    from scipy.spatial import cKDTree
-
     cfg, g = planner.config, planner.gripper
     half = g.pad_size / 2
     lo, hi = cfg.collision_margin, cfg.clearance + g.pad_thickness

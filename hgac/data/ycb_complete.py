@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+from tqdm import tqdm
 
 from hgac.io import read_json
 
@@ -181,8 +182,6 @@ class YCBCompleteDataset(Dataset):
     def check(self, progress: bool = False) -> None:
         """:func:`check_sample_file` on every sample: a damaged one is named before any work starts (0.6 of the
         time of reading the samples in full; ``python -m benchmarks.dataset_check`` measures it)."""
-        from tqdm import tqdm
-
         for f in tqdm(self.files, desc=f"checking {self.split} samples", unit="sample", disable=not progress,
                       leave=False):
             check_sample_file(f, self.n_points)

@@ -43,6 +43,7 @@ from typing import Any
 
 import timm
 import torch
+from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from .portable_init import PORTABLE_INIT_VERSION, reset_portable
@@ -62,8 +63,6 @@ def _read_state_dict(path: Path) -> Mapping[str, Tensor]:
         raise ValueError(f"image-encoder weights file {str(path)!r} does not exist")
     try:
         if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
             sd: Any = load_file(str(path))
         else:
             sd = torch.load(path, map_location="cpu", weights_only=True)

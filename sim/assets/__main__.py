@@ -25,12 +25,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hgac.cli import command_from_args, option
+from hgac.io import sha256_file
 from sim.assets.cache import cache_root, ycb_install_dir
 from sim.assets.catalog import load_catalog, published_mass
+from sim.assets.download import YCB_BASE_URL, download_archive
 from sim.assets.errors import AssetError, AssetNotInstalledError, DownloadError
 from sim.assets.importer import ImportConfig, verify_installed
 from sim.assets.install import install_objects
-from sim.assets.user import MeshOptions
+from sim.assets.user import MeshOptions, add_mesh, add_ycb, remove
 
 
 @dataclass
@@ -103,8 +105,6 @@ ALIASES = {"install": {"source": ("--from",), **_IMPORT_FLAGS}, "download": _IMP
 
 
 def _verify(keys: list[str]) -> int:
-    from hgac.io import sha256_file
-
     bad = []
     for key in keys:
         try:
@@ -139,8 +139,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         catalog = load_catalog()
         if command == "add":
-            from sim.assets.user import add_mesh
-
             if (args.mass is None) == (args.density is None):  # before the mesh is read
                 raise AssetError("give the object's mass, exactly one of --mass KG or --density KG_M3")
 
@@ -150,14 +148,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"{meta['import_seconds']:.1f} s; use it with --objects {args.name}")
             return 0
         if command == "remove":
-            from sim.assets.user import remove
-
             entry = remove(args.key)
             print(f"removed {entry.key} ({entry.origin}, from {entry.source})")
             return 0
         if command == "install" and args.objects and any(k not in catalog for k in args.objects):
-            from sim.assets.user import add_ycb
-
             new = [k for k in args.objects if k not in catalog]
             if len(new) > 1 and args.mass is not None:
                 raise ValueError(f"--mass is the mass of one object; {', '.join(new)} are not in the catalog: add "
@@ -199,8 +193,6 @@ def main(argv: list[str] | None = None) -> int:
         if command == "verify":  # default: every object in the catalog, the user's too
             return _verify([e.key for e in entries] if args.objects else list(catalog.keys))
         if command == "download":
-            from sim.assets.download import YCB_BASE_URL, download_archive
-
             dest = cache_root() / "sources" / "ycb"
             dest.mkdir(parents=True, exist_ok=True)
             for e in entries:

@@ -21,6 +21,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+from hgac.io import write_json_atomic
+from sim.assets.cache import cache_root
+
 DEFAULT_CATALOG_PATH = Path(__file__).with_name("catalog.json")
 PUBLISHED_MASSES_PATH = Path(__file__).with_name("masses.json")
 """The published masses of the whole YCB set (``assets/ycb/masses.json``; its ``source`` cites them)."""
@@ -163,8 +166,6 @@ def _parse(data: dict, source: str) -> Catalog:
 
 def user_catalog_path() -> Path:
     """The user's own objects: ``<cache>/assets/user_catalog.json`` (beside the installed objects)."""
-    from sim.assets.cache import cache_root
-
     return cache_root() / "assets" / USER_CATALOG_NAME
 
 
@@ -183,8 +184,6 @@ def read_user_entries(path: Path | None = None) -> list[CatalogEntry]:
 
 def write_user_entries(entries: Sequence[CatalogEntry], path: Path | None = None) -> None:
     """Replace the user catalog (atomically: a crash leaves the old file or the new one)."""
-    from hgac.io import write_json_atomic
-
     write_json_atomic(Path(path or user_catalog_path()), {"objects": [e.to_dict() for e in entries]})
     _load_cached.cache_clear()
 

@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from hgac.cli import option
 from hgac.io import sha256_file, sha256_file_cached, sha256_parts
@@ -140,8 +141,6 @@ def mass_properties(mesh, mass: float) -> MassProperties:
 
 def convert_texture(src: Path, size: int) -> Path:
     """PNG copy of ``src``, longest side <= ``size``, cached by content hash."""
-    from PIL import Image
-
     key = sha256_parts(sha256_file(src), f"png{size}")
 
     def build(tmp: Path) -> None:

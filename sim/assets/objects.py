@@ -13,6 +13,7 @@ from sim.assets.cache import ycb_install_dir
 from sim.assets.catalog import CatalogEntry, load_catalog
 from sim.assets.errors import INSTALL_HINT, AssetError, AssetNotInstalledError
 from sim.assets.importer import load_hulls, verify_installed
+from sim.geometry.mesh import face_areas
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,8 +60,6 @@ class ObjectAsset:
     @cached_property
     def cumulative_face_area(self) -> np.ndarray:
         """Running sum of the surface's triangle areas (m^2), for area-uniform sampling."""
-        from sim.geometry.mesh import face_areas
-
         return np.cumsum(face_areas(self.surface_vertices, self.surface_faces))
 
     def trimesh(self):

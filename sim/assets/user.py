@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
+from scipy.spatial import cKDTree
 
 from hgac.cli import option
 from hgac.io import folder_lock
@@ -173,7 +175,6 @@ def _simplify(mesh, path: Path, max_faces: int):
     except Exception as exc:  # trimesh needs the fast_simplification package for this
         raise AssetError(f"{path}: cannot simplify {len(mesh.faces)} triangles ({exc}); simplify it yourself to "
                          f"at most {max_faces}") from exc
-    from scipy.spatial import cKDTree
 
     # distance from the original vertices to a dense sample of the simplified surface: an upper bound on how far
     # the simplified surface moved (no extra package needed for exact point-to-mesh distance)
@@ -199,8 +200,6 @@ def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarr
 
 
 def _write_texture(dest: Path, texture: Path | None) -> None:
-    from PIL import Image
-
     if texture is None:
         Image.new("RGB", (4, 4), DEFAULT_RGB).save(dest, format="PNG")
         return

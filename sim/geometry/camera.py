@@ -16,7 +16,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
+from PIL import Image
 
 # OpenCV (RDF) <- MuJoCo (RUB): flip y and z.
 RUB_TO_RDF = np.diag([1.0, -1.0, -1.0])
@@ -62,8 +64,6 @@ def look_at_rotation(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) ->
 
 
 def rotation_to_quat_wxyz(rot: np.ndarray) -> np.ndarray:
-    import mujoco
-
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot, dtype=np.float64).reshape(-1))
     return q
@@ -116,8 +116,6 @@ def object_crop(image: np.ndarray, mask: np.ndarray, K: np.ndarray, out_size: in
     scale + shift of the camera's pixel coordinates) and the box (x0, y0, side) in camera
     pixels (x0, y0 may be negative).
     """
-    from PIL import Image
-
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     if len(rows) == 0:
         raise ValueError("cannot crop around an empty mask")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -20,7 +21,6 @@ def point_to_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.n
     YCB scans), an upper bound otherwise.
     """
     import trimesh
-    from scipy.spatial import cKDTree
 
     points = np.asarray(points, dtype=np.float64)
     tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]

@@ -38,6 +38,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from sim.physics.gripper import GripperConfig
 from sim.planning.base import (
@@ -234,8 +235,6 @@ class AntipodalPlanner(PlannerBase):
         ``sqrt(|rel|^2 - (pad_size / 2)^2)``. The pairs' own tests run on what is left, with the same
         arithmetic as the per-pair form.
         """
-        from scipy.spatial import cKDTree
-
         cfg, g = self.config, self.gripper
         half = g.pad_size / 2
         lo, hi = cfg.collision_margin, cfg.clearance + g.pad_thickness

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from sim.physics.gripper import GripperConfig
 from sim.planning.cloud import as_cloud, as_normals, as_point3, voxel_downsample
@@ -201,8 +202,6 @@ class PreparedCloud:
     def kdtree(self):
         """The KD-tree of ``points``, built once."""
         if self.tree is None:
-            from scipy.spatial import cKDTree
-
             self.tree = cKDTree(self.points)
         return self.tree
 
@@ -236,8 +235,6 @@ def prepare_cloud(cloud: np.ndarray, normals: np.ndarray | None, viewpoint: np.n
     if given is not None:
         nrm = given[keep]
     else:
-        from scipy.spatial import cKDTree
-
         tree = cKDTree(points)
         nrm, _, nn = pca_normals(points, config.normal_k, tree=tree)
         nrm = orient_towards(points, nrm, view) if view is not None else orient_outward(points, nrm, nn)

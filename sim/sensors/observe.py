@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hgac.fps import fps_numpy
 from sim.geometry.camera import backproject, camera_to_world, intrinsics_from_fovy, transform_points
 from sim.geometry.mesh import face_areas
 from sim.physics.scene import Scene
@@ -134,8 +135,6 @@ def complete_cloud(scene: Scene, n_points: int, rng: np.random.Generator, oversa
 def spread_indices(points: np.ndarray, n: int) -> np.ndarray:
     """Indices of ``n`` well-spread points: bucket farthest point sampling (fpsample's kd-line variant,
     deterministic from the first point; ~15x faster than exact FPS on 30k points, equally even)."""
-    from hgac.fps import fps_numpy
-
     return fps_numpy(points, n, method="bucket")
 
 

@@ -15,6 +15,8 @@ segmentation at a fraction of the resolution costs a fraction of a frame.
 
 from __future__ import annotations
 
+import importlib.util
+import os
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -40,7 +42,6 @@ def load_triton_before_gl() -> None:
     if _TRITON_CHECKED:
         return
     _TRITON_CHECKED = True
-    import importlib.util
 
     if importlib.util.find_spec("triton") is not None:
         try:
@@ -56,8 +57,6 @@ def one_rasteriser_thread_per_worker() -> None:
     threads contend (measured: 2 generator workers on 2 cores 21.2 s -> 18.0 s for 90 samples, the
     same bytes). Call before the process's first GL context; an ``LP_NUM_THREADS`` set by the user wins.
     """
-    import os
-
     os.environ.setdefault("LP_NUM_THREADS", "1")
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from gymnasium import spaces
 
 from hgac.io import json_safe
+from sim.assets import load_catalog, require_installed
 from sim.physics.scene import COLLISION_GROUP, SimulationError
 from sim.planning.grasp import Grasp
 from sim.tasks.execution import execute_grasp
@@ -157,8 +158,6 @@ class YCBGraspEnv(gym.Env):
             render_mode: None or ``"rgb_array"``.
             camera_size: (height, width) of the observation images in pixels; overrides the config's.
         """
-        from sim.assets import load_catalog, require_installed
-
         config = TrialConfig() if config is None else config
         if isinstance(objects, str):
             objects = [objects]  # one key, not its characters
@@ -234,8 +233,6 @@ class YCBGraspEnv(gym.Env):
             raise ValueError(f"unknown reset options {sorted(unknown)}; known: object, trial_index")
         rng = self.np_random
         if options.get("object") is not None:
-            from sim.assets import load_catalog
-
             key = load_catalog().get(str(options["object"])).key
             if key not in self.objects:
                 raise ValueError(f"object {key} is not one of this environment's objects {self.objects}")

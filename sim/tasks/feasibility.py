@@ -26,6 +26,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from sim.physics.gripper import GripperConfig
+from sim.planning import make_planner
+from sim.planning.base import prepare_cloud, rank_candidates
 
 REASONS = {
     "feasible": "an antipodal grasp within the opening clears the table and the object",
@@ -78,9 +80,6 @@ def grasp_feasibility(vertices: np.ndarray, faces: np.ndarray, T_world_object: n
     The collision check stops at the first free grasp; it looks at up to ``max_checked`` table-clear
     candidates, best score first (a grasp found among them proves feasibility; none found is reported as
     ``hand_collides``)."""
-    from sim.planning import make_planner
-    from sim.planning.base import prepare_cloud, rank_candidates
-
     rng = np.random.default_rng(seed)
     pts, nrm = surface_samples(vertices, faces, n_points, rng)
     T = np.asarray(T_world_object, dtype=np.float64)
