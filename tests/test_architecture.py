@@ -13,6 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 # sim's rooms from the bottom up; a room may import itself and the rooms before it
 SIM_ROOMS = ("geometry", "assets", "physics", "sensors", "planning", "tasks")
 SIM_TOP = ("generate", "visualize", "ceiling", "parallel")  # the commands and the worker pools: may import any room
+SIM_INFRASTRUCTURE = ("parallel",)  # imports no room, so every room may use it (the worker pool)
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -57,12 +58,17 @@ def test_sim_rooms_import_only_the_rooms_below_them():
         room = _room(path)
         if room in SIM_TOP or room == "__init__":
             continue
-        allowed = set(SIM_ROOMS[: SIM_ROOMS.index(room) + 1])
+        allowed = set(SIM_ROOMS[: SIM_ROOMS.index(room) + 1]) | set(SIM_INFRASTRUCTURE)
         for module in sorted(imported_modules(path)):
             parts = module.split(".")
             if parts[0] == "sim" and len(parts) > 1 and parts[1] not in allowed:
                 bad.append(f"{path.relative_to(REPO)} ({room}) imports {module}")
     assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("module", SIM_INFRASTRUCTURE)
+def test_sim_infrastructure_imports_no_room(module):
+    assert not [m for m in imported_modules(REPO / "sim" / f"{module}.py") if m.startswith("sim.")]
 
 
 # --- Imports inside functions ------------------------------------------------------------------------------

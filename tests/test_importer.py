@@ -106,12 +106,14 @@ def test_missing_files_and_broken_texture_are_named(tmp_path, cache):
     assert not install_dir.exists() or list(install_dir.iterdir()) == []
 
 
-def test_install_reports_failures_per_object_and_installs_the_rest(tmp_path, cache):
+@pytest.mark.parametrize("workers", [1, 2])  # in this process, and in the spawned worker pool
+def test_install_reports_failures_per_object_and_installs_the_rest(tmp_path, cache, workers):
     other = CatalogEntry(id="901", name="broken", mass_kg=0.1, split="known")
     write_object(tmp_path / "src")
     write_object(tmp_path / "src", entry=other)
     (tmp_path / "src" / other.key / "google_16k" / "textured.obj").write_text("v 0 0 0\n")
-    results = install_objects([BOX, other], tmp_path / "src", FAST, workers=1)
+    results = install_objects([BOX, other], tmp_path / "src", FAST, workers=workers)
+    assert list(results) == [BOX.key, other.key]
     assert isinstance(results[BOX.key], dict)
     assert isinstance(results[other.key], AssetError)
     assert (cache / "assets" / "ycb" / BOX.key / "meta.json").is_file()

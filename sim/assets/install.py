@@ -4,13 +4,21 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from tqdm import tqdm
 
 from sim.assets.catalog import CatalogEntry
 from sim.assets.importer import ImportConfig, import_object
+from sim.parallel import local_map_unordered
+
+
+def _import_one(job: tuple[CatalogEntry, Path, ImportConfig, Path | None, bool]) -> tuple[str, dict | Exception]:
+    entry = job[0]
+    try:
+        return entry.key, import_object(*job)
+    except Exception as exc:  # reported per object; the others still import
+        return entry.key, exc
 
 
 def install_objects(
@@ -23,8 +31,9 @@ def install_objects(
 ) -> dict[str, dict | Exception]:
     """Import ``entries``; returns key -> meta dict, or the exception that stopped that object.
 
-    CoACD is single-threaded, so objects run in ``workers`` processes (default: CPU count).
-    The slowest meshes are started first so the pool drains evenly.
+    CoACD is single-threaded, so objects run in ``workers`` spawned processes (default: CPU count), through
+    the same local pool as data generation and the benchmark. The slowest meshes are started first so the
+    pool drains evenly.
     """
     config = config or ImportConfig()
     workers = max(1, min(workers or os.cpu_count() or 1, len(entries)))
@@ -36,24 +45,13 @@ def install_objects(
                         if (Path(source_root) / e.key / "google_16k" / "textured.obj").is_file() else 0),
     )
     bar = tqdm(total=len(order), desc="importing YCB objects", unit="obj")
-    if workers == 1:
-        for e in order:
-            bar.set_postfix_str(e.key)
-            try:
-                results[e.key] = import_object(e, source_root, config, install_root, force)
-            except Exception as exc:  # reported per object; the others still import
-                results[e.key] = exc
-            bar.update()
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(import_object, e, source_root, config, install_root, force): e for e in order}
-            for fut in as_completed(futures):
-                e = futures[fut]
-                try:
-                    results[e.key] = fut.result()
-                except Exception as exc:
-                    results[e.key] = exc
-                bar.set_postfix_str(e.key)
-                bar.update()
+    jobs = [(e, Path(source_root), config, install_root, force) for e in order]
+    # a pool worker exits with this process, so a killed install leaves no CoACD run behind
+    done = map(_import_one, jobs) if workers == 1 else local_map_unordered(_import_one, jobs, workers,
+                                                                            what="object import")
+    for key, result in done:
+        results[key] = result
+        bar.set_postfix_str(key)
+        bar.update()
     bar.close()
     return {e.key: results[e.key] for e in entries}
