@@ -121,12 +121,14 @@ def test_the_grasp_command_stands_for_its_protocol():
     from benchmarks.grasp.config import BenchmarkConfig, protocol_settings
 
     proto = protocol_settings("default")
-    expected = BenchmarkConfig(conditions=conditions_for("hgacnet", "antipodal"), objects=tuple(proto["objects"]),
-                               trials_per_object=proto["trials_per_object"], trial=proto["trial"],
-                               out=Path("runs/grasp/hgacnet-default"),
+    expected = BenchmarkConfig(conditions=conditions_for("hgacnet", ("antipodal", "one-sided")),
+                               objects=tuple(proto["objects"]), trials_per_object=proto["trials_per_object"],
+                               trial=proto["trial"], out=Path("runs/grasp/hgacnet-default"),
                                rerun=Path("runs/grasp/hgacnet-default/recording.rrd"))
     assert config_from_args(build_parser().parse_args([])) == expected
-    no_rerun = config_from_args(build_parser().parse_args(["--no-rerun", "--planners", "antipodal", "one-sided",
+    assert [c.label for c in expected.conditions] == ["partial/antipodal", "hgacnet/antipodal", "oracle/antipodal",
+                                                      "partial/one-sided", "hgacnet/one-sided", "oracle/one-sided"]
+    no_rerun = config_from_args(build_parser().parse_args(["--no-rerun", "--planners", "one-sided",
                                                            "--backend", "local", "--seed", "3"]))
-    assert (no_rerun.rerun, no_rerun.trial.seed, [c.label for c in no_rerun.conditions][3:]) == (
+    assert (no_rerun.rerun, no_rerun.trial.seed, [c.label for c in no_rerun.conditions]) == (
         None, 3, ["partial/one-sided", "hgacnet/one-sided", "oracle/one-sided"])

@@ -60,9 +60,9 @@ class GraspCommand:
     objects: tuple[str, ...] | None = option(None, "catalog keys (default: the protocol's)")
     trials: int | None = option(None, "trials per object (default: the protocol's)")
     seed: int = option(0, "seed of every trial: the same seed gives the same trials.json")
-    planner: tuple[str, ...] = option(("antipodal",), "grasp planner(s); several run every cloud source with each "
-                                      "planner on the same trials (e.g. --planner antipodal one-sided)",
-                                      choices=PLANNERS)
+    planner: tuple[str, ...] = option(("antipodal", "one-sided"), "grasp planner(s): every cloud source runs with "
+                                      "each on the same trials, so the headline can set the completion against the "
+                                      "best partial-only pipeline (--planner antipodal for one)", choices=PLANNERS)
     checkpoint: str | None = option(None, "checkpoint of --model (default: the shipped one)")
     out: Path | None = option(None, "output folder (default: runs/grasp/MODEL-PROTOCOL)")
     workers: int = option(1, "processes (one core each)")
