@@ -81,6 +81,12 @@ class CompletionModel(nn.Module):
                               if self.config.use_image else None)
         return self.image_encoder.token_dims if self.image_encoder is not None else None
 
+    def _build_decoder(self, in_dim: int) -> AttentionDecoder:
+        """The coarse-to-fine decoder both architectures share, sized by the config, on ``in_dim``-wide tokens."""
+        c = self.config
+        return AttentionDecoder(in_dim, c.decoder_branches, c.decoder_points, c.decoder_mlp_dims,
+                                c.decoder_attn_dim, c.num_fps_points, c.decoder_offset_dim, c.decoder_code_dim)
+
     # ------------------------------------------------------------------ input checks
     def check_partial(self, partial: object) -> Tensor:
         """Validate ``partial`` ``[B, num_points, 3]`` (finite, floating) and cast it to the model's dtype."""
@@ -148,6 +154,16 @@ class CompletionModel(nn.Module):
         if fps_index.numel() and (int(fps_index.min()) < 0 or int(fps_index.max()) >= n):
             raise ValueError(f"expected {want}, got values in [{int(fps_index.min())}, {int(fps_index.max())}]")
         return fps_index.to(device=device, dtype=torch.long)
+
+    def checked_inputs(self, partial: object, rgb: object | None, image_tokens: object | None,
+                       fps_index: object | None) -> tuple[Tensor, tuple[Tensor, ...] | None, Tensor | None]:
+        """``forward``'s inputs checked: the partial cloud, the image tokens (:meth:`image_tokens_for`) and the
+        FPS index (None when not given)."""
+        partial = self.check_partial(partial)
+        tokens = self.image_tokens_for(partial.shape[0], rgb, image_tokens)
+        if fps_index is not None:
+            fps_index = self.check_fps_index(fps_index, partial.shape[0], partial.device)
+        return partial, tokens, fps_index
 
     def image_tokens_for(self, batch: int, rgb: object | None,
                          image_tokens: object | None) -> tuple[Tensor, ...] | None:
@@ -220,16 +236,11 @@ class HGACNet(CompletionModel):
             self.closs_image_head = ContrastiveHead(config.latent_dim, config.closs_dim)
         else:
             self.closs_point_head = self.closs_image_head = None
-        self.decoder = AttentionDecoder(self.fusion.out_dim, config.decoder_branches, config.decoder_points,
-                                        config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points,
-                                        config.decoder_offset_dim, config.decoder_code_dim)
+        self.decoder = self._build_decoder(self.fusion.out_dim)
 
     def forward(self, partial: Tensor, rgb: Tensor | None = None, image_tokens: ImageTokens | None = None,
                 fps_index: Tensor | None = None) -> dict[str, Tensor]:
-        partial = self.check_partial(partial)
-        tokens = self.image_tokens_for(partial.shape[0], rgb, image_tokens)
-        if fps_index is not None:
-            fps_index = self.check_fps_index(fps_index, partial.shape[0], partial.device)
+        partial, tokens, fps_index = self.checked_inputs(partial, rgb, image_tokens, fps_index)
         enc = self.point_encoder(partial)
         fused = self.fusion(enc.global_features, enc.local_features, tokens, enc.global_index)
         dec = self.decoder(fused.tokens, partial, fps_index)

@@ -26,7 +26,6 @@ import torch
 from torch import Tensor, nn
 
 from .config import HGACNetConfig
-from .decoder import AttentionDecoder
 from .hga_encoder import FeatureProjection, GraphAttentionDownsampling, GraphDescriptor, SharedMLP
 from .hgacnet import CompletionModel, ImageTokens
 from .mscf import CrossAttention, LatentProjection, SelfAttention
@@ -108,16 +107,11 @@ class XMFNet(CompletionModel):
         self.point_encoder = EdgePoolingEncoder(config)
         image_dims = self._build_image_encoder(image_seed)
         self.fusion = XMFFusion(config, self.point_encoder.out_dim, image_dims)
-        self.decoder = AttentionDecoder(self.fusion.out_dim, config.decoder_branches, config.decoder_points,
-                                        config.decoder_mlp_dims, config.decoder_attn_dim, config.num_fps_points,
-                                        config.decoder_offset_dim, config.decoder_code_dim)
+        self.decoder = self._build_decoder(self.fusion.out_dim)
 
     def forward(self, partial: Tensor, rgb: Tensor | None = None, image_tokens: ImageTokens | None = None,
                 fps_index: Tensor | None = None) -> dict[str, Tensor]:
-        partial = self.check_partial(partial)
-        tokens = self.image_tokens_for(partial.shape[0], rgb, image_tokens)
-        if fps_index is not None:
-            fps_index = self.check_fps_index(fps_index, partial.shape[0], partial.device)
+        partial, tokens, fps_index = self.checked_inputs(partial, rgb, image_tokens, fps_index)
         feats, centres = self.point_encoder(partial)
         dec = self.decoder(self.fusion(feats, tokens), partial, fps_index)
         return {"completion": dec.completion, "coarse": dec.coarse, "fps_index": dec.fps_index,
