@@ -43,11 +43,10 @@ import threading
 import types
 import typing
 from collections.abc import Iterator, Sequence
-from pathlib import Path
 from typing import Any, TypeVar
 
 __all__ = ["CLI_ERRORS", "EXIT_INPUT", "EXIT_RUNTIME", "Terminated", "add_arguments", "build_parser",
-           "command_from_args", "config_from_args", "config_to_dict", "exit_code", "interrupt_exit_code", "option",
+           "command_from_args", "config_from_args", "exit_code", "interrupt_exit_code", "option",
            "parsed_fields", "raise_on_sigterm", "report_error"]
 
 C = TypeVar("C")
@@ -209,15 +208,6 @@ def command_from_args(commands: dict[str, type], argv: Sequence[str] | None, pro
     namespace = p.parse_args(argv)
     cls = commands[namespace._command]
     return namespace._command, cls(**parsed_fields(cls, namespace))
-
-
-def config_to_dict(config: Any) -> dict[str, Any]:
-    """A config dataclass as a JSON-safe dict, field by field: paths as strings, tuples as lists."""
-    out = {}
-    for f in dataclasses.fields(config):
-        v = getattr(config, f.name)
-        out[f.name] = str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v
-    return out
 
 
 EXIT_RUNTIME = 1

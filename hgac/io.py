@@ -17,7 +17,7 @@ import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import IO, Any
 
 from hgac.environment import environment, warn_if_different
@@ -207,11 +207,24 @@ def json_safe(x):
     return x
 
 
-def config_identity(config, skip: tuple[str, ...] = ()) -> dict:
-    """The fields of a (nested) config dataclass, except ``skip``, as JSON-ready values (tuples become lists):
-    what a run's output folder records so that a resume with other settings can be refused."""
-    return {f.name: json.loads(json.dumps(dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v))
-            for f in dataclasses.fields(config) if f.name not in skip for v in [getattr(config, f.name)]}
+def config_to_dict(config, skip: tuple[str, ...] = ()) -> dict:
+    """The fields of a (nested) config dataclass, except ``skip``, as JSON-ready values: nested configs become
+    dicts, tuples lists and paths strings. What a run records of its settings (``train_config.json``, a
+    checkpoint's training state) and what its output folder's identity file holds, so that a resume with other
+    settings can be refused."""
+    return {f.name: _json_ready(getattr(config, f.name)) for f in dataclasses.fields(config) if f.name not in skip}
+
+
+def _json_ready(value):
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = dataclasses.asdict(value)
+    return json.loads(json.dumps(value, default=_path_as_text))
+
+
+def _path_as_text(value) -> str:
+    if isinstance(value, PurePath):
+        return str(value)
+    raise TypeError(f"a config field of type {type(value).__name__} has no JSON form: {value!r}")
 
 
 def check_or_write_identity(path: str | Path, identity: dict, *, what: str, fix: str,

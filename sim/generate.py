@@ -35,7 +35,7 @@ from tqdm import tqdm
 from hgac.cli import CLI_ERRORS, interrupt_exit_code, option, parsed_fields, raise_on_sigterm, report_error
 from hgac.cli import build_parser as build_config_parser
 from hgac.environment import environment, warn_if_different
-from hgac.io import atomic_write, config_identity, folder_lock, read_json, write_error, write_json_atomic
+from hgac.io import atomic_write, config_to_dict, folder_lock, read_json, write_error, write_json_atomic
 from sim.assets import asset_fingerprint, load_catalog, require_installed
 from sim.geometry.camera import object_crop
 from sim.parallel import (
@@ -107,7 +107,7 @@ class GenerateConfig(ObservationConfig):
 
     def identity(self) -> dict:
         """The settings that determine the samples' content (JSON-ready), and the view sampler's version."""
-        return {**config_identity(self, self.RUN_FIELDS), "sampler_version": SAMPLER_VERSION}
+        return {**config_to_dict(self, self.RUN_FIELDS), "sampler_version": SAMPLER_VERSION}
 
 
 @dataclass

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from hgac.cli import build_parser, command_from_args, config_from_args, config_to_dict, option, parsed_fields
+from hgac.cli import build_parser, command_from_args, config_from_args, option, parsed_fields
+from hgac.io import config_to_dict
 
 
 @dataclass
@@ -31,6 +32,20 @@ def test_every_field_becomes_a_typed_flag():
     assert config_to_dict(cfg) == {"data": "d", "batch_size": 3, "rate": 0.5, "mode": "b", "keys": ["x", "y"],
                                    "sizes": [1, 2], "overrides": {"k": [1]}, "progress": False}
     assert Example(Path("d")).overrides is not Example(Path("d")).overrides  # mutable defaults are not shared
+
+
+def test_config_to_dict_takes_nested_configs_and_paths_and_refuses_the_rest():
+    @dataclass(frozen=True)
+    class Outer:
+        inner: Example
+        paths: tuple[Path, ...] = (Path("a/b"),)
+        name: str = "x"
+
+    d = config_to_dict(Outer(Example(Path("d"), keys=("k",))), skip=("name",))
+    assert d == {"inner": {**config_to_dict(Example(Path("d"), keys=("k",)))}, "paths": ["a/b"]}
+    assert d["inner"]["data"] == "d" and d["inner"]["keys"] == ["k"]
+    with pytest.raises(TypeError, match="type complex has no JSON form"):
+        config_to_dict(Example(Path("d"), overrides={"z": 1j}))
 
 
 @pytest.mark.parametrize("argv, says", [([], "--data"), (["--data", "d", "--mode", "c"], "invalid choice"),

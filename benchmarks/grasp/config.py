@@ -7,7 +7,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from benchmarks.grasp.sources import checkpoint_fingerprint
-from hgac.io import config_identity
+from hgac.io import config_to_dict
 from sim.assets import asset_fingerprint, load_catalog
 from sim.parallel import BackendConfig
 from sim.sensors.views import ViewDistribution
@@ -97,7 +97,7 @@ class BenchmarkConfig:
 
     def identity(self) -> dict:
         """What determines the results (JSON-ready): the resume check compares it."""
-        out = config_identity(self, (*self.RUN_FIELDS, "conditions"))
+        out = config_to_dict(self, (*self.RUN_FIELDS, "conditions"))
         out["conditions"] = [c.label for c in self.conditions]
         # the installed objects (and their occluders) the trials are made of: other assets cannot resume here
         keys = dict.fromkeys(k for key in self.objects for k in (key, *trial_occluders(self.trial, key)))

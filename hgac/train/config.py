@@ -11,8 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from hgac.cli import build_parser as build_config_parser
-from hgac.cli import config_to_dict, option, parsed_fields
+from hgac.cli import option, parsed_fields
 from hgac.data.ycb_complete import OBJECT_SPLITS
+from hgac.io import config_to_dict
 from hgac.precision import PRECISIONS
 
 DESCRIPTION = "Training of HGACNet (and its ablations / baselines) on a YCB-Complete-style dataset."
