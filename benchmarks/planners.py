@@ -59,7 +59,6 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     summary = write_outputs(config, records)
-
     print(markdown(summary))
     print(f"outputs in {config.out}")
     return 0

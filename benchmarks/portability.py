@@ -64,7 +64,7 @@ def child(work: Path, objects: list[str], data: Path | None, limit: int) -> dict
                         "--seed", "3", "--workers", "1"])
     assert rc == 0, f"sim.generate exit {rc}"
     rc = grasp_main(["--model", "hgacnet", "--objects", *objects, "--trials", "1", "--out", str(work / "grasp"),
-                     "--no-rerun", "--no-progress", "--workers", "1"])
+                     "--no-rerun", "--no-progress", "--workers", "1", "--planner", "antipodal"])
     assert rc == 0, f"benchmarks.grasp exit {rc}"
     rng = np.random.default_rng(0)
     partial = rng.random((700, 3)) * [0.08, 0.06, 0.1] + [0.1, 0.0, 0.0]

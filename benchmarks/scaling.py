@@ -224,7 +224,6 @@ class ScalingCommand:
 def main(argv=None) -> int:
     a = config_from_args(ScalingCommand, argv, "python -m benchmarks.scaling", __doc__,
                          formatter_class=argparse.RawDescriptionHelpFormatter)
-    os.environ.setdefault("MUJOCO_GL", "egl")
     results: dict = {"load_before": os.getloadavg()}
     if "objects" not in a.skip:
         if a.timings.is_file():

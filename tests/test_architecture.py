@@ -84,6 +84,8 @@ DEFERRED = {
     "ray": "~1 s; only the Ray backend needs it",
     "trimesh": "~1 s; mesh import and checks, not needed to load an installed object",
     "coacd": "native convex decomposition; only importing a new object needs it",
+    "safetensors.torch": "loads torch",
+    "torchvision": "loads torch",
     "fcntl": "POSIX only: the lock that uses it says so instead of `import hgac.io` failing elsewhere",
 }
 
@@ -106,7 +108,14 @@ def _absolute(node: ast.ImportFrom, importer: str) -> str:
 
 
 def _is_type_checking(node: ast.AST) -> bool:
-    return isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+    """``if TYPE_CHECKING:`` / ``if typing.TYPE_CHECKING:`` (its body never runs; an ``else`` would)."""
+    return isinstance(node, ast.If) and ast.unparse(node.test) in ("TYPE_CHECKING", "typing.TYPE_CHECKING")
+
+
+def _deferred(module: str) -> bool:
+    """Whether ``module`` is, or lies inside, a DEFERRED module (``safetensors.torch``, ``matplotlib.pyplot``)."""
+    parts = module.split(".")
+    return any(".".join(parts[:i]) in DEFERRED for i in range(1, len(parts) + 1))
 
 
 def _targets(node: ast.Import | ast.ImportFrom, importer: str) -> set[str]:
@@ -134,10 +143,13 @@ def _lazy_exports(package: str) -> dict[str, set[str]]:
                 for name in names:
                     exports[name] = {f"{package}.{submodule}"}
         elif isinstance(node, ast.FunctionDef) and node.name == "__getattr__":
-            loaded = {t for inner in ast.walk(node) if isinstance(inner, (ast.Import, ast.ImportFrom))
-                      for t in _targets(inner, package)} | {f"{package}.{a.name}" for inner in ast.walk(node)
-                                                             if isinstance(inner, ast.ImportFrom)
-                                                             for a in inner.names}
+            loaded = set()  # resolved here, not through _targets: a lookup of the package itself would recurse
+            for inner in ast.walk(node):
+                if isinstance(inner, ast.Import):
+                    loaded |= {a.name for a in inner.names}
+                elif isinstance(inner, ast.ImportFrom):
+                    module = _absolute(inner, package)
+                    loaded |= {module} | {f"{module}.{a.name}" for a in inner.names}
             for compare in ast.walk(node):  # `if name in ("a", "b"):` names the lazy attributes
                 if isinstance(compare, ast.Compare) and isinstance(compare.comparators[0], ast.Tuple):
                     for name in ast.literal_eval(compare.comparators[0]):
@@ -151,20 +163,24 @@ def _imports(module: str) -> tuple[set[str], list[tuple[int, str, set[str]]]]:
     top: set[str] = set()
     inner: list[tuple[int, str, set[str]]] = []
 
-    def visit(node: ast.AST, function: str | None) -> None:
-        for child in ast.iter_child_nodes(node):
-            if _is_type_checking(child):
-                continue
-            if isinstance(child, (ast.Import, ast.ImportFrom)):
-                targets = _targets(child, module)
-                if function is None:
-                    top.update(targets)
-                elif not (module in ("hgac", "hgac.models") and function == "__getattr__"):
-                    inner.append((child.lineno, function, targets))
-            scope = child.name if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) else function
-            visit(child, scope)
+    def visit(node: ast.AST, function: str | None, lazy: bool) -> None:
+        """``function``: the innermost enclosing function (None at module level); ``lazy``: inside the module's
+        PEP 562 ``__getattr__``, whose imports are deferred by design."""
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            targets = _targets(node, module)
+            if function is None:
+                top.update(targets)
+            elif not lazy:
+                inner.append((node.lineno, function, targets))
+            return
+        children = node.orelse if _is_type_checking(node) else ast.iter_child_nodes(node)
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            lazy = lazy or (function is None and node.name == "__getattr__")
+            function = node.name
+        for child in children:
+            visit(child, function, lazy)
 
-    visit(tree, None)
+    visit(tree, None, False)
     return top, inner
 
 
@@ -184,7 +200,7 @@ def _heavy_project_modules() -> set[str]:
             if module in heavy:
                 continue
             loaded = targets | {p for t in targets for p in _parents(t)}
-            if any(t.split(".")[0] in DEFERRED or t in heavy for t in loaded):
+            if any(_deferred(t) or t in heavy for t in loaded):
                 heavy.add(module)
                 changed = True
     return heavy
@@ -195,7 +211,7 @@ def _light_imports_inside_functions() -> list[str]:
     bad = []
     for module in sorted(PROJECT):
         for line, function, targets in _imports(module)[1]:
-            if not any(t.split(".")[0] in DEFERRED or t in heavy for t in targets):
+            if not any(_deferred(t) or t in heavy for t in targets):
                 bad.append(f"{PROJECT[module].name}:{line} ({function}) imports {', '.join(sorted(targets))}")
     return bad
 
@@ -226,14 +242,19 @@ def test_the_import_rules_find_what_they_forbid(monkeypatch, tmp_path):
         "pkg.lazy": "def f():\n    from pkg.light import f\n    import matplotlib\n",
         "pkg.a": "from pkg import b\n",
         "pkg.b": "from pkg.a import x\n",
+        "pkg.typed": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import torch\nelse:\n    import ray\n",
+        "pkg.hinted": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import torch\n",
+        "pkg.weights": "def f():\n    from safetensors.torch import load_file\n",
     })
-    assert _heavy_project_modules() == {"pkg.heavy"}
+    assert _heavy_project_modules() == {"pkg.heavy", "pkg.typed"}  # an `else:` of TYPE_CHECKING runs
     assert _light_imports_inside_functions() == ["lazy.py:2 (f) imports pkg.light", "light.py:3 (f) imports json"]
     assert _import_cycles() == [["pkg.a", "pkg.b"]]  # light imports heavy back only inside a function
 
 def _import_cycles() -> list[list[str]]:
     """Cycles of the module-level import graph between project modules (a package's ``__init__`` counted as
     its own module), found with Tarjan's algorithm."""
+    # Only the imports a module writes: the implicit run of a parent package's __init__ is left out, since a package
+    # that imports its own submodules is the normal case; a submodule importing its package back is written.
     edges = {m: sorted(t for t in _imports(m)[0] if t in PROJECT and t != m) for m in PROJECT}
     index: dict[str, int] = {}
     low: dict[str, int] = {}

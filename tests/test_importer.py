@@ -120,6 +120,30 @@ def test_install_reports_failures_per_object_and_installs_the_rest(tmp_path, cac
     assert not (cache / "assets" / "ycb" / other.key).exists()
 
 
+def test_install_records_a_dead_worker_and_any_other_error_per_object(tmp_path, cache, monkeypatch):
+    import sim.assets.install as install
+
+    other = CatalogEntry(id="901", name="other", mass_kg=0.1, split="known")
+
+    def pool_that_dies(fn, jobs, workers, what):
+        yield fn(jobs[0])
+        raise RuntimeError(f"a {what} worker died (killed)")
+
+    monkeypatch.setattr(install, "import_object", lambda entry, *a: {"key": entry.key})
+    monkeypatch.setattr(install, "local_map_unordered", pool_that_dies)
+    results = install_objects([BOX, other], tmp_path, FAST, workers=2)
+    assert sum(isinstance(r, dict) for r in results.values()) == 1
+    failed = [r for r in results.values() if isinstance(r, Exception)]
+    assert len(failed) == 1 and isinstance(failed[0], AssetError) and "CoACD import worker died" in str(failed[0])
+
+    def broken(entry, *a):
+        raise TypeError("a bug")
+
+    monkeypatch.setattr(install, "import_object", broken)
+    results = install_objects([BOX], tmp_path, FAST, workers=1)
+    assert isinstance(results[BOX.key], AssetError) and str(results[BOX.key]) == "TypeError: a bug"
+
+
 def test_download_fails_fast_offline_and_names_install_from(cache, capsys):
     import time
 

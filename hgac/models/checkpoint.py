@@ -133,7 +133,6 @@ def save_checkpoint(path: str | Path, model: nn.Module, config_dict: dict, model
         with atomic_write(path) as fh:
             torch.save(payload, fh)
     except RuntimeError as exc:  # torch's zip writer turns a failed write (e.g. a full disk) into a RuntimeError
-
         free = shutil.disk_usage(path.parent).free
         raise OSError(f"cannot write checkpoint {path} ({free / 2**20:.0f} MiB free on its disk): {exc}") from exc
     return path

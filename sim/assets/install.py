@@ -9,6 +9,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from sim.assets.catalog import CatalogEntry
+from sim.assets.errors import AssetError
 from sim.assets.importer import ImportConfig, import_object
 from sim.parallel import local_map_unordered
 
@@ -17,8 +18,10 @@ def _import_one(job: tuple[CatalogEntry, Path, ImportConfig, Path | None, bool])
     entry = job[0]
     try:
         return entry.key, import_object(*job)
-    except Exception as exc:  # reported per object; the others still import
+    except AssetError as exc:  # reported per object; the others still import
         return entry.key, exc
+    except Exception as exc:  # any other failure, as an error that survives the trip back from a pool worker
+        return entry.key, AssetError(f"{type(exc).__name__}: {exc}")
 
 
 def install_objects(
@@ -48,10 +51,15 @@ def install_objects(
     jobs = [(e, Path(source_root), config, install_root, force) for e in order]
     # a pool worker exits with this process, so a killed install leaves no CoACD run behind
     done = map(_import_one, jobs) if workers == 1 else local_map_unordered(_import_one, jobs, workers,
-                                                                            what="object import")
-    for key, result in done:
-        results[key] = result
-        bar.set_postfix_str(key)
-        bar.update()
-    bar.close()
+                                                                            what="CoACD import")
+    try:
+        for key, result in done:
+            results[key] = result
+            bar.set_postfix_str(key)
+            bar.update()
+    except RuntimeError as exc:  # a worker died (a crash in a native library, an OOM kill): the rest is not done
+        for e in order:
+            results.setdefault(e.key, AssetError(f"not imported: {exc}"))
+    finally:
+        bar.close()
     return {e.key: results[e.key] for e in entries}
