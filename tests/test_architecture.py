@@ -175,7 +175,7 @@ def _imports(module: str) -> tuple[set[str], list[tuple[int, str, set[str]]]]:
             return
         children = node.orelse if _is_type_checking(node) else ast.iter_child_nodes(node)
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            lazy = lazy or (function is None and node.name == "__getattr__")
+            lazy = lazy or (node in tree.body and node.name == "__getattr__")  # the module's, not a class's
             function = node.name
         for child in children:
             visit(child, function, lazy)
