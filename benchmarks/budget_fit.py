@@ -38,7 +38,7 @@ import numpy as np
 from scipy.optimize import curve_fit
 
 from benchmarks.learning_curves import batch_size, read_run
-from hgac.cli import build_parser, option, parsed_fields
+from hgac.cli import CLI_ERRORS, config_from_args, option, report_error
 
 METRICS = ("cd_mm2", "fscore@5mm", "cd")
 PLATEAU_BOUNDS = {"cd_mm2": (0.0, np.inf), "cd": (0.0, np.inf), "fscore@5mm": (-np.inf, 1.0)}
@@ -148,31 +148,30 @@ def _amount(samples: float, seconds_per_sample: float | None) -> str:
 
 
 def main(argv=None) -> int:
-    p = build_parser(BudgetFitCommand, "python -m benchmarks.budget_fit", __doc__,
-                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    a = BudgetFitCommand(**parsed_fields(BudgetFitCommand, p.parse_args(argv)))
-    labels = a.labels or tuple(Path(r).name for r in a.runs)
-    if len(labels) != len(a.runs):
-        p.error(f"{len(labels)} labels for {len(a.runs)} runs")
-    print(f"| run | points | plateau c | a | b | last {a.metric} | {a.metric} = {a.target:g} at | 95% interval "
-          "| refits short of it |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    a = config_from_args(BudgetFitCommand, argv, "python -m benchmarks.budget_fit", __doc__,
+                         formatter_class=argparse.RawDescriptionHelpFormatter)
     try:
+        labels = a.labels or tuple(Path(r).name for r in a.runs)
+        if len(labels) != len(a.runs):
+            raise ValueError(f"{len(labels)} labels for {len(a.runs)} runs")
+        bounds = PLATEAU_BOUNDS[a.metric]
+        rows = []
         for run, label in zip(a.runs, labels, strict=True):
             x, y = validation_curve(run, a.metric, a.from_samples)
-            bounds = PLATEAU_BOUNDS[a.metric]
             fit = fit_power_law(x, y, bounds)
             lo, hi, short = bootstrap_samples_to_reach(x, y, a.target, bounds)
             b = f"{fit.b:.3f}" + (" (bound)" if min(abs(fit.b - e) for e in B_BOUNDS) < 1e-3 else "")
-            print(f"| {label} | {fit.n} | {fit.c:.4g} | {fit.a:.4g} | {b} | {y[np.argmax(x)]:.4g} | "
-                  f"{_amount(fit.samples_to_reach(a.target), a.seconds_per_sample)} | "
-                  f"{_amount(lo, a.seconds_per_sample)} - {_amount(hi, a.seconds_per_sample)} | "
-                  f"{100 * short:.0f}% |")
-    except (OSError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+            rows.append(f"| {label} | {fit.n} | {fit.c:.4g} | {fit.a:.4g} | {b} | {y[np.argmax(x)]:.4g} | "
+                        f"{_amount(fit.samples_to_reach(a.target), a.seconds_per_sample)} | "
+                        f"{_amount(lo, a.seconds_per_sample)} - {_amount(hi, a.seconds_per_sample)} | "
+                        f"{100 * short:.0f}% |")
+    except CLI_ERRORS as exc:  # a folder without metrics, too few points, a fit that does not converge
+        return report_error(exc)
+    print(f"| run | points | plateau c | a | b | last {a.metric} | {a.metric} = {a.target:g} at | 95% interval "
+          "| refits short of it |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())
