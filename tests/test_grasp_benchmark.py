@@ -456,6 +456,7 @@ def test_ship_copies_the_best_or_the_last_checkpoint_with_its_provenance(tmp_pat
     assert prov["dataset"]["generator"]["seed"] == 7 and prov["dataset"]["objects"] == ["025_mug"]
     assert "--lr-milestones 0.6 0.85" in prov["train_command"] and "--per-object" not in prov["train_command"]
     assert prov["shipped_checkpoint"] == "best" and prov["shipped_validation"]["step"] == 4
+    assert [(v["step"], v["cd"]) for v in prov["validation_curve"]] == [(2, 0.5), (4, 0.3), (6, 0.4)]
     assert ship([str(tmp_path / "nothing"), "--name", "x", "--out", str(tmp_path / "models")]) == 2
 
     # --checkpoint last: the end of training, without what only --resume reads

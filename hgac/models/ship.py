@@ -6,7 +6,8 @@ Copies ``RUN_DIR/best.pt`` (weights only, without the frozen image encoder when 
 ``--checkpoint last`` the run's ``last.pt`` without its optimizer, scheduler and RNG state. ``last`` is the
 honest choice when the run validated on the split it is scored on: ``best.pt`` is picked on those samples.
 Writes ``assets/models/<name>.json``: the training command and config, the dataset's generator settings and
-seed, the shipped checkpoint's step and validation, the best validation metrics, the evaluation summaries
+seed, the shipped checkpoint's step and validation, the best validation metrics, every validation of the run
+(its learning curve: step, L_CD2, CD in mm^2, F@5mm, samples), the evaluation summaries
 given, the file's SHA-256 and the git commit at shipping time (the checkpoint records the trainer's own config
 and data fingerprint).
 """
@@ -72,6 +73,10 @@ def shipped_bytes(run: Path, checkpoint: str) -> bytes:
     return buffer.getvalue()
 
 
+VALIDATION_CURVE_KEYS = ("epoch", "step", "cd", "cd_mm2", "fscore@5mm", "n")
+"""What the provenance keeps of each validation of the run: its learning curve (``metrics.jsonl`` has the rest)."""
+
+
 def provenance(run: Path, name: str, evaluations: list[Path], checkpoint: str, sha256: str) -> dict:
     """The ``<name>.json`` of a shipped model; ``sha256`` is that of the bytes shipped (:func:`shipped_bytes`)."""
     cfg = json.loads((run / "train_config.json").read_text())
@@ -95,6 +100,7 @@ def provenance(run: Path, name: str, evaluations: list[Path], checkpoint: str, s
         "train_command": _train_command(cfg), "train_config": cfg,
         "steps": steps, "shipped_checkpoint": checkpoint, "shipped_validation": shipped_val,
         "best_validation": best,
+        "validation_curve": [{k: r[k] for k in VALIDATION_CURVE_KEYS if k in r} for r in val],
         "dataset": {"path": cfg["data"], "generator": dataset.get("generator"),
                     "objects": [o["key"] for o in dataset.get("objects", [])],
                     "samples_per_object": per_object,
