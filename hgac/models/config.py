@@ -11,7 +11,9 @@ Named configs (:func:`list_configs`):
   tokens from its last two stages (14 x 14 x 384 and 7 x 7 x 768).
 * ``hgacnet-cpu``: sized to train on a 2-core CPU: about half the widths, K_1 = 16, fused sets concatenated
   along channels at the 128 global points (128 decoder tokens), 4 decoder branches x 256 points (the output is
-  still 1024 predicted + 1024 FPS = 2048 points). Same frozen Swin-T.
+  still 1024 predicted + 1024 FPS = 2048 points). Same frozen Swin-T. Not the paper's: per-point decoder
+  offsets (``decoder_offset_dim=64``) and the Chamfer on the decoder's points too (``cd_target="both"``), the
+  two changes that stop its decoder from collapsing onto the visible surface (docs/training.md, levers G and H).
 * ablations ``hgacnet-no-local``, ``hgacnet-no-mscf``, ``hgacnet-no-closs``, ``hgacnet-no-image`` and their
   ``-cpu`` variants: the same model with one switch off (``no-image`` turns the C-Loss off too, it needs the
   image).
@@ -279,6 +281,9 @@ _CPU = HGACNetConfig(
     decoder_mlp_dims=(256, 256, 256, 32),
     decoder_attn_dim=128,
     closs_dim=64,
+    # not the paper's: issue 18's levers G and H (docs/training.md), which remove the decoder's collapse here
+    decoder_offset_dim=64,
+    cd_target="both",
 )
 _ABLATIONS: dict[str, dict[str, bool]] = {
     "no-local": {"use_local": False},
