@@ -4,12 +4,15 @@ optimizer steps or against training samples seen (``--x samples``: steps x batch
 of other batch sizes cost the same CPU time, since a step's cost is linear in the batch).
 
     python -m benchmarks.learning_curves RUN [RUN ...] --out curves.png [--labels NAME ...] [--x steps|samples]
-        [--reference NAME=CD_MM2 ...]
+        [--reference NAME=CD_MM2 ...] [--seconds-per-sample S]
 
 Validation points are the trainer's per-epoch ``val`` records (metres, mm^2; runs made before the trainer
 logged ``fscore@5mm`` leave that panel empty); the training curve is the per-step CD term of the loss, in the
 network's normalised frame, averaged over a window of one epoch's steps. The best validation point of each run
 is marked. ``--reference partial=601`` draws a horizontal line (e.g. the partial cloud's CD on the same split).
+``--seconds-per-sample S`` (with ``--x samples``) adds a top axis in CPU-hours, ``samples x S / 3600``: one
+measured training cost per sample (e.g. ``benchmarks.model_speed --threads 1 --train-batch 32``), the same for
+every run on the plot, so give runs of models that cost alike.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ def batch_size(run: Path) -> int:
 
 
 def plot(runs: list[Path], out: Path, labels: list[str] | None = None, x: str = "steps",
-         references: dict[str, float] | None = None) -> Path:
+         references: dict[str, float] | None = None, seconds_per_sample: float | None = None) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -48,6 +51,9 @@ def plot(runs: list[Path], out: Path, labels: list[str] | None = None, x: str = 
 
     if x not in ("steps", "samples"):
         raise ValueError(f"x must be steps or samples, got {x!r}")
+    if seconds_per_sample is not None and (x != "samples" or not seconds_per_sample > 0):
+        raise ValueError(f"--seconds-per-sample needs --x samples and a value > 0, got {seconds_per_sample!r} "
+                         f"with --x {x}")
     labels = labels or [Path(r).name for r in runs]
     if len(labels) != len(runs):
         raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
@@ -86,6 +92,11 @@ def plot(runs: list[Path], out: Path, labels: list[str] | None = None, x: str = 
     ax_f.set_ylabel("validation F-Score@5mm")
     ax_train.set_ylabel("training CD (network frame), epoch mean")
     ax_train.set_yscale("log")
+    if seconds_per_sample is not None:
+        hours = seconds_per_sample / 3600.0
+        for ax in (ax_val, ax_f, ax_train):
+            top = ax.secondary_xaxis("top", functions=(lambda n: n * hours, lambda h: h / hours))
+            top.set_xlabel(f"CPU-hours at {seconds_per_sample:g} s per sample", fontsize=8)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -110,6 +121,8 @@ class LearningCurvesCommand:
     labels: tuple[str, ...] | None = option(None, "one name per run (default: the folder names)")
     x: str = option("steps", "x axis", choices=("steps", "samples"))
     reference: tuple[str, ...] = option((), "NAME=CD_MM2 horizontal lines")
+    seconds_per_sample: float | None = option(None, "training CPU-seconds per sample: a top axis in CPU-hours "
+                                                    "(with --x samples)")
 
 
 def main(argv=None) -> int:
@@ -121,7 +134,7 @@ def main(argv=None) -> int:
     except (argparse.ArgumentTypeError, ValueError) as exc:
         p.error(f"argument --reference: {exc}")
     try:
-        print(plot(a.runs, a.out, a.labels, a.x, references))
+        print(plot(a.runs, a.out, a.labels, a.x, references, a.seconds_per_sample))
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -460,3 +460,7 @@ def test_learning_curves_plot_reads_metrics_and_names_a_bad_run(tmp_path, capsys
     assert main([str(run), "--out", str(tmp_path / "s.png"), "--x", "samples", "--reference", "partial=601"]) == 0
     assert main([str(tmp_path), "--out", str(tmp_path / "d.png")]) == 2
     assert "no metrics.jsonl" in capsys.readouterr().err
+    assert main([str(run), "--out", str(tmp_path / "h.png"), "--x", "samples", "--seconds-per-sample", "0.3"]) == 0
+    assert (tmp_path / "h.png").stat().st_size > 0
+    assert main([str(run), "--out", str(tmp_path / "e.png"), "--seconds-per-sample", "0.3"]) == 2
+    assert "--seconds-per-sample needs --x samples" in capsys.readouterr().err
