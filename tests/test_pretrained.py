@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import hgac.models.pretrained as pretrained
-from hgac.models import create_model, list_pretrained, pretrained_path
+from hgac.models import create_model, get_config, list_pretrained, pretrained_path
 
 
 def test_shipped_models_are_found_in_a_checkout_with_or_without_symlinks_and_in_a_wheel(tmp_path):
@@ -102,8 +102,13 @@ def test_a_checkpoint_matches_its_config_whatever_its_loss_and_fields_added_sinc
     from hgac.models.checkpoint import CheckpointError, load_model, read_checkpoint
 
     payload = read_checkpoint(pretrained_path("hgacnet-no-image-cpu"))
-    assert "cd_loss" not in payload["model_config"]  # shipped before the field existed
     load_model(pretrained_path("hgacnet-no-image-cpu"), expected="hgacnet-no-image-cpu")
+    added = ("cd_loss", "gad_score", "gad_gate", "xmf_attention")  # fields added after hgac 0.1, at their defaults
+    defaults = get_config("hgacnet-no-image-cpu")
+    assert all(payload["model_config"].get(k, getattr(defaults, k)) == getattr(defaults, k) for k in added)
+    older = {**payload, "model_config": {k: v for k, v in payload["model_config"].items() if k not in added}}
+    torch.save(older, tmp_path / "older.pt")
+    load_model(tmp_path / "older.pt", expected="hgacnet-no-image-cpu")
     l1 = {**payload, "model_config": {**payload["model_config"], "cd_loss": "l1"}}
     torch.save(l1, tmp_path / "l1.pt")
     load_model(tmp_path / "l1.pt", expected="hgacnet-no-image-cpu")
