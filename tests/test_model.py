@@ -635,6 +635,12 @@ def test_named_configs():
     assert not get_config("hgacnet-no-local-cpu").use_local and not get_config("hgacnet-no-mscf").use_mscf
     assert not get_config("hgacnet-no-closs").use_closs and not get_config("hgacnet-no-image-cpu").use_image
     assert get_config("xmfnet").arch == "xmfnet" and not get_config("xmfnet").closs_active
+    # the -cpu configs decode with per-point offsets and train the Chamfer on the decoder's points too (issue 18's
+    # levers G and H); the paper-scale configs keep the paper's plain decoder and loss
+    for name in list_models():
+        c = get_config(name)
+        want = (64, "both") if name.endswith("-cpu") else (0, "completion")
+        assert (c.decoder_offset_dim, c.cd_target) == want, name
     with pytest.raises(ValueError, match="unknown model config"):
         get_config("nope")
     with pytest.raises(ValueError, match="unknown HGACNetConfig field"):

@@ -444,7 +444,7 @@ def test_a_failed_checkpoint_write_is_an_oserror_naming_the_file(tmp_path, monke
     assert not list(tmp_path.iterdir())  # nothing half-written is left
 
 
-def test_learning_curves_plot_reads_metrics_and_names_a_bad_run(tmp_path, capsys):
+def test_learning_curves_plot_reads_metrics_and_names_a_bad_run(tmp_path, capsys, monkeypatch):
     from benchmarks.learning_curves import batch_size, main
 
     run = tmp_path / "run"
@@ -460,7 +460,18 @@ def test_learning_curves_plot_reads_metrics_and_names_a_bad_run(tmp_path, capsys
     assert main([str(run), "--out", str(tmp_path / "s.png"), "--x", "samples", "--reference", "partial=601"]) == 0
     assert main([str(tmp_path), "--out", str(tmp_path / "d.png")]) == 2
     assert "no metrics.jsonl" in capsys.readouterr().err
+    import matplotlib.figure
+
+    saved = []
+    save = matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, *a, **k: (saved.append(fig),
+                                                                                   save(fig, *a, **k)))
     assert main([str(run), "--out", str(tmp_path / "h.png"), "--x", "samples", "--seconds-per-sample", "0.3"]) == 0
     assert (tmp_path / "h.png").stat().st_size > 0
-    assert main([str(run), "--out", str(tmp_path / "e.png"), "--seconds-per-sample", "0.3"]) == 2
-    assert "--seconds-per-sample needs --x samples" in capsys.readouterr().err
+    pairs = [(ax, child) for ax in saved[-1].axes for child in ax.child_axes]
+    assert len(pairs) == 3 and all(t.get_xlabel() == "CPU-hours at 0.3 s per sample" for _, t in pairs)
+    for ax, top in pairs:  # the top axis spans the bottom one's samples x 0.3 s, in hours
+        assert top.get_xlim() == pytest.approx(tuple(x * 0.3 / 3600 for x in ax.get_xlim()))
+    for bad in (["--seconds-per-sample", "0.3"], ["--x", "samples", "--seconds-per-sample", "0"]):
+        assert main([str(run), "--out", str(tmp_path / "e.png"), *bad]) == 2
+        assert "--seconds-per-sample needs --x samples and a value > 0" in capsys.readouterr().err
