@@ -3,12 +3,17 @@
     python -m hgac.evaluate --checkpoint RUN/best.pt --data DATA [--split test] [--objects KEY ...]
                             [--out DIR] [--device cpu|cuda] [--batch-size 8] [--frame auto|world|camera]
                             [--precision fp32|bf16]
+    python -m hgac.evaluate --checkpoint 'RUN/{object}/last.pt' --data DATA ...   # a --per-object run
     python -m hgac.evaluate --model partial|oracle --data DATA ...
 
 Every sample of the split is completed the way :class:`hgac.completer.Completer` completes a cloud: the partial
 cloud (metres) is resampled to the model's ``num_points`` if needed, normalised to the network frame
 (:func:`hgac.normalize.partial_frame`), run through the model with its RGB crop, and the completion mapped back
 to metres with ``.invert``. :func:`hgac.metrics.completion_metrics` then scores it against the complete cloud.
+
+A checkpoint path holding ``{object}`` names one checkpoint per object, as ``hgac.train --per-object`` writes them
+(``RUN/<key>/last.pt``): each object's samples are completed by its own model (the paper's YCB-Complete protocol),
+and every selected object must have one.
 
 Baselines instead of a checkpoint (``--model``): ``partial`` (the completion IS the partial cloud: no
 completion) and ``oracle`` (the completion is the ground truth: CD 0, F-Score 1).
@@ -53,6 +58,8 @@ BASELINES = ("partial", "oracle", "resample")
 """``resample`` (the ceiling: the true surface sampled again) needs the meshes, which hgac does not read:
 ``python -m sim.ceiling`` runs it, passing its predictor to :func:`evaluate`."""
 FRAMES = ("auto", "world", "camera")
+OBJECT_PLACEHOLDER = "{object}"
+"""In a checkpoint path: the object's catalog key (one model per object)."""
 RESULTS_FORMAT = "hgac-evaluation"
 RESULTS_VERSION = 1
 TABLE_COLUMNS = (("cd_ref_x1e3", "CD x10^-3", 3), ("fscore_ref@0.001", "F@0.001", 3), ("cd_mm2", "CD mm^2", 2),
@@ -182,29 +189,28 @@ def _model_label(name: str | None, training: dict[str, Any]) -> str | None:
     return f"{name} + " + ", ".join(f"{k}={v}" for k, v in sorted(overrides.items()))
 
 
-def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], str | None]:
-    """(predict(batch) -> completion in metres [B, n, 3], provenance of the model, frame it was trained in)."""
-    if config.model == "partial":
-        return (lambda batch: batch["partial"]), {"baseline": "partial"}, None
-    if config.model == "oracle":
-        return (lambda batch: batch["complete"]), {"baseline": "oracle"}, None
-    from hgac.completer import Completer
-    from hgac.models.checkpoint import load_model
-
-    model, payload = load_model(config.checkpoint, device=config.device)
-    completer = Completer(model, device=config.device, seed=config.seed, batch_size=config.batch_size,
-                          precision=config.precision)
+def _checkpoint_info(path: Path, payload: dict[str, Any]) -> dict[str, Any]:
+    """Provenance of one checkpoint file: path, SHA-256, config name and label, training state (JSON-safe)."""
     training = payload.get("training") if isinstance(payload.get("training"), dict) else {}
-    info = {
-        "checkpoint": str(config.checkpoint.resolve()),
-        "checkpoint_sha256": _sha256(config.checkpoint),
+    return {
+        "checkpoint": str(path.resolve()),
+        "checkpoint_sha256": _sha256(path),
         "model_name": payload.get("model_name"),
         "model_label": _model_label(payload.get("model_name"), training),
         "model_config": _jsonable(payload.get("model_config")),
         "hgac_version": payload.get("hgac_version"),
         "training": {k: _jsonable(v) for k, v in training.items() if _jsonable(v) is not None},
-        "parameters": completer.model.parameter_counts() if hasattr(completer.model, "parameter_counts") else None,
     }
+
+
+def _completer_predict(path: Path, config: EvaluateConfig) -> tuple[Predictor, Any, dict[str, Any]]:
+    """``(predict, completer, payload)`` of one checkpoint: predict(batch) -> completion in metres [B, n, 3]."""
+    from hgac.completer import Completer
+    from hgac.models.checkpoint import load_model
+
+    model, payload = load_model(path, device=config.device)
+    completer = Completer(model, device=config.device, seed=config.seed, batch_size=config.batch_size,
+                          precision=config.precision)
 
     def predict(batch: dict[str, Any]) -> torch.Tensor:
         partial = batch["partial"]
@@ -213,7 +219,84 @@ def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], 
         n_valid = torch.as_tensor(batch["partial_unique"]).clamp(max=completer.num_points)
         return completer.predict(partial, batch["rgb"], n_valid)
 
+    return predict, completer, payload
+
+
+def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], str | None]:
+    """(predict(batch) -> completion in metres [B, n, 3], provenance of the model, frame it was trained in)."""
+    if config.model == "partial":
+        return (lambda batch: batch["partial"]), {"baseline": "partial"}, None
+    if config.model == "oracle":
+        return (lambda batch: batch["complete"]), {"baseline": "oracle"}, None
+    if OBJECT_PLACEHOLDER in str(config.checkpoint):
+        return _per_object_predictor(config)
+    predict, completer, payload = _completer_predict(config.checkpoint, config)
+    info = _checkpoint_info(config.checkpoint, payload)
+    info["parameters"] = (completer.model.parameter_counts() if hasattr(completer.model, "parameter_counts")
+                          else None)
     return predict, info, checkpoint_frame(payload)
+
+
+def per_object_checkpoints(template: str | Path, objects: Sequence[str]) -> dict[str, Path]:
+    """Each object's checkpoint path: ``{object}`` in ``template`` replaced by its catalog key."""
+    return {key: Path(str(template).replace(OBJECT_PLACEHOLDER, key)) for key in objects}
+
+
+def _per_object_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], str | None]:
+    """One model per object (``config.checkpoint`` holds ``{object}``): every selected object's checkpoint is read
+    first (a missing one is named before anything runs), the models are loaded when their samples come (at most
+    those of one batch are held).
+
+    Raises:
+        CheckpointError: an object without a readable checkpoint (the message names the object).
+        ValueError: checkpoints trained in different frames.
+    """
+    from hgac.data import YCBCompleteDataset
+    from hgac.models.checkpoint import CheckpointError, read_checkpoint
+
+    keys = YCBCompleteDataset(config.data, split=config.split, objects=config.objects).objects
+    paths = per_object_checkpoints(config.checkpoint, keys)
+    infos, frames = {}, {}
+    for key, path in paths.items():
+        try:
+            payload = read_checkpoint(path)
+        except CheckpointError as exc:
+            raise CheckpointError(f"object {key}: {exc} (--checkpoint {config.checkpoint} names one checkpoint "
+                                  "per object)") from exc
+        infos[key], frames[key] = _checkpoint_info(path, payload), checkpoint_frame(payload)
+        del payload
+    if len(set(frames.values())) > 1:
+        raise ValueError("the per-object checkpoints were trained in different frames: "
+                         + ", ".join(f"{k} {f}" for k, f in frames.items()))
+    loaded: dict[str, Predictor] = {}
+
+    def predict(batch: dict[str, Any]) -> torch.Tensor:
+        keys_here = list(dict.fromkeys(batch["object_key"]))
+        for key in [k for k in loaded if k not in keys_here]:
+            del loaded[key]
+        parts: dict[int, torch.Tensor] = {}
+        for key in keys_here:
+            if key not in loaded:
+                loaded[key] = _completer_predict(paths[key], config)[0]
+            idx = [i for i, k in enumerate(batch["object_key"]) if k == key]
+            sub = {k: batch[k][idx] for k in ("partial", "rgb", "partial_unique")}
+            parts.update(zip(idx, loaded[key](sub), strict=True))
+        sizes = {p.shape for p in parts.values()}
+        if len(sizes) > 1:
+            raise ValueError(f"the per-object models give completions of different sizes in one batch: {sizes}")
+        return torch.stack([parts[i] for i in range(len(batch["object_key"]))])
+
+    first = infos[keys[0]]
+    labels = sorted({str(i["model_label"]) for i in infos.values()})
+    info = {
+        "checkpoint": str(config.checkpoint),
+        "model_name": first["model_name"],
+        "model_label": "per-object " + " / ".join(labels),
+        "model_config": first["model_config"],
+        "hgac_version": first["hgac_version"],
+        "per_object": infos,
+    }
+    return predict, info, frames[keys[0]]
 
 
 def _aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -261,7 +344,7 @@ def evaluate(config: EvaluateConfig, command: str | None = None,
     resolve_device(config.device)  # malformed, or CUDA on a machine without it: even when no model runs
     if not Path(config.data).exists():
         raise FileNotFoundError(f"dataset folder {config.data} does not exist")
-    if config.checkpoint is not None:
+    if config.checkpoint is not None and OBJECT_PLACEHOLDER not in str(config.checkpoint):
         from hgac.models.checkpoint import check_checkpoint_file
 
         check_checkpoint_file(config.checkpoint)

@@ -295,3 +295,55 @@ def test_resample_ceiling_scores_a_perfect_completion_below_one(small_dataset, t
     # hgac.evaluate itself points to the command, since hgac does not read meshes
     assert main(["--model", "resample", "--data", str(small_dataset), "--no-progress"]) == 2
     assert "python -m sim.ceiling" in capsys.readouterr().err
+
+
+def test_per_object_checkpoints_complete_each_object_with_its_own_model(small_dataset, tmp_path):
+    """``--checkpoint 'RUN/{object}/last.pt'`` (an ``hgac.train --per-object`` run): every sample is scored as the
+    single-checkpoint evaluation of its own object's model scores it, also in batches that span two objects."""
+    run = tmp_path / "run"
+    for seed, key in enumerate(sorted(SMALL_SPLITS)):
+        model = create_model("hgacnet", seed=seed, **TINY).eval()
+        save_checkpoint(run / key / "last.pt", model, model.config.to_dict(), model_name="tiny",
+                        training={"step": 10 + seed, "frame": "world"})
+    template = run / "{object}" / "last.pt"
+    result = evaluate(EvaluateConfig(data=small_dataset, checkpoint=template, split="all", batch_size=3,
+                                     progress=False))
+    assert result["model"]["model_label"] == "per-object tiny"
+    assert set(result["model"]["per_object"]) == set(SMALL_SPLITS)
+    assert result["model"]["per_object"]["061_foam_brick"]["training"]["step"] == 10 + sorted(SMALL_SPLITS).index(
+        "061_foam_brick")
+    keys = [r["object_key"] for r in result["samples"]]
+    assert any(len(set(keys[i:i + 3])) > 1 for i in range(0, len(keys), 3))  # a batch with two objects' samples
+    for key in SMALL_SPLITS:
+        alone = evaluate(EvaluateConfig(data=small_dataset, checkpoint=run / key / "last.pt", split="all",
+                                        objects=(key,), batch_size=3, progress=False))
+        mine = [r for r in result["samples"] if r["object_key"] == key]
+        assert [r["sample_index"] for r in mine] == [r["sample_index"] for r in alone["samples"]]
+        for a, b in zip(mine, alone["samples"], strict=True):
+            for k in METRICS:
+                assert a[k] == pytest.approx(b[k], rel=1e-6, abs=1e-12), (key, k)
+    other = evaluate(EvaluateConfig(data=small_dataset, checkpoint=run / "061_foam_brick" / "last.pt", split="all",
+                                    batch_size=3, progress=False))  # one model for all: other numbers
+    assert any(a["cd_mm2"] != pytest.approx(b["cd_mm2"], rel=1e-6)
+               for a, b in zip(result["samples"], other["samples"], strict=True) if a["object_key"] != "061_foam_brick")
+
+
+@pytest.mark.ycb
+def test_per_object_checkpoint_errors_name_the_object(small_dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    model = create_model("hgacnet", seed=0, **TINY).eval()
+    for key in ("061_foam_brick", "009_gelatin_box"):
+        save_checkpoint(run / key / "last.pt", model, model.config.to_dict(), model_name="tiny",
+                        training={"frame": "world"})
+    argv = ["--data", str(small_dataset), "--no-progress", "--split", "all"]
+    assert main(["--checkpoint", str(run / "{object}" / "last.pt"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert "object 004_sugar_box: checkpoint not found" in err and "Traceback" not in err, err
+    assert main(["--checkpoint", str(run), *argv]) == 2  # the run folder itself: say how to name its checkpoints
+    assert f"--checkpoint '{run}/{{object}}/last.pt'" in capsys.readouterr().err
+    save_checkpoint(run / "004_sugar_box" / "last.pt", model, model.config.to_dict(), model_name="tiny",
+                    training={"frame": "camera"})
+    assert main(["--checkpoint", str(run / "{object}" / "last.pt"), *argv]) == 2
+    assert "different frames" in capsys.readouterr().err
+    assert main(["--checkpoint", str(run / "{object}" / "last.pt"), *argv, "--objects", "061_foam_brick",
+                 "009_gelatin_box"]) == 0

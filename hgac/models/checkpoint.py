@@ -145,8 +145,11 @@ def check_checkpoint_file(path: str | Path) -> Path:
     if not path.is_file():
         if path.is_dir():  # a run folder: say which file in it is meant
             found = [p.name for p in (path / "best.pt", path / "last.pt") if p.is_file()]
-            raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file"
-                                  + (f"; it holds {' and '.join(found)}: pass {path / found[0]}" if found else ""))
+            hint = f"; it holds {' and '.join(found)}: pass {path / found[0]}" if found else ""
+            if not found and any(path.glob("*/last.pt")):  # an hgac.train --per-object run: OUT/<key>/last.pt
+                hint = ("; it holds one run per object (hgac.train --per-object): hgac.evaluate takes them as "
+                        f"--checkpoint '{path / '{object}' / 'last.pt'}'")
+            raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file{hint}")
         raise CheckpointError(f"checkpoint not found: {path}")
     return path
 
