@@ -1,0 +1,70 @@
+"""benchmarks.train_throughput at tiny sizes: the variants' names, that every variant trains the same seeded model
+on the same batch (equal first-step losses up to its rounding), and that the 2-process DDP variant reproduces the
+single-process loss. The throughput itself is measured on the real model and recorded in docs/PERFORMANCE.md."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tiny_config import TINY
+
+from benchmarks.train_throughput import (
+    Variant,
+    _setup,
+    format_table,
+    main,
+    parse_variant,
+    run_ddp,
+    run_single,
+)
+from hgac.losses import total_loss
+
+pytestmark = pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")
+
+
+def test_variant_names():
+    assert parse_variant("eager-1t") == Variant("eager-1t", "eager", 1, 1)
+    assert parse_variant("bf16-2t") == Variant("bf16-2t", "bf16", 2, 1)
+    assert parse_variant("compile-1t") == Variant("compile-1t", "compile", 1, 1)
+    assert parse_variant("ddp-2x1t") == Variant("ddp-2x1t", "ddp", 1, 2)
+    for bad in ("eager", "fast-1t", "ddp-1x1t", "eager-0t", "ddp-2x"):
+        with pytest.raises(ValueError, match=bad):
+            parse_variant(bad)
+
+
+def test_command_line_errors(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--variants", "eager-2t"])
+    assert exc.value.code == 2 and "must include eager-1t" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--variants", "eager-1t", "turbo-1t"])
+    assert "unknown variant 'turbo-1t'" in capsys.readouterr().err
+
+
+def test_single_process_variants_train_the_same_model_on_the_same_batch():
+    model, inputs, gt = _setup("hgacnet-cpu", TINY, 4, "cached")
+    assert set(inputs) == {"partial", "image_tokens"} and inputs["partial"].shape == (4, TINY["num_points"], 3)
+    with torch.no_grad():  # the first step's loss is that of the initial weights on this batch
+        out = model(inputs["partial"], image_tokens=inputs["image_tokens"])
+        expected = float(total_loss(out, gt, model.config)["loss"])
+    variants = [parse_variant(v) for v in ("eager-1t", "eager-2t", "bf16-1t")]
+    rows = run_single(variants, model, inputs, gt, steps=2, warmup=1, progress=False)
+    by = {r["variant"]: r for r in rows}
+    assert list(by) == ["eager-1t", "eager-2t", "bf16-1t"]
+    assert by["eager-1t"]["first_loss"] == pytest.approx(expected, rel=1e-5)
+    assert by["eager-2t"]["first_loss"] == pytest.approx(expected, rel=1e-5)
+    assert by["bf16-1t"]["first_loss"] == pytest.approx(expected, rel=0.05)  # bf16 rounding, not another batch
+    for r in rows:
+        assert len(r["step_s_all"]) == 2 and r["samples_per_s"] == pytest.approx(4 / r["step_s_median"])
+        assert r["cpu_s_per_sample"] > 0
+    assert not any(p.grad is not None for p in model.parameters())  # every variant trained its own copy
+    table = format_table(rows)
+    assert table.count("\n") == 4 and "| eager-1t | 1 x 1 |" in table and "| 1.00 |" in table
+
+
+def test_ddp_variant_reproduces_the_single_process_loss():
+    model, inputs, gt = _setup("hgacnet-no-image-cpu", TINY, 5, "cached")  # slices of 3 + 2
+    single = run_single([parse_variant("eager-1t")], model, inputs, gt, steps=1, warmup=1, progress=False)[0]
+    ddp = run_ddp(parse_variant("ddp-2x1t"), "hgacnet-no-image-cpu", TINY, 5, "cached", steps=1, warmup=1)
+    assert ddp["processes"] == 2 and ddp["threads"] == 1 and len(ddp["step_s_all"]) == 1
+    assert ddp["first_loss"] == pytest.approx(single["first_loss"], rel=1e-5)
