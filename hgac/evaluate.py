@@ -58,6 +58,7 @@ BASELINES = ("partial", "oracle", "resample")
 """``resample`` (the ceiling: the true surface sampled again) needs the meshes, which hgac does not read:
 ``python -m sim.ceiling`` runs it, passing its predictor to :func:`evaluate`."""
 FRAMES = ("auto", "world", "camera")
+OBJECT_SPLITS = ("known", "unknown", "novel")
 OBJECT_PLACEHOLDER = "{object}"
 """In a checkpoint path: the object's catalog key (one model per object)."""
 RESULTS_FORMAT = "hgac-evaluation"
@@ -90,6 +91,8 @@ class EvaluateConfig:
     split: str = option("test", "train | test | all", choices=("train", "test", "all"))
     objects: tuple[str, ...] | None = option(None, "catalog keys to evaluate (default: every object of the "
                                                    "dataset)", metavar="KEY")
+    object_split: str | None = option(None, "keep only the paper's 'known' or 'unknown' objects, or the 'novel' "
+                                            "ones you added", choices=OBJECT_SPLITS)
     out: Path | None = option(None, "folder for metrics.json and metrics.md (default: print only)")
     device: str = option("cpu", "cpu | cuda | cuda:N")
     batch_size: int = option(8, "samples per forward pass")
@@ -119,6 +122,8 @@ class EvaluateConfig:
                              f"checkpoint), got {self.model!r}")
         if self.split not in ("train", "test", "all"):
             raise ValueError(f"split must be train, test or all, got {self.split!r}")
+        if self.object_split is not None and self.object_split not in OBJECT_SPLITS:
+            raise ValueError(f"object_split must be one of {OBJECT_SPLITS} or None, got {self.object_split!r}")
         if self.frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {self.frame!r}")
         if self.batch_size < 1:
@@ -237,33 +242,40 @@ def _load_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], 
     return predict, info, checkpoint_frame(payload)
 
 
-def per_object_checkpoints(template: str | Path, objects: Sequence[str]) -> dict[str, Path]:
+def _per_object_checkpoints(template: str | Path, objects: Sequence[str]) -> dict[str, Path]:
     """Each object's checkpoint path: ``{object}`` in ``template`` replaced by its catalog key."""
     return {key: Path(str(template).replace(OBJECT_PLACEHOLDER, key)) for key in objects}
 
 
 def _per_object_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, Any], str | None]:
-    """One model per object (``config.checkpoint`` holds ``{object}``): every selected object's checkpoint is read
-    first (a missing one is named before anything runs), the models are loaded when their samples come (at most
-    those of one batch are held).
+    """One model per object (``config.checkpoint`` holds ``{object}``).
+
+    Every selected object's checkpoint file is read first, so a missing or unreadable one is named before
+    anything runs. The models are built when their samples come, and at most those of one batch are held.
 
     Raises:
-        CheckpointError: an object without a readable checkpoint (the message names the object).
-        ValueError: checkpoints trained in different frames.
+        CheckpointError: an object without a readable checkpoint, or whose model cannot be built (the message
+            names the object).
+        ValueError: no object selected, or checkpoints trained in different frames.
     """
     from hgac.data import YCBCompleteDataset
     from hgac.models.checkpoint import CheckpointError, read_checkpoint
 
-    keys = YCBCompleteDataset(config.data, split=config.split, objects=config.objects).objects
-    paths = per_object_checkpoints(config.checkpoint, keys)
+    keys = YCBCompleteDataset(config.data, split=config.split, objects=config.objects,
+                              object_split=config.object_split).objects
+    if not keys:
+        raise ValueError(f"no objects selected in {config.data} to evaluate one checkpoint per object on")
+    paths = _per_object_checkpoints(config.checkpoint, keys)
+    narrow = "" if config.objects or config.object_split else (
+        "; to evaluate only the objects the run trained, pass --object-split known or --objects KEY ...")
     infos, frames = {}, {}
     for key, path in paths.items():
         try:
             payload = read_checkpoint(path)
         except CheckpointError as exc:
-            raise CheckpointError(f"object {key}: {exc} (--checkpoint {config.checkpoint} names one checkpoint "
-                                  "per object)") from exc
-        infos[key], frames[key] = _checkpoint_info(path, payload), checkpoint_frame(payload)
+            raise CheckpointError(f"object {key}: {exc} (--checkpoint {config.checkpoint} names one checkpoint per "
+                                  f"object){narrow}") from exc
+        infos[key], frames[key] = _checkpoint_info(path, payload), checkpoint_frame(payload) or "world"
         del payload
     if len(set(frames.values())) > 1:
         raise ValueError("the per-object checkpoints were trained in different frames: "
@@ -277,11 +289,14 @@ def _per_object_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, 
         parts: dict[int, torch.Tensor] = {}
         for key in keys_here:
             if key not in loaded:
-                loaded[key] = _completer_predict(paths[key], config)[0]
+                try:
+                    loaded[key] = _completer_predict(paths[key], config)[0]
+                except (CheckpointError, OSError) as exc:
+                    raise CheckpointError(f"object {key}: {exc}") from exc
             idx = [i for i, k in enumerate(batch["object_key"]) if k == key]
             sub = {k: batch[k][idx] for k in ("partial", "rgb", "partial_unique")}
             parts.update(zip(idx, loaded[key](sub), strict=True))
-        sizes = {p.shape for p in parts.values()}
+        sizes = {tuple(p.shape) for p in parts.values()}
         if len(sizes) > 1:
             raise ValueError(f"the per-object models give completions of different sizes in one batch: {sizes}")
         return torch.stack([parts[i] for i in range(len(batch["object_key"]))])
@@ -289,10 +304,11 @@ def _per_object_predictor(config: EvaluateConfig) -> tuple[Predictor, dict[str, 
     first = infos[keys[0]]
     labels = sorted({str(i["model_label"]) for i in infos.values()})
     info = {
-        "checkpoint": str(config.checkpoint),
+        "checkpoint": str(Path(config.checkpoint).resolve()),
         "model_name": first["model_name"],
         "model_label": "per-object " + " / ".join(labels),
-        "model_config": first["model_config"],
+        "model_config": first["model_config"] if all(i["model_config"] == first["model_config"]
+                                                      for i in infos.values()) else None,
         "hgac_version": first["hgac_version"],
         "per_object": infos,
     }
@@ -356,7 +372,8 @@ def evaluate(config: EvaluateConfig, command: str | None = None,
     else:
         predict, model_info, trained_frame = _load_predictor(config)
     frame = config.frame if config.frame != "auto" else (trained_frame or "world")
-    dataset = YCBCompleteDataset(config.data, split=config.split, objects=config.objects, frame=frame)
+    dataset = YCBCompleteDataset(config.data, split=config.split, objects=config.objects,
+                                 object_split=config.object_split, frame=frame)
     splits = {o["key"]: o["split"] for o in dataset.info["objects"]}
     if len(dataset) == 0:
         novel = [o["key"] for o in dataset.info["objects"] if o["split"] == "novel"]

@@ -339,8 +339,17 @@ def test_per_object_checkpoint_errors_name_the_object(small_dataset, tmp_path, c
     assert main(["--checkpoint", str(run / "{object}" / "last.pt"), *argv]) == 2
     err = capsys.readouterr().err
     assert "object 004_sugar_box: checkpoint not found" in err and "Traceback" not in err, err
+    assert "pass --object-split known" in err  # a run of the known objects only: how to leave the others out
+    result = evaluate(EvaluateConfig(data=small_dataset, checkpoint=run / "{object}" / "last.pt", split="all",
+                                     object_split="known", progress=False))
+    assert {r["object_key"] for r in result["samples"]} == {"061_foam_brick", "009_gelatin_box"}
+    assert result["model"]["checkpoint"] == str((run / "{object}" / "last.pt").resolve())
     assert main(["--checkpoint", str(run), *argv]) == 2  # the run folder itself: say how to name its checkpoints
     assert f"--checkpoint '{run}/{{object}}/last.pt'" in capsys.readouterr().err
+    save_checkpoint(run / "004_sugar_box" / "last.pt", model, model.config.to_dict(), model_name="tiny",
+                    training={})  # no frame recorded: the world frame, as for a single checkpoint
+    assert main(["--checkpoint", str(run / "{object}" / "last.pt"), *argv]) == 0
+    capsys.readouterr()
     save_checkpoint(run / "004_sugar_box" / "last.pt", model, model.config.to_dict(), model_name="tiny",
                     training={"frame": "camera"})
     assert main(["--checkpoint", str(run / "{object}" / "last.pt"), *argv]) == 2
