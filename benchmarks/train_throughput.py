@@ -21,10 +21,18 @@ as the trainer's feature cache serves them), one step being what :mod:`hgac.trai
 The single-process variants run INTERLEAVED step by step (the machine is shared: alternating steps see the same
 load), after ``--warmup`` untimed steps each. The DDP variants cannot share a process with them, so they run after
 them, and ``eager-1t`` runs its steps once more right after the DDP runs (the row ``eager-1t (after DDP)``) to
-show how much the load moved meanwhile. Per variant: the median step's wall time, samples/s, the CPU time per
-sample (all threads, all processes), the ratio of samples/s to ``eager-1t``'s, and the first step's loss (the
-same weights and batch in every variant: the difference to ``eager-1t`` is the variant's numerical deviation).
-The torch version, the CPU count and the load average before and after are printed with the table.
+show how much the load moved meanwhile. The DDP processes get the parent's model, batch and image tokens
+through a file, so every variant starts from the same weights. Per variant:
+
+* the median step's wall time and samples/s, and the ratio of samples/s to ``eager-1t``'s;
+* the CPU time per sample: all threads of all the variant's processes, plus the child processes they wait for
+  (``torch.compile``'s compiler workers);
+* the first step's loss (the initial weights on the batch: only the forward pass's rounding differs) and the
+  last step's, after ``warmup + steps`` updates on the same batch. A variant that got a gradient wrong ends on
+  another loss; a correct one differs from ``eager-1t`` by rounding only.
+
+The torch and library versions, the CPU's vector ISA (:func:`hgac.environment.environment`) and the load
+average before and after are recorded with the table.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ import copy
 import json
 import os
 import re
+import resource
 import socket
 import statistics
 import tempfile
@@ -46,6 +55,7 @@ from typing import Any
 import torch
 
 from hgac.cli import build_parser, option, parsed_fields
+from hgac.environment import environment
 
 VARIANT = re.compile(r"^(eager|bf16|compile)-(\d+)t$|^ddp-(\d+)x(\d+)t$")
 DEFAULT_VARIANTS = ("eager-1t", "eager-2t", "bf16-1t", "compile-1t", "ddp-2x1t")
@@ -84,6 +94,7 @@ def parse_variant(name: str) -> Variant:
 
 
 def _clouds(b: int, n: int, g: torch.Generator) -> torch.Tensor:
+    """``[b, n, 3]`` random clouds scaled into the unit ball (the network frame's size)."""
     x = torch.randn(b, n, 3, generator=g)
     return x / x.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
 
@@ -111,6 +122,7 @@ def _setup(model_name: str, overrides: dict[str, Any], batch_size: int, image: s
 
 
 def _slice(inputs: dict[str, Any], lo: int, hi: int) -> dict[str, Any]:
+    """Samples ``lo:hi`` of every input (image tokens: of every stage)."""
     out: dict[str, Any] = {}
     for key, value in inputs.items():
         out[key] = tuple(t[lo:hi] for t in value) if isinstance(value, tuple) else value[lo:hi]
@@ -120,7 +132,8 @@ def _slice(inputs: dict[str, Any], lo: int, hi: int) -> dict[str, Any]:
 class _Stepper:
     """One variant's model copy, optimizer and step function (single process)."""
 
-    def __init__(self, variant: Variant, model: torch.nn.Module, inputs: dict[str, Any], gt: torch.Tensor):
+    def __init__(self, variant: Variant, model: torch.nn.Module, inputs: dict[str, Any], gt: torch.Tensor
+                 ) -> None:
         from hgac.losses import total_loss
         from hgac.precision import autocast, outputs_to_float32
 
@@ -142,59 +155,74 @@ class _Stepper:
         self.step = step
 
     def timed(self) -> tuple[float, float, float]:
-        """``(wall s, process CPU s, loss)`` of one step on this variant's thread count."""
+        """``(wall s, CPU s, loss)`` of one step on this variant's thread count; CPU: this process's threads and
+        the child processes it waited for."""
         torch.set_num_threads(self.variant.threads)
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), _cpu_seconds()
         loss = self.step()
-        return time.perf_counter() - t0, time.process_time() - c0, loss
+        return time.perf_counter() - t0, _cpu_seconds() - c0, loss
+
+
+def _cpu_seconds() -> float:
+    """CPU time of this process (all threads) plus that of its finished child processes, in seconds."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
 
 
 def _row(variant: str, processes: int, threads: int, batch: int, walls: list[float], cpus: list[float],
-         first_loss: float, **extra: Any) -> dict[str, Any]:
+         losses: list[float], **extra: Any) -> dict[str, Any]:
+    """One table row: the timed steps' ``walls`` and ``cpus`` (seconds) and every step's loss (untimed included)."""
     wall = statistics.median(walls)
     return {"variant": variant, "processes": processes, "threads": threads, "batch": batch,
             "step_s_median": wall, "step_s_all": walls, "samples_per_s": batch / wall,
-            "cpu_s_per_sample": statistics.median(cpus) / batch, "first_loss": first_loss, **extra}
+            "cpu_s_per_sample": statistics.median(cpus) / batch, "first_loss": losses[0], "last_loss": losses[-1],
+            "losses": losses, **extra}
 
 
 def run_single(variants: list[Variant], model: torch.nn.Module, inputs: dict[str, Any], gt: torch.Tensor,
                steps: int, warmup: int, progress: bool = True) -> list[dict[str, Any]]:
     """The single-process variants, interleaved step by step; the first (untimed) step's loss and, for a compiled
     variant, the first call's wall and CPU time (the compilation) in its row."""
+    if warmup < 1:
+        raise ValueError(f"warmup must be >= 1 (the first, untimed step holds a compilation), got {warmup}")
     batch = gt.shape[0]
     steppers = [_Stepper(v, model, inputs, gt) for v in variants]
-    first: dict[str, tuple[float, float, float]] = {}
-    for i in range(max(warmup, 1)):
+    first: dict[str, tuple[float, float]] = {}
+    losses: dict[str, list[float]] = {s.variant.name: [] for s in steppers}
+    for i in range(warmup):
         for s in steppers:
             wall, cpu, loss = s.timed()
+            losses[s.variant.name].append(loss)
             if i == 0:
-                first[s.variant.name] = (wall, cpu, loss)
+                first[s.variant.name] = (wall, cpu)
                 if progress:
                     print(f"  {s.variant.name}: first step {wall:.1f} s", flush=True)
     times: dict[str, tuple[list[float], list[float]]] = {s.variant.name: ([], []) for s in steppers}
     for _ in range(steps):
         for s in steppers:
-            wall, cpu, _ = s.timed()
+            wall, cpu, loss = s.timed()
             times[s.variant.name][0].append(wall)
             times[s.variant.name][1].append(cpu)
+            losses[s.variant.name].append(loss)
     rows = []
     for s in steppers:
         v = s.variant
         extra = ({"compile_first_call_s": first[v.name][0], "compile_first_call_cpu_s": first[v.name][1]}
                  if v.kind == "compile" else {})
-        rows.append(_row(v.name, 1, v.threads, batch, *times[v.name], first[v.name][2], **extra))
+        rows.append(_row(v.name, 1, v.threads, batch, *times[v.name], losses[v.name], **extra))
     return rows
 
 
 def _free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (the DDP rendezvous)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def _ddp_worker(rank: int, world: int, port: int, threads: int, model_name: str, overrides: dict[str, Any],
-                batch_size: int, image: str, steps: int, warmup: int, out_dir: str) -> None:
-    """One rank of a DDP variant (started by :func:`run_ddp`): writes ``rank<r>.json`` with its step times."""
+def _ddp_worker(rank: int, world: int, port: int, threads: int, steps: int, warmup: int, out_dir: str) -> None:
+    """One rank of a DDP variant (started by :func:`run_ddp`): trains the model of ``OUT_DIR/setup.pt`` on its
+    slice of the batch there and writes ``rank<r>.json`` with its step times and the global-batch losses."""
     os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
                        "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     torch.set_num_threads(threads)
@@ -202,57 +230,69 @@ def _ddp_worker(rank: int, world: int, port: int, threads: int, model_name: str,
 
     ctx = init_distributed("cpu")
     assert ctx is not None
-    model, inputs, gt = _setup(model_name, overrides, batch_size, image)
-    sizes = shard_sizes(batch_size, world)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model, inputs, gt = torch.load(Path(out_dir, "setup.pt"), weights_only=False)
+    sizes = shard_sizes(gt.shape[0], world)
     lo = sum(sizes[:rank])
     local, local_gt = _slice(inputs, lo, lo + sizes[rank]), gt[lo:lo + sizes[rank]]
     net = wrap_model(model, ctx)
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     kwargs = {k: v for k, v in local.items() if k != "partial"}
     walls, cpus, losses = [], [], []
-    for _ in range(max(warmup, 1) + steps):
+    for _ in range(warmup + steps):
         ctx.barrier()
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), _cpu_seconds()
         optimizer.zero_grad(set_to_none=True)
         out = net(local["partial"], **kwargs)
         loss, values = global_batch_losses(out, local_gt, model.config, ctx, sizes)
         loss.backward()
         optimizer.step()
         walls.append(time.perf_counter() - t0)
-        cpus.append(time.process_time() - c0)
+        cpus.append(_cpu_seconds() - c0)
         losses.append(values["loss"])
     Path(out_dir, f"rank{rank}.json").write_text(json.dumps({"walls": walls, "cpus": cpus, "losses": losses}))
     ctx.close()
 
 
-def run_ddp(variant: Variant, model_name: str, overrides: dict[str, Any], batch_size: int, image: str, steps: int,
+def run_ddp(variant: Variant, model: torch.nn.Module, inputs: dict[str, Any], gt: torch.Tensor, steps: int,
             warmup: int) -> dict[str, Any]:
-    """A DDP variant in ``variant.processes`` fresh processes: rank 0's median step wall time, the CPU time per
-    sample summed over the ranks, and the first step's global-batch loss."""
+    """A DDP variant in ``variant.processes`` fresh processes, each given ``model`` (its initial weights), ``inputs``
+    and ``gt`` through a file: rank 0's median step wall time, the CPU time per sample summed over the ranks, and
+    the global-batch losses.
+
+    Raises:
+        ValueError: a batch smaller than the number of processes (a rank would get no sample).
+    """
     import torch.multiprocessing as mp
 
-    skip = max(warmup, 1)
+    if gt.shape[0] < variant.processes:
+        raise ValueError(f"{variant.name}: a batch of {gt.shape[0]} cannot give each of {variant.processes} "
+                         "processes a sample")
     with tempfile.TemporaryDirectory() as tmp:
+        torch.save((model, inputs, gt), Path(tmp, "setup.pt"))
         mp.start_processes(_ddp_worker, nprocs=variant.processes, start_method="spawn",
-                           args=(variant.processes, _free_port(), variant.threads, model_name, overrides, batch_size,
-                                 image, steps, warmup, tmp))
+                           args=(variant.processes, _free_port(), variant.threads, steps, warmup, tmp))
         ranks = [json.loads(Path(tmp, f"rank{r}.json").read_text()) for r in range(variant.processes)]
-    walls = ranks[0]["walls"][skip:]
-    cpus = [sum(r["cpus"][i] for r in ranks) for i in range(skip, skip + steps)]
-    return _row(variant.name, variant.processes, variant.threads, batch_size, walls, cpus, ranks[0]["losses"][0])
+    walls = ranks[0]["walls"][warmup:]
+    cpus = [sum(r["cpus"][i] for r in ranks) for i in range(warmup, warmup + steps)]
+    return _row(variant.name, variant.processes, variant.threads, gt.shape[0], walls, cpus, ranks[0]["losses"])
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
+    """The markdown table of the rows, ratios and loss differences against the ``eager-1t`` row."""
     base = next(r for r in rows if r["variant"] == "eager-1t")
     lines = ["| variant | processes x threads | step (s, median) | samples/s | CPU s per sample | "
-             "samples/s vs eager-1t | first-step loss - eager-1t's |",
-             "|---|---|---|---|---|---|---|"]
+             "samples/s vs eager-1t | first-step loss - eager-1t's | last-step loss - eager-1t's |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         note = (f" (compilation: {r['compile_first_call_s']:.0f} s wall, {r['compile_first_call_cpu_s']:.0f} s CPU)"
                 if "compile_first_call_s" in r else "")
-        ratio, dloss = r["samples_per_s"] / base["samples_per_s"], r["first_loss"] - base["first_loss"]
+        ratio, first = r["samples_per_s"] / base["samples_per_s"], r["first_loss"] - base["first_loss"]
+        last = r["last_loss"] - base["last_loss"]
         lines.append(f"| {r['variant']}{note} | {r['processes']} x {r['threads']} | {r['step_s_median']:.2f} | "
-                     f"{r['samples_per_s']:.2f} | {r['cpu_s_per_sample']:.3f} | {ratio:.2f} | {dloss:+.1e} |")
+                     f"{r['samples_per_s']:.2f} | {r['cpu_s_per_sample']:.3f} | {ratio:.2f} | {first:+.1e} | "
+                     f"{last:+.1e} |")
     return "\n".join(lines)
 
 
@@ -264,14 +304,15 @@ class TrainThroughputCommand:
     model_overrides: dict[str, Any] = option({}, "JSON object of HGACNetConfig fields to change (as for hgac.train)")
     batch_size: int = option(32, "global batch (split over the processes of a DDP variant)")
     steps: int = option(5, "timed steps per variant")
-    warmup: int = option(1, "untimed steps per variant before timing (at least 1: the first step's loss)")
+    warmup: int = option(1, "untimed steps per variant before timing (at least 1: it holds a compiled variant's "
+                         "compilation)")
     variants: tuple[str, ...] = option(DEFAULT_VARIANTS, "eager-Nt, bf16-Nt, compile-Nt, ddp-PxNt")
     image: str = option("cached", "image path of an image model: cached tokens (as the feature cache) or the live "
                         "frozen Swin", choices=("cached", "live"))
     json: Path | None = option(None, "also write the results here")
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     p = build_parser(TrainThroughputCommand, "python -m benchmarks.train_throughput", __doc__,
                      formatter_class=argparse.RawDescriptionHelpFormatter)
     a = TrainThroughputCommand(**parsed_fields(TrainThroughputCommand, p.parse_args(argv)))
@@ -281,29 +322,38 @@ def main(argv=None) -> int:
         p.error(str(exc))
     if "eager-1t" not in a.variants:
         p.error("--variants must include eager-1t, the baseline of the ratios")
-    if a.steps < 1:
-        p.error(f"--steps must be >= 1, got {a.steps}")
+    if len(set(a.variants)) != len(a.variants):
+        p.error(f"--variants names a variant twice: {' '.join(a.variants)}")
+    if a.steps < 1 or a.warmup < 1:
+        p.error(f"--steps and --warmup must be >= 1, got {a.steps} and {a.warmup}")
+    most = max(v.processes for v in variants)
+    if a.batch_size < max(2, most):
+        p.error(f"--batch-size must be >= 2 (C-Loss contrasts the samples of a batch) and >= the processes of a DDP "
+                f"variant ({most}), got {a.batch_size}")
+    if a.json is not None and not a.json.parent.is_dir():
+        p.error(f"--json {a.json}: folder {a.json.parent} does not exist")
     load_before, t0 = os.getloadavg(), time.perf_counter()
     model, inputs, gt = _setup(a.model, a.model_overrides, a.batch_size, a.image)
     single = [v for v in variants if v.kind != "ddp"]
     rows = run_single(single, model, inputs, gt, a.steps, a.warmup)
     ddp = [v for v in variants if v.kind == "ddp"]
     for v in ddp:
-        rows.append(run_ddp(v, a.model, a.model_overrides, a.batch_size, a.image, a.steps, a.warmup))
+        rows.append(run_ddp(v, model, inputs, gt, a.steps, a.warmup))
         print(f"  {v.name}: done ({time.perf_counter() - t0:.0f} s)", flush=True)
     if ddp:  # the baseline again, to show how the load moved while the DDP processes ran
         after = run_single([parse_variant("eager-1t")], model, inputs, gt, a.steps, a.warmup, progress=False)[0]
         rows.append({**after, "variant": "eager-1t (after DDP)"})
     load_after = os.getloadavg()
-    info = {"model": a.model, "model_overrides": a.model_overrides, "image": a.image, "torch": torch.__version__,
-            "cpu_count": os.cpu_count(), "load_before": load_before, "load_after": load_after,
+    info = {"model": a.model, "model_overrides": a.model_overrides, "image": a.image, "batch_size": a.batch_size,
+            "variants": list(a.variants), "torch": torch.__version__, "cpu_count": os.cpu_count(),
+            "environment": environment(), "load_before": load_before, "load_after": load_after,
             "wall_s": time.perf_counter() - t0, "steps": a.steps, "warmup": a.warmup}
     print(format_table(rows))
     print(f"{a.model} ({a.image} image tokens), batch {a.batch_size}; torch {info['torch']}, {info['cpu_count']} CPUs; "
           f"load average (1/5/15 min) before {'/'.join(f'{x:.2f}' for x in load_before)}, after "
           f"{'/'.join(f'{x:.2f}' for x in load_after)}; wall {info['wall_s']:.0f} s")
     if a.json:
-        a.json.write_text(json.dumps({"info": info, "rows": rows}, indent=1))
+        a.json.write_text(json.dumps({"info": info, "rows": rows}, indent=1) + "\n")
     return 0
 
 

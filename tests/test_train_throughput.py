@@ -11,6 +11,7 @@ from tiny_config import TINY
 from benchmarks.train_throughput import (
     Variant,
     _setup,
+    _slice,
     format_table,
     main,
     parse_variant,
@@ -39,6 +40,12 @@ def test_command_line_errors(capsys):
     with pytest.raises(SystemExit):
         main(["--variants", "eager-1t", "turbo-1t"])
     assert "unknown variant 'turbo-1t'" in capsys.readouterr().err
+    for argv, message in ((["--variants", "eager-1t", "eager-1t"], "twice"), (["--warmup", "0"], "must be >= 1"),
+                          (["--batch-size", "1"], "--batch-size must be >= 2"),
+                          (["--json", "/nonexistent/folder/x.json"], "does not exist")):
+        with pytest.raises(SystemExit):
+            main(argv)
+        assert message in capsys.readouterr().err, argv
 
 
 def test_single_process_variants_train_the_same_model_on_the_same_batch():
@@ -53,18 +60,28 @@ def test_single_process_variants_train_the_same_model_on_the_same_batch():
     assert list(by) == ["eager-1t", "eager-2t", "bf16-1t"]
     assert by["eager-1t"]["first_loss"] == pytest.approx(expected, rel=1e-5)
     assert by["eager-2t"]["first_loss"] == pytest.approx(expected, rel=1e-5)
-    assert by["bf16-1t"]["first_loss"] == pytest.approx(expected, rel=0.05)  # bf16 rounding, not another batch
+    assert by["bf16-1t"]["first_loss"] == pytest.approx(expected, rel=1e-2)  # bf16 rounding, not another batch
+    assert by["eager-2t"]["last_loss"] == pytest.approx(by["eager-1t"]["last_loss"], rel=1e-4)
+    assert len(by["eager-1t"]["losses"]) == 3
     for r in rows:
         assert len(r["step_s_all"]) == 2 and r["samples_per_s"] == pytest.approx(4 / r["step_s_median"])
         assert r["cpu_s_per_sample"] > 0
     assert not any(p.grad is not None for p in model.parameters())  # every variant trained its own copy
     table = format_table(rows)
-    assert table.count("\n") == 4 and "| eager-1t | 1 x 1 |" in table and "| 1.00 |" in table
+    assert table.count("\n") == 4 and "| eager-1t | 1 x 1 |" in table and "| 1.00 | +0.0e+00 | +0.0e+00 |" in table
 
 
-def test_ddp_variant_reproduces_the_single_process_loss():
-    model, inputs, gt = _setup("hgacnet-no-image-cpu", TINY, 5, "cached")  # slices of 3 + 2
-    single = run_single([parse_variant("eager-1t")], model, inputs, gt, steps=1, warmup=1, progress=False)[0]
-    ddp = run_ddp(parse_variant("ddp-2x1t"), "hgacnet-no-image-cpu", TINY, 5, "cached", steps=1, warmup=1)
-    assert ddp["processes"] == 2 and ddp["threads"] == 1 and len(ddp["step_s_all"]) == 1
+def test_ddp_variant_reproduces_the_single_process_training():
+    """The 2-process variant (slices of 3 + 2, C-Loss over the gathered batch) ends on the single-process loss
+    after 3 updates: a wrong gradient (a missing all-reduce, a mis-scaled Chamfer share, a broken gather) would
+    end elsewhere, as one fewer update does."""
+    model, inputs, gt = _setup("hgacnet-cpu", TINY, 5, "cached")
+    single = run_single([parse_variant("eager-1t")], model, inputs, gt, steps=2, warmup=1, progress=False)[0]
+    ddp = run_ddp(parse_variant("ddp-2x1t"), model, inputs, gt, steps=2, warmup=1)
+    assert ddp["processes"] == 2 and ddp["threads"] == 1 and len(ddp["step_s_all"]) == 2
+    assert len(ddp["losses"]) == len(single["losses"]) == 3
     assert ddp["first_loss"] == pytest.approx(single["first_loss"], rel=1e-5)
+    assert ddp["last_loss"] == pytest.approx(single["last_loss"], rel=1e-4)
+    assert single["losses"][1] != pytest.approx(single["last_loss"], rel=1e-3)  # the updates move the loss
+    with pytest.raises(ValueError, match="cannot give each of 2 processes a sample"):
+        run_ddp(parse_variant("ddp-2x1t"), model, _slice(inputs, 0, 1), gt[:1], steps=1, warmup=1)
