@@ -28,7 +28,7 @@ through a file, so every variant starts from the same weights. Per variant:
 * the CPU time per sample: all threads of all the variant's processes, plus the child processes they wait for
   (``torch.compile``'s compiler workers);
 * the first step's loss (the initial weights on the batch: only the forward pass's rounding differs) and the
-  last step's, after ``warmup + steps`` updates on the same batch. A variant that got a gradient wrong ends on
+  last step's, after ``warmup + steps - 1`` updates on the same batch. A variant that got a gradient wrong ends on
   another loss; a correct one differs from ``eager-1t`` by rounding only.
 
 The torch and library versions, the CPU's vector ISA (:func:`hgac.environment.environment`) and the load

@@ -73,8 +73,8 @@ def test_single_process_variants_train_the_same_model_on_the_same_batch():
 
 def test_ddp_variant_reproduces_the_single_process_training():
     """The 2-process variant (slices of 3 + 2, C-Loss over the gathered batch) ends on the single-process loss
-    after 3 updates: a wrong gradient (a missing all-reduce, a mis-scaled Chamfer share, a broken gather) would
-    end elsewhere, as one fewer update does."""
+    at step 3, after 2 updates: a wrong gradient (a missing all-reduce, a mis-scaled Chamfer share, a broken
+    gather) would end elsewhere, as one fewer update does."""
     model, inputs, gt = _setup("hgacnet-cpu", TINY, 5, "cached")
     single = run_single([parse_variant("eager-1t")], model, inputs, gt, steps=2, warmup=1, progress=False)[0]
     ddp = run_ddp(parse_variant("ddp-2x1t"), model, inputs, gt, steps=2, warmup=1)
