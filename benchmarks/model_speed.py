@@ -50,6 +50,7 @@ DEFAULT_MODELS = ("hgacnet-cpu", "hgacnet", "xmfnet-cpu")
 
 
 def _clouds(b: int, n: int, g: torch.Generator) -> torch.Tensor:
+    """``[b, n, 3]`` random clouds scaled into the unit ball (the network frame's size)."""
     x = torch.randn(b, n, 3, generator=g)
     return x / x.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
 

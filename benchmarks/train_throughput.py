@@ -54,6 +54,7 @@ from typing import Any
 
 import torch
 
+from benchmarks.model_speed import _clouds
 from hgac.cli import build_parser, option, parsed_fields
 from hgac.environment import environment
 
@@ -91,12 +92,6 @@ def parse_variant(name: str) -> Variant:
     if variant.threads < 1:
         raise ValueError(f"variant {name!r}: at least 1 thread")
     return variant
-
-
-def _clouds(b: int, n: int, g: torch.Generator) -> torch.Tensor:
-    """``[b, n, 3]`` random clouds scaled into the unit ball (the network frame's size)."""
-    x = torch.randn(b, n, 3, generator=g)
-    return x / x.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
 
 
 def _setup(model_name: str, overrides: dict[str, Any], batch_size: int, image: str, seed: int = 0
