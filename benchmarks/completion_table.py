@@ -104,7 +104,8 @@ def paired(base: dict, other: dict, split: str, key: str, n_boot: int = 2000, se
 
 def paired_table(evals: list[dict], split: str, labels: list[str] | None = None) -> str:
     names = labels or [label(m) for m in evals]
-    lines = [f"| {names[0]} vs | CD mm^2 difference [95% CI] | F@5mm difference [95% CI] | samples |",
+    lines = [f"| model (its value minus {names[0]}'s, per sample) | CD mm^2 difference [95% CI] "
+             "| F@5mm difference [95% CI] | samples |",
              "|---|---|---|---|"]
     for m, name in zip(evals[1:], names[1:], strict=True):
         cd, f5 = paired(evals[0], m, split, "cd_mm2"), paired(evals[0], m, split, "fscore@5mm")

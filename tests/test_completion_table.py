@@ -54,3 +54,18 @@ def test_paired_differences_match_samples_by_object_and_index():
     noisy = with_samples([5.0, 30.0, 25.0, 60.0], [0, 1, 2, 3])
     mean, low, high, _ = paired(base, noisy, "known", "cd_mm2")
     assert mean == 5.0 and low < mean < high
+
+
+def test_paired_table_states_the_sign_of_its_differences():
+    from benchmarks.completion_table import paired_table
+
+    def with_cd(label, cd):
+        m = _eval(label, cd, 0.5)
+        m["samples"] = [{"object_key": "o", "sample_index": i, "object_split": "known", "cd_mm2": cd,
+                         "fscore@5mm": 0.5} for i in range(3)]
+        return m
+
+    text = paired_table([with_cd("base", 100.0), with_cd("worse", 130.0)], "known")
+    header, _, row = text.splitlines()
+    assert "minus base" in header  # the row is the other model minus the first, not the other way round
+    assert row.startswith("| worse | +30.0 [+30.0, +30.0] | +0.000")
