@@ -13,7 +13,7 @@ command refuses evaluations of other samples: the same dataset, split and sample
 is 0 for a model no better than the raw partial cloud, 1 at the ceiling, and negative when it is worse than
 the partial cloud (the F-Scores of the 0.1 models). Rows are the means over samples of one object split.
 
-``--paired``: for each EVAL after the first, its per-sample difference to the first on the same samples (matched
+``--paired``: for each EVAL after the first, its per-sample difference EVAL minus the first on the same samples (matched
 by object and sample index) in CD mm^2 and F@5mm, with a 95% bootstrap interval (2000 resamples of the samples,
 seed 0): an interval that excludes 0 says the difference is more than sample noise (it says nothing about
 another training seed).
