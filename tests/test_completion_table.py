@@ -15,6 +15,16 @@ def _eval(label: str, cd: float, f5: float, sha: str = "d", n: int = 4) -> dict:
             "aggregates": {"object_splits": {"known": {"n": n, "mean": mean}}}}
 
 
+def _with_samples(values, order=None, label="m"):
+    """An evaluation with per-sample CDs ``values`` of known object "o" (in ``order``) and one unknown sample."""
+    m = _eval(label, 0.0, 0.0)
+    m["samples"] = [{"object_key": "o", "sample_index": i, "object_split": "known", "cd_mm2": values[i],
+                     "fscore@5mm": 0.5} for i in (order if order is not None else range(len(values)))]
+    m["samples"].append({"object_key": "u", "sample_index": 0, "object_split": "unknown", "cd_mm2": 1e9,
+                         "fscore@5mm": 0.0})
+    return m
+
+
 def test_fractions_place_each_model_between_floor_and_ceiling():
     text = table([_eval("half", 300.0, 0.8), _eval("worse", 700.0, 0.5)], _eval("partial", 600.0, 0.6),
                  _eval("resample", 0.0, 1.0), "known", labels=["half way", "worse than partial"])
@@ -39,19 +49,11 @@ def test_evaluations_of_other_samples_are_refused(tmp_path, capsys):
 def test_paired_differences_match_samples_by_object_and_index():
     from benchmarks.completion_table import paired
 
-    def with_samples(values, order):
-        m = _eval("m", 0.0, 0.0)
-        m["samples"] = [{"object_key": "o", "sample_index": i, "object_split": "known", "cd_mm2": values[i],
-                         "fscore@5mm": 0.5} for i in order]
-        m["samples"].append({"object_key": "u", "sample_index": 0, "object_split": "unknown", "cd_mm2": 1e9,
-                             "fscore@5mm": 0.0})
-        return m
-
-    base = with_samples([10.0, 20.0, 30.0, 40.0], [0, 1, 2, 3])
-    other = with_samples([12.0, 22.0, 32.0, 42.0], [3, 1, 0, 2])  # another order: matched by index, not position
+    base = _with_samples([10.0, 20.0, 30.0, 40.0], [0, 1, 2, 3])
+    other = _with_samples([12.0, 22.0, 32.0, 42.0], [3, 1, 0, 2])  # another order: matched by index, not position
     mean, low, high, n = paired(base, other, "known", "cd_mm2")
     assert (mean, low, high, n) == (2.0, 2.0, 2.0, 4)  # every difference is +2: the interval has no width
-    noisy = with_samples([5.0, 30.0, 25.0, 60.0], [0, 1, 2, 3])
+    noisy = _with_samples([5.0, 30.0, 25.0, 60.0], [0, 1, 2, 3])
     mean, low, high, _ = paired(base, noisy, "known", "cd_mm2")
     assert mean == 5.0 and low < mean < high
 
@@ -59,13 +61,8 @@ def test_paired_differences_match_samples_by_object_and_index():
 def test_paired_table_states_the_sign_of_its_differences():
     from benchmarks.completion_table import paired_table
 
-    def with_cd(label, cd):
-        m = _eval(label, cd, 0.5)
-        m["samples"] = [{"object_key": "o", "sample_index": i, "object_split": "known", "cd_mm2": cd,
-                         "fscore@5mm": 0.5} for i in range(3)]
-        return m
-
-    text = paired_table([with_cd("base", 100.0), with_cd("worse", 130.0)], "known")
+    base, worse = _with_samples([100.0] * 3, label="base"), _with_samples([130.0] * 3, label="worse")
+    text = paired_table([base, worse], "known")
     header, _, row = text.splitlines()
     assert "minus base" in header  # the row is the other model minus the first, not the other way round
     assert row.startswith("| worse | +30.0 [+30.0, +30.0] | +0.000")
