@@ -4,8 +4,9 @@ One torchrun job of 2 CPU processes (127.0.0.1 only) runs three ``hgac.train`` c
 (``tests/ddp_driver.py``): a C-Loss run with a global batch of 5 (slices of 3 + 2; the epoch's last batch of 2
 is 1 + 1) stopped after 4 steps, its ``--resume`` by both ranks to the end, and a run without C-Loss with
 batches of 11 and 1 (rank 1 has no sample in the second step) stopped after 3 of its 4 steps, which the test
-process then resumes in ONE process. The test process trains the same configs in one process and compares
-the loss curves, validations and weights, and loads the 2-process checkpoint.
+process then resumes in ONE process, and the other way round: a run of the same config that ONE process
+stopped after 2 steps, resumed by both ranks to the end. The test process trains the same configs in one
+process and compares the loss curves, validations and weights, and loads the 2-process checkpoint.
 """
 
 from __future__ import annotations
@@ -114,7 +115,11 @@ def test_two_processes_give_the_single_process_run(small_dataset, tmp_path):
         _args(small_dataset, ddp / "closs", TINY, epochs=2, batch_size=5, max_steps=4),
         _args(small_dataset, ddp / "closs", TINY, epochs=2, batch_size=5, resume=True),
         _args(small_dataset, ddp / "odd", NO_CLOSS, epochs=2, batch_size=11, max_steps=3),
+        _args(small_dataset, ddp / "grow", NO_CLOSS, epochs=2, batch_size=11, resume=True),
     ]
+    # started in one process, resumed by the job's two ranks (a run moved onto more processes)
+    [g] = train(_config(small_dataset, ddp / "grow", NO_CLOSS, epochs=2, batch_size=11, max_steps=2))
+    assert g.step == 2 and read_checkpoint(ddp / "grow" / "last.pt")["training"]["world_size"] == 1
     (tmp_path / "runs.json").write_text(json.dumps(runs))
     env = {**os.environ, "GLOO_SOCKET_IFNAME": os.environ.get("GLOO_SOCKET_IFNAME", "lo"), "OMP_NUM_THREADS": "1",
            "MUJOCO_GL": "egl"}
@@ -149,6 +154,10 @@ def test_two_processes_give_the_single_process_run(small_dataset, tmp_path):
     assert s.step == 4
     _assert_same_curve(ddp / "odd", single / "odd")
     _assert_close_weights(ddp / "odd", single / "odd", steps=4)
+    # one process's checkpoint resumed by two ranks (rank 0 restores its RNG, rank 1 reseeds) ends there too
+    assert read_checkpoint(ddp / "grow" / "last.pt")["training"]["world_size"] == 2
+    _assert_same_curve(ddp / "grow", single / "odd")
+    _assert_close_weights(ddp / "grow", single / "odd", steps=4)
 
     # the 2-process checkpoint is a plain one: it loads in one process and gives the logged validation CD
     t = read_checkpoint(ddp / "closs" / "last.pt")["training"]
