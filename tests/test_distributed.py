@@ -1,6 +1,6 @@
 """Data-parallel training (torchrun + DDP, gloo on CPU): two processes give the single-process run.
 
-One torchrun job of 2 CPU processes (127.0.0.1 only) runs three ``hgac.train`` command lines
+One torchrun job of 2 CPU processes (127.0.0.1 only) runs four ``hgac.train`` command lines
 (``tests/ddp_driver.py``): a C-Loss run with a global batch of 5 (slices of 3 + 2; the epoch's last batch of 2
 is 1 + 1) stopped after 4 steps, its ``--resume`` by both ranks to the end, and a run without C-Loss with
 batches of 11 and 1 (rank 1 has no sample in the second step) stopped after 3 of its 4 steps, which the test
