@@ -49,7 +49,7 @@ from hgac.cli import build_parser, option, parsed_fields
 DEFAULT_MODELS = ("hgacnet-cpu", "hgacnet", "xmfnet-cpu")
 
 
-def _clouds(b: int, n: int, g: torch.Generator) -> torch.Tensor:
+def unit_ball_clouds(b: int, n: int, g: torch.Generator) -> torch.Tensor:
     """``[b, n, 3]`` random clouds scaled into the unit ball (the network frame's size)."""
     x = torch.randn(b, n, 3, generator=g)
     return x / x.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
@@ -107,14 +107,15 @@ def bench_model(name: str, infer_runs: int, train_steps: int, train_batch: int, 
     counts = model.parameter_counts()
     g = torch.Generator().manual_seed(0)
     n = config.num_points
-    p1, rgb1 = _clouds(1, n, g), torch.rand(1, 3, 224, 224, generator=g)
-    pb, gtb, rgbb = _clouds(train_batch, n, g), _clouds(train_batch, 2048, g), torch.rand(train_batch, 3, 224, 224,
-                                                                                          generator=g)
+    p1, rgb1 = unit_ball_clouds(1, n, g), torch.rand(1, 3, 224, 224, generator=g)
+    pb, gtb = unit_ball_clouds(train_batch, n, g), unit_ball_clouds(train_batch, 2048, g)
+    rgbb = torch.rand(train_batch, 3, 224, 224, generator=g)
     if fps_given:  # partials resampled by exact FPS from twice as many points: their FPS is the index prefix
-        p1, pb = (torch.stack([resample_partial(c, n) for c in _clouds(b, 2 * n, g)]) for b in (1, train_batch))
+        p1, pb = (torch.stack([resample_partial(c, n) for c in unit_ball_clouds(b, 2 * n, g)])
+                  for b in (1, train_batch))
     fps_args = {b: {"fps_index": torch.arange(config.num_fps_points).expand(b, -1)} if fps_given else {}
                 for b in (1, train_batch)}
-    pL, rgbL = _clouds(large_batch, n, g), torch.rand(large_batch, 3, 224, 224, generator=g)
+    pL, rgbL = unit_ball_clouds(large_batch, n, g), torch.rand(large_batch, 3, 224, 224, generator=g)
     model.to(dev)
     p1, rgb1, pb, gtb, rgbb, pL, rgbL = (t.to(dev) for t in (p1, rgb1, pb, gtb, rgbb, pL, rgbL))
     fps_args = {b: {k: v.to(dev) for k, v in a.items()} for b, a in fps_args.items()}

@@ -54,7 +54,7 @@ from typing import Any
 
 import torch
 
-from benchmarks.model_speed import _clouds
+from benchmarks.model_speed import unit_ball_clouds
 from hgac.cli import build_parser, option, parsed_fields
 from hgac.environment import environment
 
@@ -104,7 +104,8 @@ def _setup(model_name: str, overrides: dict[str, Any], batch_size: int, image: s
         warnings.simplefilter("ignore")  # RandomImageEncoderWarning: a random frozen Swin costs what a trained one does
         model = create_model(model_name, seed=seed, **overrides)
     g = torch.Generator().manual_seed(seed)
-    partial, gt = _clouds(batch_size, model.config.num_points, g), _clouds(batch_size, 2048, g)
+    partial = unit_ball_clouds(batch_size, model.config.num_points, g)
+    gt = unit_ball_clouds(batch_size, 2048, g)
     inputs: dict[str, Any] = {"partial": partial}
     if model.image_encoder is not None:
         rgb = torch.rand(batch_size, 3, 224, 224, generator=g)
