@@ -199,25 +199,39 @@ class Completer:
         return torch.from_numpy(np.ascontiguousarray(arr.transpose(2, 0, 1))).float() / 255.0
 
     # ------------------------------------------------------------------ inference
-    def predict(self, partial: Tensor, rgb: Tensor | None = None, n_valid: Tensor | None = None) -> Tensor:
+    def predict(self, partial: Tensor, rgb: Tensor | None = None, n_valid: Tensor | None = None,
+                image_tokens: tuple[Tensor, ...] | None = None) -> Tensor:
         """Batched core: ``partial`` ``[B, num_points, 3]`` (any frame, metres) and ``rgb`` ``[B, 3, S, S]`` float
         in ``[0, 1]`` (ignored without image branch) -> completion ``[B, num_output_points, 3]`` float64 on the
         CPU, in the frame of ``partial``. Normalises with :func:`~hgac.normalize.partial_frame` over each cloud's
-        first ``n_valid`` (distinct) points, as training does, runs the model, maps back with ``.invert``."""
+        first ``n_valid`` (distinct) points, as training does, runs the model, maps back with ``.invert``.
+        ``image_tokens`` (from :meth:`encode_image`, one image's or ``B``'s) replace ``rgb``."""
         with torch.inference_mode():
             p64 = partial.detach().to("cpu", torch.float64)
             frame = partial_frame(p64, n_valid)
             # host -> device copies may overlap (the stream orders them before the model's kernels); the copy
             # back below is a blocking one
             x = frame.apply(p64).to(self._dtype).to(self.device, non_blocking=True)
-            image = None
-            if self.uses_image:
+            image: dict[str, Any] = {}
+            if self.uses_image and image_tokens is not None:  # one image's tokens serve the whole batch
+                image["image_tokens"] = tuple(t.expand(x.shape[0], -1, -1) if t.shape[0] == 1 else t
+                                              for t in image_tokens)
+            elif self.uses_image:
                 if rgb is None:
                     raise ValueError("this model uses the image: pass rgb [B, 3, 224, 224] float in [0, 1]")
-                image = rgb.to(self.device, self._dtype, non_blocking=True)
+                image["rgb"] = rgb.to(self.device, self._dtype, non_blocking=True)
             with autocast(self.device, self.precision):
-                out = self.model(x, rgb=image)["completion"]
+                out = self.model(x, **image)["completion"]
             return frame.invert(out.to("cpu", torch.float64))
+
+    def encode_image(self, rgb: ArrayLike) -> tuple[Tensor, ...] | None:
+        """The image encoder's tokens of one ``uint8`` ``[H, W, 3]`` image (``[1, N_s, C_s]`` per stage, on
+        ``device``; None for a model without image branch), for :meth:`predict`'s ``image_tokens``."""
+        if not self.uses_image:
+            return None
+        image = self.prepare_rgb(rgb)[None].to(self.device, self._dtype)
+        with torch.inference_mode(), autocast(self.device, self.precision):
+            return tuple(self.model.image_tokens_for(1, image, None))
 
     def complete_batch(self, partials: Sequence[ArrayLike], rgbs: Sequence[ArrayLike | None] | None = None,
                        ) -> np.ndarray:
@@ -246,6 +260,31 @@ class Completer:
             pts = torch.stack([p for p, _ in chunk])
             rgb = torch.stack([r for _, r in chunk]) if self.uses_image else None
             outs.append(self.predict(pts, rgb, n_valid[i: i + self.batch_size]))
+        return torch.cat(outs).numpy().astype(np.float64 if doubles else np.float32, copy=False)
+
+    def complete_views(self, partials: Sequence[ArrayLike], rgb: ArrayLike | None = None) -> np.ndarray:
+        """Complete K clouds seen with ONE image (test-time variants of one view: dropout, rotations) -> ``[K,
+        num_output_points, 3]``, each in its input's frame and units.
+
+        The image is encoded once and its tokens are shared by the K clouds: on a CPU the image encoder is most of
+        a call's time (``python -m devtools.completion_variants``), so K variants cost one encoding and K point
+        branches instead of K of each. Equals ``complete_batch(partials, [rgb] * K)`` to float rounding."""
+        if isinstance(partials, (np.ndarray, Tensor)) and partials.ndim == 2:
+            raise ValueError("complete_views expects a sequence of [N, 3] clouds; for one cloud call the Completer")
+        partials = list(partials)
+        if not partials:
+            raise ValueError("complete_views needs at least one cloud")
+        if not self.uses_image:
+            return self.complete_batch(partials, [None] * len(partials))
+        if rgb is None:
+            raise ValueError("this model uses the image: pass its uint8 [H, W, 3] rgb")
+        doubles = all(getattr(p, "dtype", None) in (np.float64, torch.float64) for p in partials)
+        prepared = [self.prepare_partial(p) for p in partials]
+        tokens = self.encode_image(rgb)
+        n_valid = torch.tensor([min(len(p), self.num_points) for p in partials])
+        outs = [self.predict(torch.stack(prepared[i: i + self.batch_size]), None, n_valid[i: i + self.batch_size],
+                             image_tokens=tokens)
+                for i in range(0, len(prepared), self.batch_size)]
         return torch.cat(outs).numpy().astype(np.float64 if doubles else np.float32, copy=False)
 
     def __call__(self, partial_xyz: ArrayLike, rgb: ArrayLike | None = None) -> np.ndarray:

@@ -216,3 +216,27 @@ def test_a_run_folder_given_as_checkpoint_names_its_best_pt(tmp_path, model):
     save_checkpoint(run / "best.pt", model, model.config.to_dict(), model_name="tiny")
     with pytest.raises(CheckpointError, match=r"is a folder.*pass .*best.pt"):
         Completer.from_checkpoint(run)
+
+
+def test_views_share_one_image_encoding(completer, model, monkeypatch):
+    """K variants of one view: the image is encoded once, and each completion equals its own full call."""
+    xs = [object_cloud(300, 0), object_cloud(200, 1), object_cloud(256, 2)]
+    rgb = crop(3)
+    singles = [completer(x, rgb) for x in xs]
+    calls = []
+    encoder = model.image_encoder
+    monkeypatch.setattr(encoder, "forward", lambda img, _f=encoder.forward: calls.append(img.shape[0]) or _f(img))
+    views = Completer(model, batch_size=2).complete_views(xs, rgb)  # two forward passes, one encoding
+    assert calls == [1]
+    assert views.shape == (3, N_OUT, 3) and views.dtype == np.float32
+    for s, v in zip(singles, views, strict=True):
+        np.testing.assert_allclose(v, s, atol=1e-5)
+    assert completer.complete_views([xs[0].astype(np.float64)], rgb).dtype == np.float64
+    with pytest.raises(ValueError, match="uses the image"):
+        completer.complete_views(xs)
+    with pytest.raises(ValueError, match="at least one"):
+        completer.complete_views([], rgb)
+    with pytest.raises(ValueError, match="sequence"):
+        completer.complete_views(xs[0], rgb)
+    blind = Completer(create_model("hgacnet", seed=0, **TINY, use_image=False, use_closs=False))
+    np.testing.assert_array_equal(blind.complete_views(xs[:1]), blind.complete_batch(xs[:1]))

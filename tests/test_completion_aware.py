@@ -352,3 +352,36 @@ def test_completions_per_trial_config():
                         completions_per_trial=2)
     with pytest.raises(ValueError, match=">= 1"):
         BenchmarkConfig(conditions=conds, objects=("061_foam_brick",), trials_per_object=1, completions_per_trial=0)
+
+
+@pytest.mark.ycb
+def test_k_completions_of_a_trial_share_the_crop_and_reach_the_planner(ycb_all):
+    """``--completions-per-trial 3`` with the shipped hgacnet: the source's first cloud is the single completion's
+    (to float rounding), the other two are completions of dropout variants of the same view, and the condition's
+    record says how many completions its planner was given."""
+    from benchmarks.grasp.config import BenchmarkConfig, Condition
+    from benchmarks.grasp.runner import TrialRunner
+    from benchmarks.grasp.sources import CompletionSource, partial_variants
+    from hgac.models.pretrained import pretrained_path
+    from hgac.models.registry import shipped_model
+
+    config = BenchmarkConfig(conditions=(Condition("hgacnet", "completion-aware"),), objects=("025_mug",),
+                             trials_per_object=1, progress=False, threads=1, completions_per_trial=3)
+    runner = TrialRunner(config)
+    try:
+        record, _ = runner.run("025_mug", 0)
+        setup = runner.world("025_mug").setup(0)
+    finally:
+        runner.close()
+    cond = record["conditions"]["hgacnet/completion-aware"]
+    assert cond["failure_mode"] != "crashed", cond.get("error")
+    assert cond["completions"] == 3 and cond["rejections"]["completions"] == 3
+    ckpt = pretrained_path(shipped_model("hgacnet"))
+    three = CompletionSource("hgacnet", ckpt, k=3)(setup)
+    one = CompletionSource("hgacnet", ckpt, k=1)(setup)
+    assert len(three.alternatives) == 2 and not np.array_equal(three.alternatives[0], three.alternatives[1])
+    np.testing.assert_allclose(three.cloud, one.cloud, atol=1e-5)
+    variants = partial_variants(setup, 3, 0)
+    direct = CompletionSource("hgacnet", ckpt).completer.complete_batch(variants, [setup.rgb_crop] * 3)
+    assert direct.shape == (3, 2048, 3)
+    np.testing.assert_allclose(np.stack([three.cloud, *three.alternatives]), direct, atol=1e-5)

@@ -103,7 +103,8 @@ def partial_variants(setup: TrialSetup, k: int, seed: int) -> list[np.ndarray]:
 
 class CompletionSource:
     """A trained completion model (``hgac.Completer``) run on the partial cloud and the RGB crop; with ``k > 1``
-    also on ``k - 1`` variants of the partial cloud (:func:`partial_variants`), batched, as alternatives."""
+    also on ``k - 1`` variants of the partial cloud (:func:`partial_variants`), batched with the crop encoded
+    once, as alternatives."""
 
     def __init__(self, name: str, checkpoint: str | Path, device: str = "cpu", k: int = 1, seed: int = 0):
         from hgac.completer import Completer
@@ -120,8 +121,8 @@ class CompletionSource:
         what = f"completion model {self.name}"
         if self.k == 1:
             clouds = [check_completion(self.completer(setup.partial.astype(np.float32), setup.rgb_crop), what)]
-        else:  # a cloud's completion does not depend on its place in a batch (hgac.completer)
-            out = self.completer.complete_batch(partial_variants(setup, self.k, self.seed), [setup.rgb_crop] * self.k)
+        else:  # K variants of one view: the crop is encoded once and shared (hgac.Completer.complete_views)
+            out = self.completer.complete_views(partial_variants(setup, self.k, self.seed), setup.rgb_crop)
             clouds = [check_completion(c, what) for c in out]
         seconds = time.perf_counter() - t0
         cloud = clouds[0]
