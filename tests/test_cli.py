@@ -161,3 +161,19 @@ def test_a_percent_sign_in_a_fields_help_is_shown_as_written(capsys):
     with pytest.raises(SystemExit):
         config_from_args(Share, ["--help"], prog="share")
     assert "20% of the frames" in capsys.readouterr().out
+
+
+def test_help_states_a_default_once(capsys):
+    """A flag's default is added to its help, unless the help already says what the default is."""
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class Versioned:
+        version: str | None = option(None, "the plugin's version (default: its version attribute)")
+        seed: int = option(3, "the seed")
+
+    with pytest.raises(SystemExit):
+        config_from_args(Versioned, ["--help"], prog="versioned")
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: its version attribute)" in text and "(default: None)" not in text
+    assert "the seed (default: 3)" in text

@@ -154,7 +154,12 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, aliases: dict[str,
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     """``--help`` of every command: the description as written (a module docstring's usage lines stay lines)
-    and each flag's default."""
+    and each flag's default (unless its help already says it: ``(default: ...)`` in the text)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.help and "(default:" in action.help:
+            return action.help
+        return super()._get_help_string(action)
 
 
 def build_parser(cls: type, prog: str, description: str | None = None,
