@@ -505,6 +505,29 @@ def test_compare_joins_runs_of_the_same_trials_and_refuses_others(run_two, tmp_p
 
 
 
+def test_compare_joins_runs_of_other_planner_sets(run_two, tmp_path):
+    """A run with another planner set adds its planners' partial and oracle columns; a label both runs have must
+    agree trial by trial."""
+    from benchmarks.grasp.compare import merge
+
+    config, summary = run_two
+    other = tmp_path / "aware"
+    shutil.copytree(config.out, other)
+    for name in ("summary.json", "trials.json"):  # the same run as if made with --planner antipodal completion-aware
+        text = (other / name).read_text().replace("/one-sided", "/completion-aware")
+        (other / name).write_text(text)
+    merged, _ = merge([config.out, other])
+    assert merged["conditions"] == ["partial/antipodal", "partial/one-sided", "partial/completion-aware",
+                                    "oracle/antipodal"]
+    row = merged["objects"][KEY]["conditions"]
+    assert row["partial/completion-aware"] == summary["objects"][KEY]["conditions"]["partial/one-sided"]
+    trials = json.loads((other / "trials.json").read_text())
+    trials["trials"][0]["conditions"]["partial/antipodal"]["failure_mode"] = "empty_close"
+    (other / "trials.json").write_text(json.dumps(trials))
+    with pytest.raises(ValueError, match="disagree on partial/antipodal"):
+        merge([config.out, other])
+
+
 def _with_simulator_version(run_folder: Path, version: str) -> None:
     """Rewrite ``run.json`` as if the run had been started with another MuJoCo."""
     path = run_folder / "run.json"

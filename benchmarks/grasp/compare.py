@@ -3,9 +3,10 @@
     python -m benchmarks.grasp.compare runs/grasp/hgacnet-full runs/grasp/hgacnet-no-image-full [--out-file FILE.md]
         [--plot FILE.png] [--unpaired]
 
-The runs must share their trials (seed, protocol, planner): their ``partial`` and ``oracle`` conditions are then
-the same trials with the same outcomes, which is checked, and each run adds its model's column. Prints a
-markdown table of success per object and group (95% Wilson intervals) and each model's gap closed, and with
+The runs must share their trials (seed, protocol, objects): their ``partial`` and ``oracle`` conditions under a
+planner two runs both ran are then the same trials with the same outcomes, which is checked, and each run adds its
+model's columns (runs with other ``--planner`` sets add their planners' ``partial`` and ``oracle`` columns too).
+Prints a markdown table of success per object and group (95% Wilson intervals) and each model's gap closed, and with
 ``--plot`` the same as grouped bars (one bar per condition). Runs made with different simulator (MuJoCo) versions
 are not paired (a release changes outcomes trial by trial): ``--unpaired`` sets their rates side by side instead.
 """
@@ -45,18 +46,25 @@ def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
     model's column between the shared partial and oracle ones, and the runs' own summaries."""
     runs = [load(o) for o in outs]
     base_summary, base_config, base_trials = runs[0]
-    shared = [lab for lab in base_summary["conditions"] if lab.split("/")[0] in ("partial", "oracle")]
-    for (_, config, trials), out in zip(runs[1:], outs[1:], strict=True):
+    baseline = ("partial", "oracle")
+    shared: dict[str, tuple[dict, dict, Path]] = {}  # a partial or oracle label -> the first run that has it
+    for (summary, config, trials), out in zip(runs, outs, strict=True):
         if config["trial"] != base_config["trial"] or set(trials) != set(base_trials):
             raise ValueError(f"{out} ran other trials than {outs[0]} (seed, protocol or objects differ)")
-        for key, t in trials.items():
-            for lab in shared:
-                if t["conditions"].get(lab) != base_trials[key]["conditions"].get(lab):
-                    raise ValueError(f"{out} and {outs[0]} disagree on {lab} of trial {key}: not comparable")
-    columns = [(base_summary, lab) for lab in shared if lab.startswith("partial/")]
+        for lab in summary["conditions"]:
+            if lab.split("/")[0] not in baseline:
+                continue
+            if lab not in shared:
+                shared[lab] = (summary, trials, out)
+                continue
+            _, first, first_out = shared[lab]
+            for key, t in trials.items():  # a planner both runs ran: the same trials must have the same outcomes
+                if t["conditions"].get(lab) != first[key]["conditions"].get(lab):
+                    raise ValueError(f"{out} and {first_out} disagree on {lab} of trial {key}: not comparable")
+    columns = [(summary, lab) for lab, (summary, _, _) in shared.items() if lab.startswith("partial/")]
     for summary, _, _ in runs:
-        columns += [(summary, lab) for lab in summary["conditions"] if lab.split("/")[0] not in ("partial", "oracle")]
-    columns += [(base_summary, lab) for lab in shared if lab.startswith("oracle/")]
+        columns += [(summary, lab) for lab in summary["conditions"] if lab.split("/")[0] not in baseline]
+    columns += [(summary, lab) for lab, (summary, _, _) in shared.items() if lab.startswith("oracle/")]
     labels = [lab for _, lab in columns]
     repeated = sorted({lab for lab in labels if labels.count(lab) > 1})
     if repeated:  # one column would silently show the other run's numbers
@@ -70,6 +78,7 @@ def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
         "overall": {group: {lab: s["overall"][group][lab] for s, lab in columns} for group in base_summary["overall"]},
     }
     owner = {lab: trials for (summary, _, trials) in runs for lab in summary["conditions"]}
+    owner.update({lab: trials for lab, (_, trials, _) in shared.items()})
     records = [{"object": key[0], "status": "ok" if all(owner[lab][key]["status"] == "ok" for lab in labels) else
                 "crashed", "conditions": {lab: owner[lab][key]["conditions"].get(lab) for lab in labels}}
                for key in base_trials]
