@@ -142,3 +142,25 @@ def test_gap_text_reads_an_undefined_interval_back_from_json():
     assert gap_text(-0.57, {"ci95": [None, None]}) == "-0.57"
     assert gap_text(-0.57, {"ci95": [float("nan"), float("nan")]}) == "-0.57"
     assert gap_text(None, None) == "n/a"
+
+
+def test_gap_closed_against_the_best_pipelines():
+    """compare's headline gap: against the partial-only and oracle conditions with the best overall success."""
+    from benchmarks.grasp.compare import best_pipeline_gaps
+
+    rates = {"partial/a": 0.3, "partial/b": 0.5, "m/b": 0.6, "oracle/a": 0.7, "oracle/b": 0.9}
+    records = []
+    for key in ("k1", "k2"):
+        for t in range(60):  # exactly the wanted rate per object, each condition winning a prefix of the trials
+            records.append({"object": key, "status": "ok",
+                            "conditions": {lab: {"success": t < round(r * 60)} for lab, r in rates.items()}})
+    overall = {lab: {"rate": float(np.mean([r["conditions"][lab]["success"] for r in records]))} for lab in rates}
+    merged = {"conditions": list(rates), "overall": {"all": overall}, "records": records,
+              "objects": {"k1": {"split": "known"}, "k2": {"split": "unknown"}}}
+    lines = best_pipeline_gaps(merged)
+    assert "(`partial/b`) and the oracle under its best planner (`oracle/b`)" in lines[0]
+    row = [line for line in lines if line.startswith("* `m/b`")]
+    assert len(row) == 1 and row[0].startswith("* `m/b`: all 0.25 [")
+    assert "known 0.25" in row[0] and "unknown 0.25" in row[0]
+    assert not any(line.startswith("* `partial/") or line.startswith("* `oracle/") for line in lines)
+    assert best_pipeline_gaps({**merged, "conditions": ["m/b", "oracle/b"]}) == []

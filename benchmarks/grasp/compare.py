@@ -17,7 +17,19 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from benchmarks.grasp.report import gap_text, paired_comparisons, paired_table, plot_success, rate_text, success_table
+import numpy as np
+
+from benchmarks.grasp.report import (
+    gap_closed,
+    gap_text,
+    outcomes,
+    paired_comparisons,
+    paired_table,
+    plot_success,
+    rate_text,
+    success_table,
+)
+from benchmarks.grasp.stats import gap_closed_interval
 from tooling.cli import config_from_args, option, run_command
 from tooling.files import atomic_write, read_json
 from tooling.provenance import SIMULATOR, describe_differences
@@ -83,7 +95,40 @@ def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
                 "crashed", "conditions": {lab: owner[lab][key]["conditions"].get(lab) for lab in labels}}
                for key in base_trials]
     merged["paired"] = paired_comparisons(records, labels)
+    merged["records"] = records
     return merged, [summary for summary, _, _ in runs]
+
+
+def best_pipeline_gaps(merged: dict) -> list[str]:
+    """Gap closed by every completion condition against the best partial-only pipeline and the oracle under its
+    best planner (the ``partial/*`` and ``oracle/*`` columns with the highest success over all trials), per split,
+    with paired bootstrap intervals: ``(c - best partial) / (best oracle - best partial)``."""
+    overall = merged["overall"]["all"]
+    partials = [lab for lab in merged["conditions"] if lab.startswith("partial/")]
+    oracles = [lab for lab in merged["conditions"] if lab.startswith("oracle/")]
+    if not partials or not oracles:
+        return []
+    best_p = max(partials, key=lambda lab: overall[lab]["rate"])
+    best_o = max(oracles, key=lambda lab: overall[lab]["rate"])
+    records = merged["records"]
+    split = {key: o["split"] for key, o in merged["objects"].items()}
+    groups = {"all": records, **{s: [r for r in records if split.get(r["object"]) == s]
+                                 for s in dict.fromkeys(split.values())}}
+    lines = [f"Gap closed against the best partial-only pipeline (`{best_p}`) and the oracle under its best planner "
+             f"(`{best_o}`), paired bootstrap 95% intervals:", ""]
+    for lab in merged["conditions"]:
+        if lab.split("/")[0] in ("partial", "oracle"):
+            continue
+        parts = []
+        for g, rows in groups.items():
+            if not rows:
+                continue
+            rate = {t: float(np.mean(outcomes(rows, t))) for t in (best_p, lab, best_o)}
+            value = gap_closed(rate[lab], rate[best_p], rate[best_o])
+            ci = gap_closed_interval(*(outcomes(rows, t) for t in (best_p, lab, best_o)), [r["object"] for r in rows])
+            parts.append(f"{g} {gap_text(value, ci)}")
+        lines.append(f"* `{lab}`: " + ", ".join(parts))
+    return [*lines, ""]
 
 
 def run_environment(out: Path) -> dict | None:
@@ -146,6 +191,7 @@ def compare(outs: list[Path]) -> str:
     lines = [*success_table(merged), ""]
     lines += machine_notes(outs)
     lines += [*paired_table(merged["paired"]), ""]
+    lines += best_pipeline_gaps(merged)
     for summary in summaries:
         for planner, gaps in summary.get("gap_closed", {}).items():
             cis = summary.get("gap_closed_ci95", {}).get(planner, {})
