@@ -164,3 +164,15 @@ def test_gap_closed_against_the_best_pipelines():
     assert "known 0.25" in row[0] and "unknown 0.25" in row[0]
     assert not any(line.startswith("* `partial/") or line.startswith("* `oracle/") for line in lines)
     assert best_pipeline_gaps({**merged, "conditions": ["m/b", "oracle/b"]}) == []
+
+
+def test_every_condition_of_a_figure_has_its_own_look():
+    """Colour per cloud source, hatch per planner: no two of 7 sources x 3 planners alike (tab10 alone repeats)."""
+    from benchmarks.grasp.report import condition_styles
+
+    sources = ["partial", "hgacnet", "hgacnet-no-image", "xmfnet", "registration", "symmetry", "oracle"]
+    labels = [f"{s}/{p}" for s in sources for p in ("antipodal", "one-sided", "completion-aware")]
+    colors, hatches = condition_styles(labels)
+    assert len({(colors[lab], hatches[lab]) for lab in labels}) == len(labels)
+    assert len({colors[f"{s}/antipodal"] for s in sources}) == len(sources)
+    assert {hatches[f"{s}/one-sided"] for s in sources} == {hatches["partial/one-sided"]}

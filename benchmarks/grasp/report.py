@@ -461,6 +461,28 @@ def _save_figure(fig, path: Path) -> None:
     tmp.replace(path)
 
 
+PLANNER_HATCHES = ("", "///", "...", "xxx", "\\\\\\", "ooo")
+"""Hatch of each planner in the order the conditions name them (the first planner plain)."""
+
+
+def condition_styles(labels: list[str]) -> tuple[dict[str, tuple], dict[str, str]]:
+    """A colour per cloud source (``partial`` grey, ``oracle`` black, each completion its own) and a hatch per
+    planner, so that no two conditions of a figure look alike, however many runs ``compare`` joins."""
+    import matplotlib
+
+    sources = list(dict.fromkeys(lab.split("/")[0] for lab in labels))
+    planners = list(dict.fromkeys(lab.split("/", 1)[-1] for lab in labels))
+    models = [s for s in sources if s not in ("partial", "oracle")]
+    palette = matplotlib.colormaps["tab10" if len(models) <= 8 else "tab20"]
+    skip = {7}  # tab10's grey, partial's
+    shades = [palette(i) for i in range(palette.N) if i not in skip]
+    colour = {"partial": (0.6, 0.6, 0.6, 1.0), "oracle": (0.15, 0.15, 0.15, 1.0)}
+    colour.update({m: shades[i % len(shades)] for i, m in enumerate(models)})
+    colors = {lab: colour[lab.split("/")[0]] for lab in labels}
+    hatches = {lab: PLANNER_HATCHES[planners.index(lab.split("/", 1)[-1]) % len(PLANNER_HATCHES)] for lab in labels}
+    return colors, hatches
+
+
 def plot_success(summary: dict, path: Path) -> None:
     """Grouped bars: success rate per object per condition, with 95% intervals."""
     import matplotlib
@@ -470,22 +492,24 @@ def plot_success(summary: dict, path: Path) -> None:
 
     labels = summary["conditions"]
     objects = list(summary["objects"]) + [g for g in summary["overall"]]
-    fig, ax = plt.subplots(figsize=(min(16.0, max(8.0, 0.18 * len(objects) * len(labels))), 4.5))
+    fig, ax = plt.subplots(figsize=(min(24.0, max(8.0, 0.18 * len(objects) * len(labels))), 4.5))
     width = 0.8 / len(labels)
     x = np.arange(len(objects))
+    colors, hatches = condition_styles(labels)
     for j, lab in enumerate(labels):
         rates = [summary["objects"][o]["conditions"][lab] if o in summary["objects"] else summary["overall"][o][lab]
                  for o in objects]
         r = np.array([q["rate"] for q in rates])
         lo = np.array([q["ci95"][0] for q in rates])
         hi = np.array([q["ci95"][1] for q in rates])
-        ax.bar(x + (j - (len(labels) - 1) / 2) * width, r, width, label=lab,
+        ax.bar(x + (j - (len(labels) - 1) / 2) * width, r, width, label=lab, color=colors[lab], hatch=hatches[lab],
+               edgecolor="white", linewidth=0.3,
                yerr=np.clip(np.stack([r - lo, hi - r]), 0, None), capsize=2, error_kw={"lw": 0.7})
     ax.set_xticks(x, [o.split("_", 1)[-1] if o in summary["objects"] else o.upper() for o in objects],
                   rotation=60, ha="right", fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("grasp success (95% CI)")
-    ax.legend(fontsize=8, ncol=min(4, len(labels)), loc="upper center", bbox_to_anchor=(0.5, 1.15))
+    ax.legend(fontsize=8, ncol=min(7, len(labels)), loc="lower center", bbox_to_anchor=(0.5, 1.01), frameon=False)
     _save_figure(fig, path)
 
 
