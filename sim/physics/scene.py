@@ -57,8 +57,10 @@ class SceneConfig:
     """Add the floating parallel-jaw gripper (see :mod:`sim.physics.gripper`); parked out of view until used."""
 
 
-def _add_object(spec: mujoco.MjSpec, asset: ObjectAsset, name: str, visual_group: int, physics: PhysicsConfig,
+def add_object(spec: mujoco.MjSpec, asset: ObjectAsset, name: str, visual_group: int, physics: PhysicsConfig,
                 rgba=(1, 1, 1, 1)) -> mujoco.MjsBody:
+    """Add ``asset`` to ``spec`` as a free body ``name`` (parked 20 m away): its textured visual mesh in
+    ``visual_group``, its convex collision parts in the collision group, its mass properties from the closed mesh."""
     tex = spec.add_texture(name=f"{name}_texture", type=mujoco.mjtTexture.mjTEXTURE_2D,
                            file=str(asset.texture_path))
     mat = spec.add_material(name=f"{name}_material")
@@ -81,21 +83,18 @@ def _add_object(spec: mujoco.MjSpec, asset: ObjectAsset, name: str, visual_group
     return body
 
 
-def build_spec(config: SceneConfig, assets: dict[str, ObjectAsset] | None = None) -> mujoco.MjSpec:
-    """The scene as an ``MjSpec`` (callers may add a gripper before compiling)."""
-    assets = dict(assets or {})
-    for key in (config.target, *config.occluder_objects):
-        if key not in assets:
-            assets[key] = load_object(key)
+def stage_spec(name: str, physics: PhysicsConfig, camera_fovy_deg: float, max_image_size: int) -> mujoco.MjSpec:
+    """An ``MjSpec`` holding what every scene shares: physics options, the visual settings, the table (the plane
+    z = 0), the lights and the observer camera; objects are added to it."""
     spec = mujoco.MjSpec()
-    spec.modelname = f"hgac_{assets[config.target].key}"
-    config.physics.apply(spec)
+    spec.modelname = name
+    physics.apply(spec)
     spec.stat.extent = 1.0  # so znear/zfar below are metres
     spec.stat.center = [0, 0, 0.1]
     spec.visual.map.znear = 0.01
     spec.visual.map.zfar = 5.0
-    spec.visual.global_.offwidth = config.max_image_size
-    spec.visual.global_.offheight = config.max_image_size
+    spec.visual.global_.offwidth = max_image_size
+    spec.visual.global_.offheight = max_image_size
     spec.visual.headlight.ambient = [0.3, 0.3, 0.3]
     spec.visual.headlight.diffuse = [0.4, 0.4, 0.4]
     spec.visual.headlight.specular = [0.0, 0.0, 0.0]
@@ -106,16 +105,26 @@ def build_spec(config: SceneConfig, assets: dict[str, ObjectAsset] | None = None
     table_mat = spec.add_material(name="table_material", texrepeat=[8, 8])
     table_mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = checker.name
     spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.0, 1.0, 0.05],
-                            material=table_mat.name, group=TABLE_GROUP, **config.physics.contact_kwargs())
+                            material=table_mat.name, group=TABLE_GROUP, **physics.contact_kwargs())
     spec.worldbody.add_light(name="key_light", pos=[0.3, -0.3, 1.2], dir=[-0.3, 0.3, -1.2],
                              diffuse=[0.7, 0.7, 0.7], castshadow=True)
     spec.worldbody.add_light(name="fill_light", pos=[-0.5, 0.5, 1.0], dir=[0.5, -0.5, -1.0],
                              diffuse=[0.3, 0.3, 0.3], castshadow=False)
-    spec.worldbody.add_camera(name=CAMERA_NAME, pos=[0.6, 0, 0.4], fovy=config.camera_fovy_deg)
+    spec.worldbody.add_camera(name=CAMERA_NAME, pos=[0.6, 0, 0.4], fovy=camera_fovy_deg)
+    return spec
 
-    _add_object(spec, assets[config.target], "target", TARGET_GROUP, config.physics)
+
+def build_spec(config: SceneConfig, assets: dict[str, ObjectAsset] | None = None) -> mujoco.MjSpec:
+    """The scene as an ``MjSpec`` (callers may add a gripper before compiling)."""
+    assets = dict(assets or {})
+    for key in (config.target, *config.occluder_objects):
+        if key not in assets:
+            assets[key] = load_object(key)
+    spec = stage_spec(f"hgac_{assets[config.target].key}", config.physics, config.camera_fovy_deg,
+                      config.max_image_size)
+    add_object(spec, assets[config.target], "target", TARGET_GROUP, config.physics)
     for i, key in enumerate(config.occluder_objects):
-        _add_object(spec, assets[key], f"occluder_ycb{i}", OCCLUDER_GROUP, config.physics)
+        add_object(spec, assets[key], f"occluder_ycb{i}", OCCLUDER_GROUP, config.physics)
     if config.primitive_occluders:
         for kind, gtype, size in (
             ("box", mujoco.mjtGeom.mjGEOM_BOX,

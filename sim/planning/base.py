@@ -46,11 +46,13 @@ class GraspPlanner(Protocol):
              viewpoint: np.ndarray | None = None, table_height: float = 0.0) -> list[Grasp]: ...
 
 
-PLAN_OPTIONS = ("context", "stats")
+PLAN_OPTIONS = ("context", "stats", "obstacles")
 """Optional keyword arguments of the built-in planners' ``plan`` beyond the protocol's: ``context``
 (:class:`sim.planning.context.PlanContext`: the observed partial cloud and the camera's view, apart from the cloud
 planned on) and ``stats`` (a dict the planner fills with its rejection counts, :class:`Rejections`). A caller passes
-them only to a planner whose ``plan`` takes them (:func:`plan_options`), so planners of your own keep the protocol."""
+them only to a planner whose ``plan`` takes them (:func:`plan_options`), so planners of your own keep the protocol.
+``obstacles`` ((M, 3) world points of other objects, clutter) must stay out of the swept hand and from between the
+pads."""
 
 
 def plan_options(planner) -> frozenset[str]:
@@ -180,7 +182,7 @@ class PlannerBase:
 
     def plan(self, cloud: np.ndarray, rng: np.random.Generator, *, normals: np.ndarray | None = None,
              viewpoint: np.ndarray | None = None, table_height: float = 0.0, context=None,
-             stats: dict | None = None) -> list[Grasp]:
+             stats: dict | None = None, obstacles: np.ndarray | None = None) -> list[Grasp]:
         """Grasps for ``cloud`` (N, 3), world frame, metres, ranked best first.
 
         Args:
@@ -194,6 +196,8 @@ class PlannerBase:
                 antipodal and one-sided planners ignore it.
             stats: a dict to fill with this call's rejection counts (:class:`Rejections`; docs/planning.md);
                 None counts nothing. The grasps are the same either way.
+            obstacles: (M, 3) points of other objects (clutter), world, metres: a candidate whose swept hand holds
+                one, or that has one between its pads, is rejected (counted as ``collision``). None: no others.
 
         Returns:
             Up to ``max_grasps`` grasps (``planner=self.name``, ``details`` = score terms); ``[]``
@@ -213,6 +217,7 @@ class PlannerBase:
             if stats is not None:
                 stats.update(too_few_points=1)
             return []
+        prepared.neighbours = as_obstacles(obstacles)
         cands = self._candidates(prepared, rng, counts)
         grasps = rank_candidates(cands, prepared, self.hand, self.score_weights(), cfg.w_support, table_height, cfg,
                                  self.name, counts)
@@ -239,6 +244,9 @@ class PreparedCloud:
     vertical_weight: float
     tree: object = None
     """scipy ``cKDTree`` of ``points`` (built by the normal estimation, else on first use of :meth:`kdtree`)."""
+    neighbours: np.ndarray | None = None
+    """(K, 3) float32 points of other objects (clutter) that no candidate may hold in its swept hand or between its
+    pads; None: none."""
 
     def kdtree(self):
         """The KD-tree of ``points``, built once."""
@@ -249,6 +257,13 @@ class PreparedCloud:
     def centering(self, centre: np.ndarray) -> np.ndarray:
         """Term in [0, 1] for grasp centres (M, 3): 1 at the centroid, 0 as far out as the farthest point."""
         return np.clip(1.0 - weighted_distance(centre - self.centroid, self.vertical_weight) / self.radius, 0.0, 1.0)
+
+
+def as_obstacles(obstacles: np.ndarray | None) -> np.ndarray | None:
+    """Other objects' points for :attr:`PreparedCloud.neighbours`: (K, 3) float32, or None when there are none."""
+    if obstacles is None or len(obstacles) == 0:
+        return None
+    return np.ascontiguousarray(as_cloud(obstacles, "obstacles"), dtype=np.float32)
 
 
 def weighted_distance(offset: np.ndarray, vertical_weight: float) -> np.ndarray:
@@ -488,6 +503,11 @@ def rank_candidates(cands: Candidates, prepared: PreparedCloud, hand: HandModel,
         rot = cands.rotation(c)
         free, support, cover = hand.check_cloud(prepared.obstacles, rot, cands.tcp(c, rot), cands.opening[c],
                                                 chunk=config.chunk_size)
+        if prepared.neighbours is not None and free.any():  # clutter: nothing of another object in or between
+            f = np.nonzero(free)[0]
+            free_n, between_n, _ = hand.check_cloud(prepared.neighbours, rot[f], cands.tcp(c[f], rot[f]),
+                                                    cands.opening[c[f]], chunk=config.chunk_size)
+            free[f] = free_n & (between_n == 0)
         good = free & (support >= config.min_support)
         if counts is not None:
             counts.add("collision", (~free).sum())

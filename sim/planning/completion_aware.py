@@ -52,7 +52,14 @@ from scipy.spatial import cKDTree
 
 from hgac.observation import visibility
 from sim.physics.gripper import GripperConfig
-from sim.planning.base import PreparedCloud, Rejections, prepare_cloud, rank_candidates, weighted_distance
+from sim.planning.base import (
+    PreparedCloud,
+    Rejections,
+    as_obstacles,
+    prepare_cloud,
+    rank_candidates,
+    weighted_distance,
+)
 from sim.planning.cloud import as_cloud, as_point3, voxel_downsample
 from sim.planning.context import PlanContext
 from sim.planning.grasp import Grasp
@@ -216,7 +223,7 @@ class CompletionAwarePlanner(OneSidedPlanner):
 
     def plan(self, cloud: np.ndarray, rng: np.random.Generator, *, normals: np.ndarray | None = None,
              viewpoint: np.ndarray | None = None, table_height: float = 0.0, context: PlanContext | None = None,
-             stats: dict | None = None) -> list[Grasp]:
+             stats: dict | None = None, obstacles: np.ndarray | None = None) -> list[Grasp]:
         """Grasps on the observed points completed by the trusted part of ``cloud`` (the prediction), best first.
 
         Args:
@@ -231,6 +238,7 @@ class CompletionAwarePlanner(OneSidedPlanner):
             stats: a dict to fill with this call's counts (the one-sided planner's, :data:`PREDICTED_STAGES`,
                 ``soft_collision``, and ``partial_only`` / ``no_context`` / ``nothing_added`` when it planned on
                 the observed points alone).
+            obstacles: other objects' points (clutter), as for the one-sided planner.
 
         Raises:
             ValueError: the one-sided planner's, and for a prediction that is empty, not (P, 3) or not finite
@@ -243,14 +251,15 @@ class CompletionAwarePlanner(OneSidedPlanner):
             if stats is not None:
                 stats["no_context"] = 1
             return super().plan(cloud, rng, normals=normals, viewpoint=viewpoint, table_height=table_height,
-                                stats=stats)
+                                stats=stats, obstacles=obstacles)
         if viewpoint is None and context.observation is not None:
             viewpoint = context.observation.camera_position
         view = None if viewpoint is None else as_point3(viewpoint, "viewpoint")
         if context.cloud_is_observed:
             if stats is not None:
                 stats["partial_only"] = 1
-            return super().plan(context.observed, rng, viewpoint=view, table_height=table_height, stats=stats)
+            return super().plan(context.observed, rng, viewpoint=view, table_height=table_height, stats=stats,
+                                obstacles=obstacles)
         predicted = as_cloud(cloud, f"the completion ({context.source or 'predicted cloud'})")
         counts = Rejections()
         split = self.split_predicted(predicted, context, table_height, counts)
@@ -260,7 +269,7 @@ class CompletionAwarePlanner(OneSidedPlanner):
         if len(split.consistent) == 0 and len(split.uncertain) == 0:  # the completion adds nothing
             counts["nothing_added"] = 1
             grasps = super().plan(context.observed, rng, viewpoint=view, table_height=table_height,
-                                  stats=counts if stats is not None else None)
+                                  stats=counts if stats is not None else None, obstacles=obstacles)
             if alternatives and grasps:
                 grasps = self._robust(grasps, alternatives, context, table_height, counts)
             if stats is not None:
@@ -274,6 +283,7 @@ class CompletionAwarePlanner(OneSidedPlanner):
                 stats.update(counts)
             return []
         prepared = self._mixed(observed, split)
+        prepared.neighbours = as_obstacles(obstacles)
         cands = self._candidates(prepared, rng, counts)
         grasps = rank_candidates(cands, prepared, self.hand, self.score_weights(), cfg.w_support, table_height, cfg,
                                  self.name, counts)
