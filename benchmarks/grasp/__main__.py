@@ -31,6 +31,8 @@ import sys
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+from benchmarks.grasp.clutter import ClutterBenchmark
+from benchmarks.grasp.clutter import main as clutter_main
 from benchmarks.grasp.config import BenchmarkConfig, Condition
 from benchmarks.grasp.files import CompletionFiles, Export, export_observations, manifest_trials
 from benchmarks.grasp.report import markdown, write_outputs
@@ -45,8 +47,10 @@ from benchmarks.grasp.runner import (
 from benchmarks.grasp.sources import check_checkpoint, check_plugin
 from hgac.plugins import parse_model_args
 from sim.assets import load_catalog, require_installed, verify_installed
+from sim.physics.clutter import SCENE_KINDS
 from sim.physics.gripper import GripperConfig
 from sim.planning import is_planner_name
+from sim.tasks.clutter import ClutterConfig
 from sim.tasks.protocols import PROTOCOLS, protocol_settings
 from sim.tasks.trials import trial_config_from_dict, trial_occluders
 from tooling.cli import (
@@ -111,6 +115,11 @@ class GraspCommand:
     record: bool = option(True, "write the Rerun recording")
     progress: bool = option(True, "show a progress bar")
     backend: BackendConfig = field(default_factory=BackendConfig)
+    scene: str = option("single", "single: one object per trial (the protocols above); packed / pile: clutter "
+                        "removal in rounds of --scene-objects objects (benchmarks.grasp.clutter, docs/benchmark.md)",
+                        choices=("single", *SCENE_KINDS))
+    scene_objects: int = option(5, "objects per clutter scene, drawn from --objects (default: the 21)")
+    rounds: int = option(10, "clutter rounds (each a seeded scene every condition clears from the same start)")
 
     def __post_init__(self) -> None:
         if self.trials is not None and self.trials < 1:
@@ -119,6 +128,17 @@ class GraspCommand:
         if unknown:
             raise ValueError(f"unknown planner {', '.join(unknown)}: antipodal, one-sided, completion-aware, "
                              "MODULE:ATTR or a name registered in the hgac.planners entry points")
+
+    def clutter_config(self) -> ClutterBenchmark:
+        """The clutter run (``--scene packed|pile``) this command stands for. ``KeyError`` for an unknown key."""
+        pool = tuple(e.key for e in load_catalog().resolve(self.objects)) if self.objects else ()
+        extra = {"gripper": gripper_from_file(self.gripper)} if self.gripper is not None else {}
+        task = ClutterConfig(scene=self.scene, n_objects=self.scene_objects, pool=pool, seed=self.seed, **extra)
+        return ClutterBenchmark(task=task, conditions=conditions_for(self.model, self.planner), rounds=self.rounds,
+                                out=self.out or Path("runs/grasp") / f"{self.model}-{self.scene}",
+                                checkpoint=self.checkpoint, device=self.device,
+                                model_args=tuple(parse_model_args(self.model_arg).items()),
+                                model_version=self.model_version, progress=self.progress)
 
     def benchmark_config(self) -> BenchmarkConfig:
         """The run this command stands for: the protocol's objects, trials and trial settings, with the
@@ -354,6 +374,14 @@ def main(argv=None) -> int:
         return 0 if same else EXIT_RUNTIME
     p = build_parser()
     a = p.parse_args(argv)
+    if a.scene != "single":  # clutter removal in rounds: its own runner and outputs
+        try:
+            clutter = GraspCommand(**parsed_fields(GraspCommand, a)).clutter_config()
+        except KeyError as exc:
+            p.error(exc.args[0])
+        except CLI_ERRORS as exc:
+            return report_error(exc)
+        return clutter_main(clutter)
     try:
         config = config_from_args(a)
     except KeyError as exc:  # an unknown --objects key: the catalog's message lists the known ones

@@ -1,0 +1,245 @@
+"""``python -m benchmarks.grasp --scene packed|pile``: the grasp benchmark in clutter, clutter removal in rounds.
+
+Each round is one seeded scene of ``--scene-objects`` objects (:mod:`sim.physics.clutter`) that every condition
+(cloud source x planner) clears from the same saved start (:mod:`sim.tasks.clutter`). Outputs in ``--out``:
+
+* ``rounds.jsonl`` (the journal: one line per finished round, every condition's record; a killed run resumes from
+  it), ``run.json`` (what the results depend on: a resume with other settings is refused);
+* ``rounds.json`` (every round, sorted, without timings: the same seed gives the same bytes);
+* ``summary.json`` / ``summary.md``: per condition the grasp success rate (GSR = successes / attempts), the
+  declutter rate (DR = objects removed / objects), VGN's lenient GSR beside ours, and for every pair of conditions
+  the paired difference in GSR and DR with a bootstrap 95% interval over rounds (each replicate resamples rounds,
+  the same ones for both conditions, and takes the ratio of sums); the median round time.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from itertools import combinations
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from benchmarks.grasp.config import Condition
+from benchmarks.grasp.sources import checkpoint_fingerprint, make_source
+from benchmarks.grasp.stats import N_BOOTSTRAP, bootstrap_indices
+from hgac.models.registry import shipped_model
+from hgac.plugins import is_plugin_name, load_plugin
+from sim.assets import asset_fingerprint, require_installed
+from sim.physics.scene import SimulationError
+from sim.planning import make_planner
+from sim.tasks.clutter import ClutterConfig, ClutterTask
+from tooling.cli import CLI_ERRORS, interrupt_exit_code, raise_on_sigterm, report_error
+from tooling.files import config_to_dict
+from tooling.runfolder import RunFolder
+
+TIMING_KEYS = ("seconds", "wall_s")
+"""Keys of a round record that differ between identical runs (left out of ``rounds.json``)."""
+
+
+@dataclass(frozen=True)
+class ClutterBenchmark:
+    """A clutter run: the rounds' settings (:class:`ClutterConfig`), the conditions and the rounds."""
+
+    task: ClutterConfig
+    conditions: tuple[Condition, ...]
+    rounds: int = 10
+    out: Path = Path("runs/grasp/clutter")
+    checkpoint: str | None = None
+    device: str = "cpu"
+    model_args: tuple[tuple[str, str], ...] = ()
+    model_version: str | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1:
+            raise ValueError(f"--rounds must be >= 1, got {self.rounds}")
+
+    @property
+    def model(self) -> str | None:
+        models = [c.source for c in self.conditions if c.source not in ("partial", "oracle")]
+        return models[0] if models else None
+
+    def identity(self) -> dict:
+        """What determines the results (JSON-ready); ``rounds`` may grow on resume."""
+        out = {"task": config_to_dict(self.task), "conditions": [c.label for c in self.conditions],
+               "device": self.device}
+        out["assets_sha256"] = {k: asset_fingerprint(k) for k in sorted(self.task.objects)}
+        model = self.model
+        if model is not None and is_plugin_name(model) and shipped_model(model) is None:
+            out["plugin"] = load_plugin(model, self.model_version).identity(dict(self.model_args))
+        elif model is not None:
+            out["checkpoint_sha256"] = checkpoint_fingerprint(model, self.checkpoint)
+        return out
+
+
+def _cloud_of(source) -> Callable:
+    def cloud_of(setup):
+        s = source(setup)
+        return s.cloud, s.viewpoint
+    return cloud_of
+
+
+def run_rounds(config: ClutterBenchmark, on_round: Callable[[dict], None] | None = None) -> list[dict]:
+    """Run every round not yet in the journal; all round records, sorted by round. Refuses bad input (a pool too
+    small, an object too large) before any round."""
+    config.task.check()
+    require_installed(sorted(config.task.objects))
+    with RunFolder(config.out, busy=f"another benchmark run is writing to {config.out}") as folder:
+        folder.settle("run.json", config.identity, what=f"the run in {config.out}",
+                      fix="it names the run this folder holds: restore it, or use another --out",
+                      refused=lambda _old, differ: ValueError(
+                          f"{config.out} holds results of another configuration (differs in: {', '.join(differ)}); "
+                          "use the same settings to resume, or another --out"))
+        journal = folder.journal("rounds.jsonl", key=lambda r: int(r["round"]), kind="a round record")
+        done = {k: r for k, r in journal.load().items()}
+        todo = [r for r in range(config.rounds) if r not in done]
+        sources = {s: make_source(s, config.checkpoint, config.device, config.model_args, config.model_version,
+                                  config.task.seed) for s in dict.fromkeys(c.source for c in config.conditions)}
+        planners = {p: make_planner(p, gripper=config.task.gripper)
+                    for p in dict.fromkeys(c.planner for c in config.conditions)}
+        bar = tqdm(total=config.rounds, initial=config.rounds - len(todo), desc="clutter rounds", unit="round",
+                   disable=not config.progress)
+        try:
+            with ClutterTask(config.task) as task:
+                for r in todo:
+                    t0 = time.perf_counter()
+                    start = task.initialize_episode(r)
+                    record = {"round": r, "scene": config.task.scene, "objects": list(start.objects),
+                              "present": list(start.present), "object_draws": start.object_draws,
+                              "poses": start.poses.tolist(), "conditions": {}}
+                    for cond in config.conditions:
+                        try:
+                            rec = task.run_round(cond.label, _cloud_of(sources[cond.source]), planners[cond.planner])
+                        except SimulationError as exc:
+                            rec = {"condition": cond.label, "steps": [], "attempts": 0, "successes": 0,
+                                   "lenient_successes": 0, "removed": 0, "objects": len(start.present),
+                                   "end": "physics_unstable", "error": str(exc)}
+                        record["conditions"][cond.label] = rec
+                    record["wall_s"] = time.perf_counter() - t0
+                    journal.append(record)
+                    done[r] = record
+                    if on_round is not None:
+                        on_round(record)
+                    bar.update()
+        finally:
+            bar.close()
+        records = [done[r] for r in sorted(done) if r < config.rounds]
+        summary = summarize(config, records)
+        folder.write_json("rounds.json", [strip_timings(r) for r in records], indent=1, sort_keys=True)
+        folder.write_json("summary.json", summary, indent=1, sort_keys=True)
+        with folder.atomic_write("summary.md", "w") as f:
+            f.write(markdown(summary))
+        return records
+
+
+def strip_timings(obj):
+    """``obj`` without the keys of :data:`TIMING_KEYS` at any depth."""
+    if isinstance(obj, dict):
+        return {k: strip_timings(v) for k, v in obj.items() if k not in TIMING_KEYS}
+    if isinstance(obj, list):
+        return [strip_timings(v) for v in obj]
+    return obj
+
+
+def _ratio_interval(num: np.ndarray, den: np.ndarray, idx: np.ndarray) -> list[float]:
+    n, d = num[idx].sum(axis=1), den[idx].sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(d > 0, n / np.maximum(d, 1), np.nan)
+    r = r[np.isfinite(r)]
+    return [float(np.percentile(r, 2.5)), float(np.percentile(r, 97.5))] if len(r) else [float("nan")] * 2
+
+
+def summarize(config: ClutterBenchmark, records: list[dict]) -> dict:
+    """GSR, DR and lenient GSR per condition with bootstrap intervals over rounds, and every pair's paired
+    difference (seeded: the same rounds give the same intervals)."""
+    labels = [c.label for c in config.conditions]
+    n = len(records)
+    idx = bootstrap_indices(["all"] * n, N_BOOTSTRAP, seed=0) if n >= 2 else None
+
+    def arr(label: str, key: str) -> np.ndarray:
+        return np.array([r["conditions"][label][key] for r in records], dtype=np.float64)
+
+    per = {}
+    for label in labels:
+        att, suc, len_, rem, obj = (arr(label, k) for k in ("attempts", "successes", "lenient_successes", "removed",
+                                                            "objects"))
+        entry = {"rounds": n, "attempts": int(att.sum()), "successes": int(suc.sum()),
+                 "removed": int(rem.sum()), "objects": int(obj.sum()),
+                 "gsr": float(suc.sum() / att.sum()) if att.sum() else float("nan"),
+                 "dr": float(rem.sum() / obj.sum()) if obj.sum() else float("nan"),
+                 "lenient_gsr": float(len_.sum() / att.sum()) if att.sum() else float("nan"),
+                 "ends": {e: sum(1 for r in records if r["conditions"][label]["end"] == e)
+                          for e in sorted({r["conditions"][label]["end"] for r in records})}}
+        if idx is not None:
+            entry["gsr_ci95"] = _ratio_interval(suc, att, idx)
+            entry["dr_ci95"] = _ratio_interval(rem, obj, idx)
+            entry["lenient_gsr_ci95"] = _ratio_interval(len_, att, idx)
+        per[label] = entry
+    paired = []
+    for a, b in combinations(labels, 2):
+        diff = {"a": a, "b": b}
+        for metric, (num, den) in (("gsr", ("successes", "attempts")), ("dr", ("removed", "objects"))):
+            na, da, nb, db = arr(a, num), arr(a, den), arr(b, num), arr(b, den)
+            diff[metric] = per[b][metric] - per[a][metric]
+            if idx is not None:
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    d = nb[idx].sum(1) / db[idx].sum(1) - na[idx].sum(1) / da[idx].sum(1)
+                d = d[np.isfinite(d)]
+                diff[f"{metric}_ci95"] = ([float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))] if len(d)
+                                          else [float("nan")] * 2)
+        paired.append(diff)
+    walls = [r["wall_s"] for r in records if "wall_s" in r]
+    return {"scene": config.task.scene, "scene_objects": config.task.n_objects, "rounds": n, "conditions": per,
+            "paired": paired, "median_round_s": float(np.median(walls)) if walls else float("nan"),
+            "seed": config.task.seed}
+
+
+def _pct(x: float) -> str:
+    return "n/a" if not np.isfinite(x) else f"{100 * x:.1f}"
+
+
+def _ci(ci) -> str:
+    return "" if ci is None or not np.all(np.isfinite(ci)) else f" [{_pct(ci[0])}, {_pct(ci[1])}]"
+
+
+def markdown(summary: dict) -> str:
+    """The summary as the table ``summary.md`` holds (percent, 95% bootstrap intervals over rounds)."""
+    lines = [f"# Clutter removal: {summary['scene']}, {summary['scene_objects']} objects, {summary['rounds']} rounds "
+             f"(seed {summary['seed']})", "",
+             "| condition | GSR % | DR % | VGN-lenient GSR % | attempts | removed / objects | round ends |",
+             "|---|---|---|---|---|---|---|"]
+    for label, c in summary["conditions"].items():
+        ends = ", ".join(f"{k} {v}" for k, v in c["ends"].items())
+        lines.append(f"| {label} | {_pct(c['gsr'])}{_ci(c.get('gsr_ci95'))} | {_pct(c['dr'])}{_ci(c.get('dr_ci95'))} "
+                     f"| {_pct(c['lenient_gsr'])}{_ci(c.get('lenient_gsr_ci95'))} | {c['attempts']} | "
+                     f"{c['removed']} / {c['objects']} | {ends} |")
+    lines += ["", "Paired differences (b - a, points, 95% bootstrap over rounds):", "",
+              "| a | b | GSR | DR |", "|---|---|---|---|"]
+    for d in summary["paired"]:
+        lines.append(f"| {d['a']} | {d['b']} | {_pct(d['gsr'])}{_ci(d.get('gsr_ci95'))} | "
+                     f"{_pct(d['dr'])}{_ci(d.get('dr_ci95'))} |")
+    lines += ["", f"Median round (every condition): {summary['median_round_s']:.1f} s.", ""]
+    return "\n".join(lines)
+
+
+def main(config: ClutterBenchmark) -> int:
+    """Run the clutter benchmark ``config``; print the summary. The exit status of the command."""
+    try:
+        with raise_on_sigterm():
+            run_rounds(config)
+    except CLI_ERRORS as exc:
+        return report_error(exc)
+    except KeyboardInterrupt as exc:
+        print(f"interrupted: the finished rounds are kept in {config.out}; run the same command again to go on",
+              file=sys.stderr)
+        return interrupt_exit_code(exc)
+    print((config.out / "summary.md").read_text())
+    print(f"outputs in {config.out}")
+    return 0
+
+
