@@ -130,7 +130,17 @@ class GraspCommand:
                              "MODULE:ATTR or a name registered in the hgac.planners entry points")
 
     def clutter_config(self) -> ClutterBenchmark:
-        """The clutter run (``--scene packed|pile``) this command stands for. ``KeyError`` for an unknown key."""
+        """The clutter run (``--scene packed|pile``) this command stands for. ``KeyError`` for an unknown key; a
+        ``ValueError`` for a flag of the single-object benchmark that clutter rounds do not have yet."""
+        unsupported = [flag for flag, given in (
+            ("--workers", self.workers != 1), ("--trials", self.trials is not None),
+            ("--completions", self.completions is not None),
+            ("--completions-per-trial", self.completions_per_trial != 1),
+            ("--rerun", self.rerun is not None), ("--threads", self.threads is not None),
+            ("--backend", self.backend != BackendConfig())) if given]
+        if unsupported:
+            raise ValueError(f"{', '.join(unsupported)}: not available with --scene {self.scene} (clutter rounds run "
+                             "in one process, one completion per object, no recording yet)")
         pool = tuple(e.key for e in load_catalog().resolve(self.objects)) if self.objects else ()
         extra = {"gripper": gripper_from_file(self.gripper)} if self.gripper is not None else {}
         task = ClutterConfig(scene=self.scene, n_objects=self.scene_objects, pool=pool, seed=self.seed, **extra)
