@@ -46,8 +46,9 @@ WORKSPACE_HALF = 0.15
 """Half side of the square workspace (metres): VGN's 0.30 m."""
 PACKED_XY = 0.14
 """Packed: centres of mass drawn uniformly in [-PACKED_XY, PACKED_XY]^2. VGN draws in [0.08, 0.22] of its 0.30 m
-square (+-0.07) objects scaled by 0.7-0.9; at real size five of the 21 YCB objects fit there in none of 30 draws
-(+-0.12: 23 of 30 after restarts, +-0.14: 29 of 30), so hgac's packed scenes are less tight than VGN's."""
+square (+-0.07) objects scaled by 0.7-0.9. At real size, of 30 seeded sets of five of the 21 YCB objects, none
+packed in +-0.07 (one packing, 12 attempts per object); with up to 10 packings 10 of 30 fit in +-0.10, 23 in +-0.12,
+29 in +-0.14: hgac's packed scenes are less tight than VGN's."""
 PACK_RESTARTS = 10
 """Packed: when an object finds no place, the whole placement starts again (the same objects), this many times."""
 PILE_XY = 0.05
