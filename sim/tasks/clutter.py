@@ -196,6 +196,7 @@ class ClutterTask:
             self.renderer = InstanceRenderer(scene, RenderConfig(rgb_size=size, depth_size=size))
             self.start = RoundStart(round_index, keys, scene.present(), scene.get_state(), scene.object_poses(),
                                     draw + 1, time.perf_counter() - t0)
+            self._clouds: dict[int, np.ndarray] = {}
             return self.start
         raise SceneError(f"round {round_index}: {error} ({OBJECT_DRAWS} object sets drawn)")
 
@@ -216,15 +217,22 @@ class ClutterTask:
                 continue
             key = start.objects[i]
             partial = resample_to(obs.partial_world, c.n_points, rng).astype(np.float32)
-            asset = scene.object_assets[i]
-            complete = transform_points(scene.object_transform(i), object_cloud(asset, c.n_points, rng)
-                                        ).astype(np.float32)
+            complete = transform_points(scene.object_transform(i), self._object_cloud(i)).astype(np.float32)
             crop, K_crop, _ = object_crop(obs.rgb, obs.target_mask, obs.K_rgb, out_size=c.rgb_size)
             view = View(obs, SIDE_VIEW, None, None, 0.0)
             out.append((i, TrialSetup(key, self.catalog.index(key), setup_index, view, partial,
                                       min(len(obs.partial_world), c.n_points), complete, crop, K_crop, state, 0.0,
                                       0.0)))
         return out
+
+    def _object_cloud(self, index: int) -> np.ndarray:
+        """Object ``index``'s ground-truth cloud in its OBJ frame (:func:`sim.sensors.observe.object_cloud`), drawn
+        once per round from its own seed and posed at every step: the oracle's cloud moves with the object."""
+        start = self.start
+        if index not in self._clouds:
+            rng = np.random.default_rng([self.config.seed, start.round, index, 11])
+            self._clouds[index] = object_cloud(self.scene.object_assets[index], self.config.n_points, rng)
+        return self._clouds[index]
 
     # ------------------------------------------------------------------ a round of one condition
     def run_round(self, condition: str, cloud_of: CloudOf, planner, callback=None) -> dict:
