@@ -73,13 +73,24 @@ def test_packed_objects_stand_upright_and_start_apart(scene, monkeypatch):
 
 def test_pile_objects_settle_on_the_table_or_on_each_other(scene):
     generate(scene, "pile", np.random.default_rng(1))
-    assert not scene.is_present(0) or scene.object_com(0)[2] < 0.2  # fell from the drop height
-    for i in scene.present():
-        lowest = min(float((v @ scene.object_transform(i)[:3, :3].T + scene.object_transform(i)[:3, 3])[:, 2].min())
-                     for v, _ in scene.object_assets[i].hulls)
-        assert lowest < 0.15 and lowest > -0.005
     walls = [scene.data.mocap_pos[scene.model.body_mocapid[b]] for b in scene.wall_bodies]
     assert all(w[0] > 10 for w in walls)  # the box is removed
+    m, d = scene.model, scene.data
+    table = m.geom("table").id
+    supported = set()
+    for k in range(d.ncon):  # every object rests on the table or on another object, none floats
+        c = d.contact[k]
+        bodies = {int(m.geom_bodyid[g]) for g in c.geom}
+        for i in scene.present():
+            if scene.object_bodies[i] in bodies and (table in c.geom or len(bodies) == 2):
+                supported.add(i)
+    assert supported == set(scene.present())
+    for i in scene.present():
+        T = scene.object_transform(i)
+        lowest = min(float((v @ T[:3, :3].T + T[:3, 3])[:, 2].min()) for v, _ in scene.object_assets[i].hulls)
+        assert -0.005 < lowest < 0.15  # on the table or on the pile, not at the 0.2 m drop height
+    assert any(min(float((v @ scene.object_transform(i)[:3, :3].T + scene.object_transform(i)[:3, 3])[:, 2].min())
+                   for v, _ in scene.object_assets[i].hulls) < 0.003 for i in scene.present())
 
 
 def test_bad_pools_are_refused_with_the_reason(ycb_all, monkeypatch):

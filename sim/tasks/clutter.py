@@ -20,9 +20,10 @@ object or no object is seen, or after ``2 N + 2`` steps. Metrics: grasp success 
 declutter rate (objects removed by successful grasps / objects in the scene at the start). Each attempt also
 records VGN's lenient test beside ours (:class:`LenientCheck`).
 
-The interface follows dm_control's task: :meth:`ClutterTask.initialize_episode` makes a round's scene,
-:meth:`ClutterTask.get_observation` one step's per-object setups, :meth:`ClutterTask.run_round` the round of one
-condition, judged by the execution protocol (the verdict) step by step.
+The interface follows dm_control's task (as the single-object trial of :mod:`sim.tasks.trials`):
+:meth:`ClutterTask.initialize_episode` makes a round's scene, :meth:`ClutterTask.get_observation` one step's
+per-object setups, :meth:`ClutterTask.judge` the verdict on one grasp, and :meth:`ClutterTask.run_round` runs the
+round of one condition with them.
 """
 
 from __future__ import annotations
@@ -272,7 +273,7 @@ class ClutterTask:
             if callback is not None:
                 callback(step, setups, clouds, i, grasp)
             t0 = time.perf_counter()
-            outcome, lenient = self._execute(i, grasp)
+            outcome, lenient = self.judge(i, grasp)
             t_exec = time.perf_counter() - t0
             steps.append({"step": step, "object": start.objects[i], "object_index": i,
                           "seen": [s.key for _, s in setups], "n_grasps": n_grasps, "grasp": grasp.to_dict(),
@@ -321,7 +322,10 @@ class ClutterTask:
                 best = (i, grasps[0])
         return None if best is None else (best[0], best[1], total)
 
-    def _execute(self, index: int, grasp: Grasp) -> tuple[GraspOutcome, bool]:
+    def judge(self, index: int, grasp: Grasp) -> tuple[GraspOutcome, bool]:
+        """The verdict on ``grasp`` of object ``index`` from the scene's current state: the grasp protocol's outcome
+        (:func:`sim.tasks.execution.execute_grasp`) and VGN's lenient success (:class:`LenientCheck`) on the same
+        trajectory. The scene is left as the grasp leaves it."""
         scene = self.scene
         scene.select(index)
         check = LenientCheck(scene)
