@@ -62,9 +62,11 @@ def test_other_settings_are_refused_in_the_folder(ycb_all, tmp_path):
 def _fake(rounds: list[tuple[int, int, int, int]]) -> list[dict]:
     """Round records of one condition ``c``: (attempts, successes, removed, objects) per round."""
     return [{"round": i, "wall_s": 1.0, "conditions": {"x/p": {"attempts": a, "successes": s, "lenient_successes": s,
-                                                              "removed": r, "objects": o, "end": "failures"},
+                                                              "removed": r, "objects": o, "end": "failures",
+                                                              "steps": [{"success": True, "outcome": "success"}]},
                                                        "y/p": {"attempts": a, "successes": a, "lenient_successes": a,
-                                                              "removed": o, "objects": o, "end": "cleared"}}}
+                                                              "removed": o, "objects": o, "end": "cleared",
+                                                              "steps": []}}}
             for i, (a, s, r, o) in enumerate(rounds)]
 
 
@@ -79,6 +81,7 @@ def test_rates_are_ratios_of_sums_and_the_interval_brackets_them(tmp_path):
     assert pair["gsr"] == pytest.approx(1 - 9 / 14) and pair["dr"] == pytest.approx(1 - 9 / 20)
     assert 0 < pair["dr_ci95"][0] <= pair["dr"] <= pair["dr_ci95"][1]
     assert np.isfinite(s["median_round_s"]) and "x/p" in markdown(s)
+    assert x["failure_modes"] == {"success": 4} and s["conditions"]["y/p"]["failure_modes"] == {}
 
 
 def test_the_command_line_refuses_bad_clutter_input_with_one_line(ycb_all, tmp_path, capsys):

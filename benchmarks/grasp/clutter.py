@@ -9,7 +9,8 @@ Each round is one seeded scene of ``--scene-objects`` objects (:mod:`sim.physics
 * ``summary.json`` / ``summary.md``: per condition the grasp success rate (GSR = successes / attempts), the
   declutter rate (DR = objects removed / objects), VGN's lenient GSR beside ours, and for every pair of conditions
   the paired difference in GSR and DR with a bootstrap 95% interval over rounds (each replicate resamples rounds,
-  the same ones for both conditions, and takes the ratio of sums); the median round time.
+  the same ones for both conditions, and takes the ratio of sums); the attempts' outcomes (failure modes) and the
+  median round time per condition and in all.
 """
 
 from __future__ import annotations
@@ -174,7 +175,11 @@ def summarize(config: ClutterBenchmark, records: list[dict]) -> dict:
                  "dr": float(rem.sum() / obj.sum()) if obj.sum() else float("nan"),
                  "lenient_gsr": float(len_.sum() / att.sum()) if att.sum() else float("nan"),
                  "ends": {e: sum(1 for r in records if r["conditions"][label]["end"] == e)
-                          for e in sorted({r["conditions"][label]["end"] for r in records})}}
+                          for e in sorted({r["conditions"][label]["end"] for r in records})},
+                 "failure_modes": _count(s["outcome"] for r in records for s in r["conditions"][label]["steps"]
+                                         if "success" in s)}
+        walls = [r["conditions"][label]["wall_s"] for r in records if "wall_s" in r["conditions"][label]]
+        entry["median_round_s"] = float(np.median(walls)) if walls else float("nan")
         if idx is not None:
             entry["gsr_ci95"] = _ratio_interval(suc, att, idx)
             entry["dr_ci95"] = _ratio_interval(rem, obj, idx)
@@ -199,6 +204,13 @@ def summarize(config: ClutterBenchmark, records: list[dict]) -> dict:
             "seed": config.task.seed}
 
 
+def _count(values) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        out[v] = out.get(v, 0) + 1
+    return dict(sorted(out.items()))
+
+
 def _pct(x: float) -> str:
     return "n/a" if not np.isfinite(x) else f"{100 * x:.1f}"
 
@@ -218,12 +230,19 @@ def markdown(summary: dict) -> str:
         lines.append(f"| {label} | {_pct(c['gsr'])}{_ci(c.get('gsr_ci95'))} | {_pct(c['dr'])}{_ci(c.get('dr_ci95'))} "
                      f"| {_pct(c['lenient_gsr'])}{_ci(c.get('lenient_gsr_ci95'))} | {c['attempts']} | "
                      f"{c['removed']} / {c['objects']} | {ends} |")
+    modes = sorted({m for c in summary["conditions"].values() for m in c["failure_modes"]})
+    lines += ["", "Outcomes of the attempts, and each condition's median round (s):", "",
+              "| condition | " + " | ".join(modes) + " | round s |", "|---|" + "---|" * (len(modes) + 1)]
+    for label, c in summary["conditions"].items():
+        lines.append(f"| {label} | " + " | ".join(str(c["failure_modes"].get(m, 0)) for m in modes)
+                     + f" | {c['median_round_s']:.1f} |")
     lines += ["", "Paired differences (b - a, points, 95% bootstrap over rounds):", "",
               "| a | b | GSR | DR |", "|---|---|---|---|"]
     for d in summary["paired"]:
         lines.append(f"| {d['a']} | {d['b']} | {_pct(d['gsr'])}{_ci(d.get('gsr_ci95'))} | "
                      f"{_pct(d['dr'])}{_ci(d.get('dr_ci95'))} |")
-    lines += ["", f"Median round (every condition): {summary['median_round_s']:.1f} s.", ""]
+    lines += ["", f"Median round (every condition, the scene's making included): {summary['median_round_s']:.1f} s.",
+              ""]
     return "\n".join(lines)
 
 
