@@ -37,7 +37,7 @@ import numpy as np
 from hgac.observation import CompletionObservation
 
 __all__ = ["ENTRY_POINT_GROUP", "Plugin", "check_completion", "is_plugin_name", "load_plugin", "parse_model_args",
-           "probe_observation", "registered_completers"]
+           "probe_observation", "probe_plugin", "registered_completers"]
 
 ENTRY_POINT_GROUP = "hgac.completers"
 
@@ -114,6 +114,24 @@ class Plugin:
             raise ValueError(f"plugin {self.spec}'s factory {self.target} returned {type(completer).__name__}, not a "
                              "completer (a callable obs -> (M, 3) array)")
         return completer
+
+    def __reduce__(self):
+        """Pickled as its spec and version and loaded again where it is unpickled (a pool's worker), as a function
+        is pickled by its name."""
+        return load_plugin, (self.spec, self.version)
+
+
+def probe_plugin(plugin: Plugin, args: Mapping[str, str]) -> Plugin:
+    """``plugin``, once its completer (made with ``args``) has completed :func:`probe_observation`: a factory that
+    raises or a completer that fails or returns anything but finite (M, 3) points is one ``ValueError``."""
+    completer = plugin.make(args)
+    try:
+        out = completer(probe_observation())
+    except Exception as exc:
+        raise ValueError(f"completer plugin {plugin.spec} failed on a probe observation ({type(exc).__name__}: "
+                         f"{exc})") from exc
+    check_completion(out, f"completer plugin {plugin.spec} (on a probe observation)")
+    return plugin
 
 
 def load_plugin(spec: str, version: str | None = None) -> Plugin:

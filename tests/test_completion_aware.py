@@ -341,12 +341,13 @@ def test_partial_variants_drop_points_of_the_view_seeded():
 
 def test_completions_per_trial_config():
     from benchmarks.grasp.config import BenchmarkConfig, Condition
+    from benchmarks.grasp.plan import run_identity
 
     conds = (Condition("partial", "completion-aware"), Condition("hgacnet", "completion-aware"))
     base = BenchmarkConfig(conditions=conds, objects=("061_foam_brick",), trials_per_object=1)
-    assert "completions_per_trial" not in base.identity()  # runs made before K existed keep their identity
-    assert BenchmarkConfig(conditions=conds, objects=("061_foam_brick",), trials_per_object=1,
-                           completions_per_trial=4).identity()["completions_per_trial"] == 4
+    assert "completions_per_trial" not in run_identity(base, {}, {})  # runs made before K keep their identity
+    assert run_identity(BenchmarkConfig(conditions=conds, objects=("061_foam_brick",), trials_per_object=1,
+                                        completions_per_trial=4), {}, {})["completions_per_trial"] == 4
     with pytest.raises(ValueError, match="needs a completion model"):
         BenchmarkConfig(conditions=conds[:1], objects=("061_foam_brick",), trials_per_object=1,
                         completions_per_trial=2)

@@ -253,6 +253,36 @@ def test_occluders_hide_part_of_the_object(ycb):
     env.close()
 
 
+def test_the_env_and_the_benchmark_run_one_task(ycb):
+    """The benchmark's runner and ``protocol="full"``'s environment hold the same task (:func:`sim.tasks.task.
+    grasp_task` of the same trial settings), and an episode pinned to a trial observes what the benchmark's trial
+    observes, array for array."""
+    from dataclasses import replace
+
+    from benchmarks.grasp.__main__ import GraspCommand
+    from benchmarks.grasp.runner import TrialRunner
+    from sim.tasks.task import SingleObjectGrasp
+
+    ycb()  # the protocol's objects: all 21
+    bench = replace(GraspCommand(model="partial", protocol="full", planner=("antipodal",)).benchmark_config(),
+                    rerun=None, progress=False)
+    env = gym.make(se.ENV_ID, protocol="full")
+    try:
+        with TrialRunner(bench) as runner:
+            assert isinstance(runner.task, SingleObjectGrasp) and runner.task == env.unwrapped.task
+            obs, info = env.reset(options={"object": CAN, "trial_index": 3})
+            setup = runner.task.initialize_episode(runner.world(CAN), 3)
+            expected = runner.task.get_observation(setup)
+            assert obs.keys() == expected.keys()
+            for k in obs:
+                np.testing.assert_array_equal(obs[k], expected[k], err_msg=k)
+            record, _ = runner.run(CAN, 3)
+        assert (info["occluder"], info["upright"]) == (record["occluder"], record["upright"])
+        assert info["occlusion_ratio"] == record["occlusion_ratio"]
+    finally:
+        env.close()
+
+
 def test_an_episode_with_a_protocol_is_the_benchmarks_trial(ycb):
     """``protocol="full"``: the benchmark's trial settings and objects, and the episode pinned to a trial is the
     benchmark's trial (the same setup), judged as the benchmark judges it (``TrialWorld.execute``)."""

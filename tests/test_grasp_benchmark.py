@@ -254,17 +254,18 @@ def test_other_settings_cannot_resume_into_a_results_folder(run_two, tmp_path):
 def test_other_assets_cannot_resume_into_a_results_folder(run_two, tmp_path, monkeypatch):
     """run.json records a hash of every installed object a trial uses (the object and its occluders): results
     simulated on other meshes, masses or hulls are refused instead of being mixed with the new ones."""
-    import benchmarks.grasp.config
+    import benchmarks.grasp.plan
+    from benchmarks.grasp.plan import RunPlan
     from benchmarks.grasp.runner import run_trials
     from sim.tasks.trials import trial_occluders
 
     config, _ = run_two
-    ident = config.identity()
+    ident = RunPlan.of(config).identity()
     assert set(ident["assets_sha256"]) == {KEY, *trial_occluders(config.trial, KEY)}
     out = tmp_path / "copy"
     shutil.copytree(config.out, out)
-    real = benchmarks.grasp.config.asset_fingerprint
-    monkeypatch.setattr(benchmarks.grasp.config, "asset_fingerprint", lambda k: real(k) if k != KEY else "0" * 64)
+    real = benchmarks.grasp.plan.asset_fingerprint
+    monkeypatch.setattr(benchmarks.grasp.plan, "asset_fingerprint", lambda k: real(k) if k != KEY else "0" * 64)
     with pytest.raises(ValueError, match="another configuration.*assets_sha256"):
         run_trials(replace(config, out=out, rerun=None))
 
@@ -364,7 +365,7 @@ def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(t
         err = capsys.readouterr().err
         assert rc == 2 and "holds a 'hgacnet-cpu' model" in err and "--model hgacnet" in err, err
         assert not out.exists()
-    from benchmarks.grasp.sources import check_checkpoint
+    from hgac.models.pretrained import check_model_checkpoint as check_checkpoint
 
     assert check_checkpoint("hgacnet@retrained", shipped) == shipped  # a tagged variant of the same config
     with pytest.raises(ValueError, match="pass --model hgacnet@a "):
@@ -379,14 +380,13 @@ def test_the_model_label_must_match_the_checkpoint_and_a_bad_one_leaves_no_run(t
 
 
 def test_every_model_name_resolves_to_a_shipped_model_and_a_damaged_one_is_refused(tmp_path, monkeypatch):
-    import benchmarks.grasp.sources as sources
     import hgac.models.pretrained as pretrained
 
     for name in pretrained.list_pretrained():  # each shipped config, and its name without -cpu
-        assert sources.resolve_checkpoint(name.removesuffix("-cpu"), None) == pretrained.pretrained_path(name)
-    assert sources.check_checkpoint("hgacnet", None) == pretrained.pretrained_path("hgacnet-cpu")
+        assert pretrained.model_checkpoint(name.removesuffix("-cpu")) == pretrained.pretrained_path(name)
+    assert pretrained.check_model_checkpoint("hgacnet") == pretrained.pretrained_path("hgacnet-cpu")
     with pytest.raises(ValueError, match="no checkpoint is shipped for --model 'hgacnet-no-mscf'"):
-        sources.resolve_checkpoint("hgacnet-no-mscf", None)
+        pretrained.model_checkpoint("hgacnet-no-mscf")
     models = tmp_path / "models"
     models.mkdir()
     shutil.copy(pretrained.weights_dir() / "hgacnet-cpu.json", models)
@@ -395,9 +395,10 @@ def test_every_model_name_resolves_to_a_shipped_model_and_a_damaged_one_is_refus
     (models / "hgacnet-cpu.pt").write_bytes(raw)
     monkeypatch.setattr(pretrained, "weights_dir", lambda: models)
     with pytest.raises(ValueError, match="damaged or were replaced"):
-        sources.check_checkpoint("hgacnet", None)
+        pretrained.check_model_checkpoint("hgacnet")
     (models / "hgacnet-cpu.pt").unlink()
-    assert sources.checkpoint_fingerprint("hgacnet", None) is None
+    with pytest.raises(ValueError, match="shipped weights of 'hgacnet-cpu' are missing"):
+        pretrained.model_checkpoint("hgacnet", verify=False)
 
 
 @pytest.mark.filterwarnings("ignore::hgac.models.image_encoder.RandomImageEncoderWarning")

@@ -199,21 +199,22 @@ def test_an_unlocked_folder_for_ranks_that_share_it(tmp_path):
 
 @pytest.mark.ycb
 def test_the_benchmark_computes_its_identity_once_per_run(tmp_path, ycb, monkeypatch):
-    """``BenchmarkConfig.identity()`` hashes every asset and the checkpoint: a recorded run computes it once, and
+    """``RunPlan.identity()`` hashes every asset and the checkpoint: a recorded run computes it once, and
     run.json, the recording and trials.json hold that one."""
     from benchmarks.grasp.__main__ import run
     from benchmarks.grasp.config import BenchmarkConfig, Condition
+    from benchmarks.grasp.plan import RunPlan
     from sim.tasks.trials import TrialConfig
 
     ycb(["005_tomato_soup_can"])
     calls = []
-    real = BenchmarkConfig.identity
+    real = RunPlan.identity
 
     def counted(self):
         calls.append(1)
         return real(self)
 
-    monkeypatch.setattr(BenchmarkConfig, "identity", counted)
+    monkeypatch.setattr(RunPlan, "identity", counted)
     out = tmp_path / "run"
     config = BenchmarkConfig(conditions=(Condition("oracle", "antipodal"),), objects=("005_tomato_soup_can",),
                              trials_per_object=1, trial=TrialConfig(camera_height=240, camera_width=320), out=out,

@@ -28,23 +28,17 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import nullcontext
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from benchmarks.grasp.config import BenchmarkConfig, Condition
-from benchmarks.grasp.files import CompletionFiles, Export, export_observations, manifest_trials
+from benchmarks.grasp.files import Export, export_observations, manifest_trials
+from benchmarks.grasp.plan import RunPlan, plan_run
 from benchmarks.grasp.report import markdown, write_outputs
-from benchmarks.grasp.runner import (
-    TrialJournal,
-    TrialRunner,
-    run_folder,
-    run_trials_in,
-    settle_identity,
-    wanted_trials,
-)
-from benchmarks.grasp.sources import check_checkpoint, check_plugin
+from benchmarks.grasp.runner import TrialJournal, TrialRunner, open_run, run_trials_in
 from hgac.plugins import parse_model_args
-from sim.assets import load_catalog, require_installed, verify_installed
+from sim.assets import load_catalog, require_installed
 from sim.physics.gripper import GripperConfig
 from sim.planning import is_planner_name
 from sim.tasks.protocols import PROTOCOLS, protocol_settings
@@ -59,8 +53,8 @@ from tooling.cli import (
     report_error,
 )
 from tooling.cli import build_parser as build_config_parser
-from tooling.files import check_writable, read_json
-from tooling.pool import BACKEND_FLAGS, BackendConfig, preflight
+from tooling.files import read_json
+from tooling.pool import BACKEND_FLAGS, BackendConfig
 
 
 def conditions_for(model: str, planners: str | tuple[str, ...] | list[str]) -> tuple[Condition, ...]:
@@ -200,52 +194,31 @@ def config_from_args(a: argparse.Namespace) -> BenchmarkConfig:
 
 def run(config: BenchmarkConfig) -> dict:
     """Run (or resume) a benchmark and write its outputs; returns the summary."""
-    keys = sorted({*config.objects, *(k for key in config.objects for k in trial_occluders(config.trial, key))})
-    require_installed(keys)
-    for key in keys:  # a truncated or edited cache file: one error naming it, before any trial (AssetError)
-        verify_installed(key)
-    preflight(config.backend)  # before run.json: a wrong --address leaves nothing behind
-    if config.completions is not None:  # missing, extra or malformed files: listed before any trial
-        CompletionFiles(config.completions, config.trial, wanted_trials(config))
-    elif config.plugin:  # a module that does not import, a factory that raises, a bad output: before any trial
-        check_plugin(config.model, dict(config.model_args), config.model_version)
-    elif config.model is not None:
-        from hgac.completer import resolve_device
-
-        resolve_device(config.device)  # --device cuda without CUDA: refused before run.json pins the folder
-        check_checkpoint(config.model, config.checkpoint)  # fail before run.json is written or a trial runs
-    if config.rerun is not None:  # a read-only --rerun folder is bad input, found before any trial runs
-        check_writable(config.rerun.parent)
-
-    # the lock first: a run refused by it writes nothing (no run.json, no recording part) in the folder
-    with run_folder(config.out) as folder:
-        # refuse another configuration before a recording is started; the identity (it hashes every asset and the
-        # checkpoint) is computed here, once, and read by the recording and the summary
-        identity = settle_identity(folder, config)
-        recorder = None
-        if config.rerun is not None:
-            from benchmarks.grasp.recording import TrialRecorder
-
-            recorder = TrialRecorder(config.rerun, identity, config.trial.gripper)
-            for part in recorder.repaired:
-                print(f"note: {part} was cut short by an earlier run; rewritten as a valid file up to the cut",
-                      file=sys.stderr)
-        order = {(k, i): n for n, (k, i) in enumerate((k, i) for k in config.objects
-                                                       for i in range(config.trials_per_object))}
-
+    plan = plan_run(config)  # bad input refused before run.json; the model resolved once, for every step below
+    order = {t: n for n, t in enumerate(plan.trials)}
+    # the lock first: a run refused by it writes nothing (no run.json, no recording part) in the folder; then the
+    # identity (it hashes every asset and the checkpoint), computed once and read by the recording and the summary,
+    # refuses another configuration before a recording is started
+    with open_run(plan) as folder, open_recorder(config, folder.identity) as recorder:
         def on_trial(record, trace):
             if recorder is not None:
                 recorder.log_trial(record, trace, order[(record["object"], record["trial"])])
 
-        try:
-            records = run_trials_in(folder, config, on_trial=on_trial, record_motion=recorder is not None)
-        except BaseException:
-            if recorder is not None:
-                recorder.close(quiet=True)  # the run's own error is the one to report
-            raise
-        if recorder is not None:
-            recorder.close()
-        return write_summary(config, records, identity)
+        records = run_trials_in(folder, plan, on_trial=on_trial, record_motion=recorder is not None)
+    return write_summary(config, records, folder.identity)
+
+
+def open_recorder(config: BenchmarkConfig, identity: dict):
+    """The run's :class:`~benchmarks.grasp.recording.TrialRecorder` (closed by ``with``; quietly when the run
+    fails, so its own error is the one reported), or a ``with`` of None without ``--rerun``."""
+    if config.rerun is None:
+        return nullcontext()
+    from benchmarks.grasp.recording import TrialRecorder
+
+    recorder = TrialRecorder(config.rerun, identity, config.trial.gripper)
+    for part in recorder.repaired:
+        print(f"note: {part} was cut short by an earlier run; rewritten as a valid file up to the cut", file=sys.stderr)
+    return recorder
 
 
 def write_summary(config: BenchmarkConfig, records: list[dict], identity: dict | None = None) -> dict:
@@ -284,7 +257,8 @@ def replay(out: Path, trial_id: str, rrd: Path | None = None, spawn: bool = Fals
         raise ValueError(f"--trial is OBJECT:INDEX, e.g. 025_mug:3; got {trial_id!r}")
     config = load_run_config(out)
     recorded_sha = json.loads((Path(out) / "run.json").read_text()).get("checkpoint_sha256")
-    identity = config.identity()
+    plan = RunPlan.of(config)
+    identity = plan.identity()
     if recorded_sha is not None and identity.get("checkpoint_sha256") != recorded_sha:
         raise ValueError(f"the checkpoint of {out} has changed since the run (SHA-256 differs): a replay "
                          "would not reproduce it")
@@ -294,7 +268,7 @@ def replay(out: Path, trial_id: str, rrd: Path | None = None, spawn: bool = Fals
     if recorded.get("status") != "ok":
         raise ValueError(f"trial {key}:{index} of {out} crashed in its setup ({recorded.get('error')}): "
                          "nothing to replay")
-    runner = TrialRunner(config)
+    runner = TrialRunner(plan)
     try:
         record, trace = runner.run(key, int(index), record_motion=rrd is not None or spawn)
     finally:

@@ -6,13 +6,9 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from benchmarks.grasp.files import completions_fingerprint
-from benchmarks.grasp.sources import checkpoint_fingerprint
 from hgac.models.registry import shipped_model
-from hgac.plugins import is_plugin_name, load_plugin
-from sim.assets import asset_fingerprint
-from sim.tasks.trials import TrialConfig, trial_occluders
-from tooling.files import config_to_dict
+from hgac.plugins import is_plugin_name
+from sim.tasks.trials import TrialConfig
 from tooling.pool import BackendConfig
 
 
@@ -39,7 +35,8 @@ class Condition:
 @dataclass(frozen=True)
 class BenchmarkConfig:
     """A benchmark run. Fields in ``RUN_FIELDS`` do not change results; every other field does, and
-    resuming into an output folder written with other values is refused."""
+    resuming into an output folder written with other values is refused (the identity of a run is its plan's,
+    :meth:`benchmarks.grasp.plan.RunPlan.identity`: it needs the checkpoint, plugin or files resolved)."""
 
     conditions: tuple[Condition, ...]
     objects: tuple[str, ...]
@@ -121,24 +118,6 @@ class BenchmarkConfig:
     def model(self) -> str | None:
         models = [c.source for c in self.conditions if c.source not in ("partial", "oracle")]
         return models[0] if models else None
-
-    def identity(self) -> dict:
-        """What determines the results (JSON-ready): the resume check compares it."""
-        skip = (*self.RUN_FIELDS, "conditions", "model_args", "model_version", "completions")
-        if self.completions_per_trial == 1:  # runs written before K existed keep their identity
-            skip = (*skip, "completions_per_trial")
-        out = config_to_dict(self, skip)
-        out["conditions"] = [c.label for c in self.conditions]
-        # the installed objects (and their occluders) the trials are made of: other assets cannot resume here
-        keys = dict.fromkeys(k for key in self.objects for k in (key, *trial_occluders(self.trial, key)))
-        out["assets_sha256"] = {k: asset_fingerprint(k) for k in sorted(keys)}
-        if self.completions is not None:  # other completion files must not resume into old results
-            out["completions_sha256"] = completions_fingerprint(self.completions)
-        elif self.plugin:  # a changed plugin (version, source, arguments) must not resume into old results
-            out["plugin"] = load_plugin(self.model, self.model_version).identity(dict(self.model_args))
-        elif self.model is not None:  # a retrained shipped model must not resume into old results
-            out["checkpoint_sha256"] = checkpoint_fingerprint(self.model, self.checkpoint)
-        return out
 
     @property
     def plugin(self) -> bool:

@@ -36,7 +36,7 @@ from benchmarks.grasp.sources import SourceCloud, trial_seed
 from hgac.observation import CompletionObservation
 from hgac.plugins import check_completion
 from sim.completers.observation import observation_from_trial
-from sim.tasks.trials import TrialWorld
+from sim.tasks.task import grasp_task
 from tooling.files import atomic_path, config_to_dict, read_json, sha256_file_cached, sha256_parts, write_json_atomic
 from tooling.provenance import environment
 
@@ -103,14 +103,14 @@ def export_observations(export: Export) -> Path:
     todo = [t for t in trials if not (obs_dir / f"{t['id']}.npz").is_file()]
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc="export", unit="trial",
                disable=not export.progress)
-    world = None
+    task, world = grasp_task(export.trial), None
     try:
         for t in todo:
             if world is None or world.key != t["object"]:
                 if world is not None:
                     world.close()
-                world = TrialWorld(t["object"], export.trial)
-            setup = world.setup(t["trial"])
+                world = task.build_world(t["object"])
+            setup = task.initialize_episode(world, t["trial"])
             save_observation(obs_dir / f"{t['id']}.npz",
                              observation_from_trial(setup, trial_seed(export.trial.seed, setup)))
             bar.update()
@@ -159,7 +159,10 @@ class CompletionFiles:
         if problems:
             raise ValueError(f"{folder}: completion files {'; '.join(problems)} (one (M, 3) float .npy per "
                              "observation, named after it)")
-        self.fingerprint = completions_fingerprint(self.folder)
+
+    def fingerprint(self) -> str:
+        """:func:`completions_fingerprint` of the folder (the run's identity records it)."""
+        return completions_fingerprint(self.folder)
 
     def load(self, key: str, index: int) -> np.ndarray:
         stem = self.ids[(key, index)]

@@ -130,8 +130,8 @@ class TrialRecorder:
             self.stream.spawn()
         self.repaired: list[Path] = []
         if path is not None:
+            self.path = next_free_path(Path(path))  # a part of its own (repairs rewrite parts in place)
             self.repaired = repair_cut_parts(Path(path))  # an earlier run's part cut short by a full disk
-            self.path = next_free_path(Path(path))
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.stream.save(str(self.path), default_blueprint=blueprint())
         elif spawn:
@@ -144,6 +144,12 @@ class TrialRecorder:
         self._meshes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._log_gripper_geometry()
+
+    def __enter__(self) -> TrialRecorder:
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(quiet=exc_type is not None)  # a failing run's own error is the one to report
 
     def close(self, quiet: bool = False) -> None:
         """Flush and finish the file. A write that failed (a full disk: Rerun writes from a thread of its own and

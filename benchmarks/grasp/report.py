@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.grasp.config import BenchmarkConfig
+from benchmarks.grasp.plan import RunPlan
 from benchmarks.grasp.stats import gap_closed_interval, paired_difference
 from sim.tasks.feasibility import REASONS
 from tooling.files import atomic_write, json_safe, read_json
@@ -408,44 +409,45 @@ def provenance_text(made: dict) -> str:
 def write_outputs(config: BenchmarkConfig, records: list[dict], identity: dict | None = None) -> dict:
     """Write trials.json (sorted, no timings), trials.csv, timings.csv, summary.json/md, plots; return the summary.
 
-    ``identity``: ``config.identity()`` as the run settled it (``OUT/run.json``); computed here when not given."""
+    ``identity``: the run's as it settled it (``OUT/run.json``); computed here when not given
+    (:meth:`benchmarks.grasp.plan.RunPlan.identity`)."""
     out = config.out
-    identity = config.identity() if identity is None else identity
+    identity = RunPlan.of(config).identity() if identity is None else identity
     labels = [c.label for c in config.conditions]
     results = [{k: v for k, v in r.items() if k != "timings"} for r in records]
-    with atomic_write(out / "trials.json", "w") as fh:
-        json.dump({"config": identity, "trials": results}, fh, indent=1, sort_keys=True)
-    with atomic_write(out / "trials.csv", "w") as fh:
-        w = csv.writer(fh)
-        w.writerow(["object", "split", "trial", "seed", "upright", "occlusion_ratio", "partial_points", "condition",
-                    "success", "failure_mode", "n_grasps", "cd_mm2", "fscore@5mm", "detail"])
-        for r in records:
-            for lab in labels:
-                c = condition_rows([r], lab)[0]
-                m = c.get("cloud_metrics", {})
-                detail = c.get("outcome", {}).get("detail", c.get("error", r.get("error", "")))
-                w.writerow([r["object"], r["split"], r["trial"], r["seed"], r.get("upright", ""),
-                            r.get("occlusion_ratio", ""), r.get("partial_points", ""), lab, int(bool(c["success"])),
-                            c["failure_mode"], c.get("n_grasps", ""), m.get("cd_mm2", ""), m.get("fscore@5mm", ""),
-                            detail])
-    with atomic_write(out / "timings.csv", "w") as fh:
-        w = csv.writer(fh)
-        parts = ("render_s", "physics_s", "plan_s", "completion_s", "other_s", "total_s", "wall_s")
-        w.writerow(["object", "trial", *parts])
-        for r in records:
-            if r["status"] == "ok":
-                t = trial_timing(r, labels)
-                w.writerow([r["object"], r["trial"], *(f"{t[k]:.5f}" for k in parts)])
+    trial_rows = [["object", "split", "trial", "seed", "upright", "occlusion_ratio", "partial_points", "condition",
+                   "success", "failure_mode", "n_grasps", "cd_mm2", "fscore@5mm", "detail"]]
+    for r in records:
+        for lab in labels:
+            c = condition_rows([r], lab)[0]
+            m = c.get("cloud_metrics", {})
+            detail = c.get("outcome", {}).get("detail", c.get("error", r.get("error", "")))
+            trial_rows.append([r["object"], r["split"], r["trial"], r["seed"], r.get("upright", ""),
+                               r.get("occlusion_ratio", ""), r.get("partial_points", ""), lab, int(bool(c["success"])),
+                               c["failure_mode"], c.get("n_grasps", ""), m.get("cd_mm2", ""), m.get("fscore@5mm", ""),
+                               detail])
+    parts = ("render_s", "physics_s", "plan_s", "completion_s", "other_s", "total_s", "wall_s")
+    timing_rows = [["object", "trial", *parts]]
+    for r in records:
+        if r["status"] == "ok":
+            t = trial_timing(r, labels)
+            timing_rows.append([r["object"], r["trial"], *(f"{t[k]:.5f}" for k in parts)])
     summary = summarize(config, records)
-    summary["made_with"] = made_with(out)
-    with atomic_write(out / "summary.json", "w") as fh:
-        json.dump(json_safe(summary), fh, indent=1, allow_nan=False)
-    with atomic_write(out / "summary.md", "w") as fh:
-        fh.write(markdown(summary))
     plot_success(summary, out / "success_per_object.png")
     plot_headline(summary, out / "headline.png")
     if config.model is not None:
         plot_completion_vs_success(config, records, out / "completion_vs_success.png")
+    summary["made_with"] = made_with(out)
+    text = markdown(summary)
+    with atomic_write(out / "trials.json", "w") as fh:
+        json.dump({"config": identity, "trials": results}, fh, indent=1, sort_keys=True)
+    for name, rows in (("trials.csv", trial_rows), ("timings.csv", timing_rows)):
+        with atomic_write(out / name, "w") as fh:
+            csv.writer(fh).writerows(rows)
+    with atomic_write(out / "summary.json", "w") as fh:
+        json.dump(json_safe(summary), fh, indent=1, allow_nan=False)
+    with atomic_write(out / "summary.md", "w") as fh:
+        fh.write(text)
     return summary
 
 

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,8 +23,8 @@ import numpy as np
 from tqdm import tqdm
 
 from benchmarks.grasp.config import BenchmarkConfig, Condition
-from benchmarks.grasp.files import CompletionFiles, FileSource
-from benchmarks.grasp.sources import make_source, plan_context
+from benchmarks.grasp.plan import RunPlan
+from benchmarks.grasp.sources import plan_context
 from sim.assets import AssetError, load_catalog
 from sim.physics.scene import OccluderPlacement
 from sim.planning import make_planner
@@ -31,7 +32,7 @@ from sim.planning.base import plan_options
 from sim.planning.context import grasp_contacts
 from sim.sensors.render import one_rasteriser_thread_per_worker
 from sim.tasks.feasibility import grasp_feasibility
-from sim.tasks.trials import TrialWorld
+from sim.tasks.task import grasp_task
 from tooling.pool import local_map_unordered, ray_map_shards, shards_of
 from tooling.provenance import SIMULATOR
 from tooling.runfolder import Journal, RunFolder
@@ -60,22 +61,12 @@ class TrialTrace:
 
 
 class TrialRunner:
-    """Runs trials of one configuration in one process: scenes, planners and models are built once."""
+    """Runs trials of one run in one process: scenes, planners and models are built once, from its
+    :class:`~benchmarks.grasp.plan.RunPlan` (a config is resolved into one, :meth:`RunPlan.of`)."""
 
-    def __init__(self, config: BenchmarkConfig):
-        self.config = config
-        sources = dict.fromkeys(c.source for c in config.conditions)
-        if set(sources) - {"partial", "oracle"} and not config.plugin and config.completions is None:
-            import torch
-
-            # CPU reductions may round differently with another thread count: one thread in every process
-            # (pool worker, single process, replay), so results never depend on --workers
-            torch.set_num_threads(1)
-        self.sources = {s: _make_source(s, config) for s in sources}
-        pregrasp = config.trial.execution.pregrasp_distance  # the planner sweeps what the executor travels
-        self.planners = {p: make_planner(p, gripper=config.trial.gripper, pregrasp_distance=pregrasp)
-                         for p in dict.fromkeys(c.planner for c in config.conditions)}
-        self._world = None
+    def __init__(self, plan: RunPlan | BenchmarkConfig):
+        self.plan = plan = plan if isinstance(plan, RunPlan) else RunPlan.of(plan)
+        self.config = config = plan.config
         # conditions of one cloud source run in order in one task (the cloud is made once); the tasks of a
         # trial run side by side, each on its own fork of the scene, the slowest (a completion) first
         groups: dict[str, list[Condition]] = {}
@@ -85,11 +76,24 @@ class TrialRunner:
         self.threads = min(config.resolved_threads(), len(self.groups))
         self._pool = None
         self._forks: list = []
+        self._world = None
+        self.task = grasp_task(config.trial)
+        """The task whose episodes are the trials (:mod:`sim.tasks.task`), as the Gymnasium environment's."""
+        if config.model is not None and not config.plugin and config.completions is None:  # an hgac checkpoint
+            import torch
+
+            # CPU reductions may round differently with another thread count: one thread in every process
+            # (pool worker, single process, replay), so results never depend on --workers
+            torch.set_num_threads(1)
+        self.sources = {s: plan.cloud_source(s) for s in groups}
+        pregrasp = config.trial.execution.pregrasp_distance  # the planner sweeps what the executor travels
+        self.planners = {p: make_planner(p, gripper=config.trial.gripper, pregrasp_distance=pregrasp)
+                         for p in dict.fromkeys(c.planner for c in config.conditions)}
 
     def world(self, key: str):
         if self._world is None or self._world.key != key:
             self._close_world()
-            self._world = TrialWorld(key, self.config.trial)
+            self._world = self.task.build_world(key)
             if self.threads > 1:
                 self._forks = [self._world.scene.fork() for _ in self.groups]
         return self._world
@@ -99,6 +103,12 @@ class TrialRunner:
             self._world.close()
             self._world = None
             self._forks = []
+
+    def __enter__(self) -> TrialRunner:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def close(self) -> None:
         if self._pool is not None:  # no grasp may still step on a fork when the world goes
@@ -113,7 +123,7 @@ class TrialRunner:
         try:
             world = self.world(key)
             t0 = time.perf_counter()  # the trial's wall clock leaves out building the object's scene (once per object)
-            setup = world.setup(index)
+            setup = self.task.initialize_episode(world, index)
         except AssetError:  # a damaged asset cache is the run's failure, not the trial's: no trial can use it
             raise
         except Exception as exc:  # a trial that cannot be set up is recorded, the run goes on
@@ -185,8 +195,8 @@ class TrialRunner:
             if "context" in plan_options(planner):
                 context = plan_context(setup, src, cond.source, self.config.trial.seed)
             log = _MotionLog(scene) if record_motion else None
-            result = world.attempt(setup, cond.label, src.cloud, planner,
-                                   callback=log, viewpoint=src.viewpoint, scene=scene, context=context)
+            result = self.task.attempt(world, setup, cond.label, src.cloud, planner,
+                                       callback=log, viewpoint=src.viewpoint, scene=scene, context=context)
             if log is not None:
                 motion = log.arrays()
             contacts = None
@@ -252,36 +262,43 @@ class TrialJournal(Journal):
 
 def run_folder(out: Path) -> RunFolder:
     """The benchmark's output folder: ``with run_folder(out) as folder`` holds ``OUT/.lock`` (two runs cannot write
-    one folder); :func:`settle_identity` then refuses or resumes."""
+    one folder); :func:`open_run` also settles it."""
     return RunFolder(out, busy=f"another benchmark run is writing to {out}")
 
 
-def settle_identity(folder: RunFolder, config: BenchmarkConfig) -> dict:
-    """``OUT/run.json`` names what the results depend on (``config.identity()``, computed here once per run and
-    kept as ``folder.identity``); another config cannot resume into the folder. Returns the identity.
+@contextmanager
+def open_run(plan: RunPlan) -> Iterator[RunFolder]:
+    """``with open_run(plan) as folder``: the run's :func:`run_folder`, locked (a run refused by the lock writes
+    nothing) and settled: ``OUT/run.json`` names what the results depend on (``plan.identity()``, computed here once
+    per run and kept as ``folder.identity``, which the recording and the summary read); another config cannot
+    resume into the folder.
 
-    It also records the environment that started the run (``environment``: library versions, CPU capability);
-    resuming elsewhere is allowed with a warning, since trials of two machines agree only where
+    ``run.json`` also records the environment that started the run (``environment``: library versions, CPU
+    capability); resuming elsewhere is allowed with a warning, since trials of two machines agree only where
     docs/portability.md says they are bitwise equal, but never under another simulator version, whose
     releases change outcomes.
     """
-    folder.settle(
-        "run.json", config.identity, what=f"the run in {config.out}",
-        fix="it names the run this folder holds: restore it, or use another --out", same_environment=(SIMULATOR,),
-        refused=lambda _old, differ: ValueError(
-            f"{config.out} holds results of another configuration (differs in: {', '.join(differ)}); use the same "
-            "settings to resume, or another --out"))
-    return folder.identity
+    out = plan.config.out
+
+    def refused(_old: dict, differ: list[str]) -> ValueError:
+        return ValueError(f"{out} holds results of another configuration (differs in: {', '.join(differ)}); use the "
+                          "same settings to resume, or another --out")
+
+    with run_folder(out) as folder:
+        folder.settle("run.json", plan.identity, what=f"the run in {out}", refused=refused,
+                      fix="it names the run this folder holds: restore it, or use another --out",
+                      same_environment=(SIMULATOR,))
+        yield folder
 
 
 # ---------------------------------------------------------------------------------------------- pool
 _RUNNER: TrialRunner | None = None
 
 
-def _init_worker(config: BenchmarkConfig) -> None:
+def _init_worker(plan: RunPlan) -> None:
     global _RUNNER
     one_rasteriser_thread_per_worker()
-    _RUNNER = TrialRunner(config)
+    _RUNNER = TrialRunner(plan)
 
 
 def _run_one(args: tuple[str, int, bool]) -> tuple[dict, TrialTrace | None]:
@@ -290,18 +307,18 @@ def _run_one(args: tuple[str, int, bool]) -> tuple[dict, TrialTrace | None]:
     return _RUNNER.run(key, index, record_motion)
 
 
-def _run_shard(context: tuple[BenchmarkConfig, bool], shard: list[tuple[str, int]]
+def _run_shard(context: tuple[RunPlan, bool], shard: list[tuple[str, int]]
                ) -> list[tuple[dict, TrialTrace | None]]:
     """Ray task: the records (and traces) of one shard of trials of one object. The runner (scenes,
     planners, model) is kept between tasks that the same worker process runs for the same config."""
     global _RUNNER
-    config, record_motion = context
-    if _RUNNER is None or _RUNNER.config != config:
+    plan, record_motion = context
+    if _RUNNER is None or _RUNNER.config != plan.config:
         if _RUNNER is not None:
             _RUNNER.close()
 
         one_rasteriser_thread_per_worker()
-        _RUNNER = TrialRunner(config)
+        _RUNNER = TrialRunner(plan)
     return [_RUNNER.run(key, index, record_motion) for key, index in shard]
 
 
@@ -311,30 +328,31 @@ def is_finished(record: dict) -> bool:
                                                 for c in record.get("conditions", {}).values())
 
 
-def run_trials(config: BenchmarkConfig, on_trial: Callable[[dict, TrialTrace | None], None] | None = None,
+def run_trials(config: BenchmarkConfig | RunPlan,
+               on_trial: Callable[[dict, TrialTrace | None], None] | None = None,
                record_motion: bool = False) -> list[dict]:
-    """Run every trial of ``config`` not yet finished in its journal; returns all records, sorted by (object, trial).
+    """Run every trial of ``config`` (or of a resolved plan) not yet finished in its journal; returns all records,
+    sorted by (object, trial).
 
     With ``workers > 1`` trials run in a process pool one per task, and each is journaled as soon as it
     finishes; a worker that dies stops the run with an error (the journal keeps what finished). With the
     Ray backend, (object, trial-range) shards run as Ray tasks; a task whose worker dies is rerun, and a
     shard's records are journaled when the shard comes back (:mod:`tooling.pool`).
     """
-    with run_folder(config.out) as folder:
-        settle_identity(folder, config)
-        return run_trials_in(folder, config, on_trial, record_motion)
+    plan = config if isinstance(config, RunPlan) else RunPlan.of(config)
+    with open_run(plan) as folder:
+        return run_trials_in(folder, plan, on_trial, record_motion)
 
 
-def run_trials_in(folder: RunFolder, config: BenchmarkConfig,
+def run_trials_in(folder: RunFolder, plan: RunPlan,
                   on_trial: Callable[[dict, TrialTrace | None], None] | None = None,
                   record_motion: bool = False) -> list[dict]:
-    """:func:`run_trials` in ``folder`` (:func:`run_folder` of ``config.out``), entered and settled
-    (:func:`settle_identity`) by the caller."""
+    """:func:`run_trials` in ``folder`` (:func:`open_run`: locked and settled by the caller)."""
     if folder.identity is None:
         raise RuntimeError(f"{folder.path}: settle the run's identity before running trials")
+    config, wanted = plan.config, list(plan.trials)
     journal = TrialJournal(folder.path / "trials.jsonl")
     done = {k: r for k, r in journal.load().items() if is_finished(r)}
-    wanted = wanted_trials(config)
     todo = [t for t in wanted if t not in done]
     bar = tqdm(total=len(wanted), initial=len(wanted) - len(todo), desc="grasp trials", unit="trial",
                disable=not config.progress)
@@ -346,26 +364,24 @@ def run_trials_in(folder: RunFolder, config: BenchmarkConfig,
             on_trial(record, trace)
         bar.update()
 
+    on_ray = config.backend.name == "ray" and bool(todo)
     try:
-        if config.backend.name == "ray" and todo:
-            _validate_sources(config)
+        if not on_ray and (config.workers <= 1 or len(todo) <= 1):  # in this process
+            with TrialRunner(plan) as runner:
+                for k, i in todo:
+                    consume(*runner.run(k, i, record_motion))
+        elif on_ray:
+            _validate_sources(plan)
             shards = shards_of(todo, lambda t: t[0], config.backend.shard_size)
-            for _, results in ray_map_shards(_run_shard, (config, record_motion), shards, config.backend,
+            for _, results in ray_map_shards(_run_shard, (plan, record_motion), shards, config.backend,
                                              config.workers):
                 for record, trace in results:
                     consume(record, trace)
-        elif config.workers <= 1 or len(todo) <= 1:
-            runner = TrialRunner(config)
-            try:
-                for k, i in todo:
-                    consume(*runner.run(k, i, record_motion))
-            finally:
-                runner.close()
         elif todo:
-            _validate_sources(config)  # a bad checkpoint fails here, not as workers that keep dying
+            _validate_sources(plan)  # a bad checkpoint fails here, not as workers that keep dying
             jobs = [(k, i, record_motion) for k, i in todo]
             try:
-                for record, trace in local_map_unordered(_run_one, jobs, config.workers, _init_worker, (config,),
+                for record, trace in local_map_unordered(_run_one, jobs, config.workers, _init_worker, (plan,),
                                                          what="benchmark"):
                     consume(record, trace)
             except RuntimeError as exc:
@@ -375,18 +391,6 @@ def run_trials_in(folder: RunFolder, config: BenchmarkConfig,
     return [done[t] for t in wanted]
 
 
-def _make_source(name: str, config: BenchmarkConfig):
-    if config.completions is not None and name == config.model:
-        return FileSource(name, CompletionFiles(config.completions, config.trial, wanted_trials(config)))
-    return make_source(name, config.checkpoint, config.device, config.model_args, config.model_version,
-                       config.trial.seed, config.completions_per_trial if name == config.model else 1)
-
-
-def wanted_trials(config: BenchmarkConfig) -> list[tuple[str, int]]:
-    """Every (object, trial index) of the run, in order."""
-    return [(k, i) for k in config.objects for i in range(config.trials_per_object)]
-
-
-def _validate_sources(config: BenchmarkConfig) -> None:
-    for s in dict.fromkeys(c.source for c in config.conditions):
-        _make_source(s, config)
+def _validate_sources(plan: RunPlan) -> None:
+    for s in dict.fromkeys(c.source for c in plan.config.conditions):
+        plan.cloud_source(s)

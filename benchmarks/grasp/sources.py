@@ -14,14 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from hgac.models.pretrained import pretrained_path
-from hgac.models.registry import PRETRAINED, parse_model_name, same_model, shipped_model
-from hgac.plugins import Plugin, check_completion, is_plugin_name, load_plugin, probe_observation
+from hgac.models.pretrained import model_checkpoint
+from hgac.models.registry import shipped_model
+from hgac.plugins import Plugin, check_completion, is_plugin_name, load_plugin
 from sim.completers.observation import observation_from_trial
 from sim.planning.context import PlanContext
 from sim.sensors.observe import resample_to
 from sim.tasks.trials import TrialSetup
-from tooling.files import sha256_file
 
 BASELINE_SOURCES = ("partial", "oracle")
 
@@ -158,68 +157,6 @@ class PluginSource:
         return SourceCloud(cloud, None, seconds, metrics, alternatives=tuple(clouds[1:]))
 
 
-def check_plugin(model: str, args: dict[str, str], version: str | None = None) -> Plugin:
-    """Load ``--model``'s plugin, build its completer and try it on :func:`hgac.plugins.probe_observation`, before
-    any trial: a module that does not import, a factory that raises or a completer whose output is not finite
-    (M, 3) points is one ``ValueError``."""
-    plugin = load_plugin(model, version)
-    completer = plugin.make(args)
-    try:
-        out = completer(probe_observation())
-    except Exception as exc:
-        raise ValueError(f"completer plugin {model} failed on a probe observation ({type(exc).__name__}: {exc})"
-                         ) from exc
-    check_completion(out, f"completer plugin {model} (on a probe observation)")
-    return plugin
-
-
-def resolve_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
-    """The checkpoint of ``--model`` (``--checkpoint`` wins over the shipped one), or a ValueError saying what to do."""
-    if checkpoint is not None:
-        from hgac.models.checkpoint import check_checkpoint_file
-
-        if not Path(checkpoint).exists():
-            raise ValueError(f"checkpoint {checkpoint} does not exist")
-        return check_checkpoint_file(checkpoint)  # a folder: a CheckpointError (a ValueError) naming its files
-    shipped = shipped_model(model)
-    if shipped is None:
-        names = ", ".join(parse_model_name(name).family for name in PRETRAINED)
-        raise ValueError(f"no checkpoint is shipped for --model {model!r} (shipped: {names});"
-                         " pass --checkpoint PATH (a checkpoint written by python -m hgac.train)")
-    return pretrained_path(shipped, verify=False)
-
-
-def check_checkpoint(model: str, checkpoint: str | Path | None) -> Path:
-    """Resolve ``--model``/``--checkpoint``, read the file and check that it holds that model.
-
-    ``--model`` names the conditions' columns, so a checkpoint of another model would mislabel every result.
-    A config and its CPU-sized variant count as the same model (``--model hgacnet`` takes an ``hgacnet-cpu``
-    checkpoint, as the shipped one is). ``CONFIG@TAG`` labels one of several checkpoints of a config
-    (``hgacnet@seed1``); only ``CONFIG`` is checked. Raises ``ValueError`` (``CheckpointError`` for an
-    unreadable file).
-    """
-    from hgac.models.checkpoint import read_checkpoint
-
-    path = resolve_checkpoint(model, checkpoint)
-    if checkpoint is None:  # a shipped model: its provenance records the file's hash
-        pretrained_path(shipped_model(model))
-    name = read_checkpoint(path).get("model_name")  # None: saved without a config name, nothing to check
-    label = parse_model_name(model)
-    if name is not None and not same_model(name, model):
-        raise ValueError(f"checkpoint {path} holds a {name!r} model, not {label.config!r}: pass --model "
-                         f"{parse_model_name(name).family}{'@' + label.tag if label.tag else ''} so the results are "
-                         "labelled with the model that made them")
-    return path
-
-
-def checkpoint_fingerprint(model: str, checkpoint: str | Path | None) -> str | None:
-    """SHA-256 of the checkpoint ``--model`` resolves to (None when it cannot be resolved)."""
-    try:
-        return sha256_file(resolve_checkpoint(model, checkpoint))
-    except ValueError:
-        return None
-
-
 def make_source(name: str, checkpoint: str | Path | None = None, device: str = "cpu",
                 model_args: tuple[tuple[str, str], ...] = (), model_version: str | None = None, seed: int = 0,
                 k: int = 1):
@@ -233,4 +170,4 @@ def make_source(name: str, checkpoint: str | Path | None = None, device: str = "
         return OracleSource()
     if is_plugin_name(name) and shipped_model(name) is None:
         return PluginSource(name, load_plugin(name, model_version), dict(model_args), seed, k)
-    return CompletionSource(name, resolve_checkpoint(name, checkpoint), device, k, seed)
+    return CompletionSource(name, model_checkpoint(name, checkpoint, verify=False), device, k, seed)

@@ -21,9 +21,9 @@ from typing import Any
 
 from tooling.files import sha256_file_cached
 
-from .registry import PRETRAINED, list_pretrained, shipped_model
+from .registry import PRETRAINED, list_pretrained, parse_model_name, same_model, shipped_model
 
-__all__ = ["pretrained_path", "pretrained_provenance", "weights_dir"]
+__all__ = ["check_model_checkpoint", "model_checkpoint", "pretrained_path", "pretrained_provenance", "weights_dir"]
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 _REPO_ROOT = _PACKAGE_DIR.parents[1]
@@ -80,4 +80,45 @@ def pretrained_path(name: str, folder: Path | None = None, verify: bool = True) 
             raise ValueError(f"the shipped weights {path} are damaged or were replaced: their SHA-256 {have} is not "
                              f"the {want} of {path.with_suffix('.json').name}; restore them (git checkout, or "
                              "reinstall)")
+    return path
+
+
+def model_checkpoint(model: str, checkpoint: str | Path | None = None, verify: bool = True) -> Path:
+    """The checkpoint file a model name stands for: ``checkpoint`` when given (a file: a folder or a missing path
+    is a ``ValueError`` saying which), else the shipped weights of ``model`` or its alias (``hgacnet`` ->
+    ``hgacnet-cpu``), checked against their recorded SHA-256 with ``verify``. A name with no shipped weights is a
+    ``ValueError`` naming the shipped ones and what to pass instead (the grasp benchmark's ``--model`` and
+    ``--checkpoint``)."""
+    if checkpoint is not None:
+        from .checkpoint import check_checkpoint_file
+
+        if not Path(checkpoint).exists():
+            raise ValueError(f"checkpoint {checkpoint} does not exist")
+        return check_checkpoint_file(checkpoint)  # a folder: a CheckpointError (a ValueError) naming its files
+    shipped = shipped_model(model)
+    if shipped is None:
+        names = ", ".join(parse_model_name(name).family for name in PRETRAINED)
+        raise ValueError(f"no checkpoint is shipped for --model {model!r} (shipped: {names});"
+                         " pass --checkpoint PATH (a checkpoint written by python -m hgac.train)")
+    return pretrained_path(shipped, verify=verify)
+
+
+def check_model_checkpoint(model: str, checkpoint: str | Path | None = None) -> Path:
+    """:func:`model_checkpoint` (the shipped weights checked against their recorded hash), read and checked to hold
+    the model ``model`` names; returns its path.
+
+    A name labels results (the grasp benchmark's ``--model`` names its columns), so a checkpoint of another model
+    would mislabel every one. A config and its CPU-sized variant count as the same model (``hgacnet`` takes an
+    ``hgacnet-cpu`` checkpoint, as the shipped one is). ``CONFIG@TAG`` labels one of several checkpoints of a config
+    (``hgacnet@seed1``); only ``CONFIG`` is checked. Raises ``ValueError`` (``CheckpointError`` for an unreadable
+    file)."""
+    from .checkpoint import read_checkpoint
+
+    path = model_checkpoint(model, checkpoint)
+    name = read_checkpoint(path).get("model_name")  # None: saved without a config name, nothing to check
+    label = parse_model_name(model)
+    if name is not None and not same_model(name, model):
+        raise ValueError(f"checkpoint {path} holds a {name!r} model, not {label.config!r}: pass --model "
+                         f"{parse_model_name(name).family}{'@' + label.tag if label.tag else ''} so the results are "
+                         "labelled with the model that made them")
     return path

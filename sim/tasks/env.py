@@ -28,6 +28,7 @@ from sim.assets import load_catalog, require_installed
 from sim.physics.scene import COLLISION_GROUP, SimulationError
 from sim.planning.grasp import Grasp
 from sim.tasks.protocols import protocol_settings
+from sim.tasks.task import CLOUD_LIMIT, DEPTH_LIMIT, Task, grasp_task
 from sim.tasks.trials import TrialConfig, TrialSetup, TrialWorld, with_occluders
 from tooling.files import json_safe
 
@@ -41,10 +42,6 @@ MIN_QUAT_NORM = 1e-3
 """Quaternions shorter than this have no direction worth normalising: the action is invalid."""
 MIN_WIDTH = 1e-4
 """Openings below this (metres) are raised to it: a :class:`Grasp` needs a positive width."""
-DEPTH_LIMIT = 10.0
-"""Upper bound of the depth space, metres (background reads the far plane, 5 m in the project's scenes)."""
-CLOUD_LIMIT = 10.0
-"""Bound of world coordinates of cloud points and of the camera position, metres (loose)."""
 MAX_SETUP_ATTEMPTS = 5
 """Trial indices drawn per reset before giving up on an object that has no acceptable view."""
 INVALID_ACTION = "invalid_action"
@@ -190,6 +187,8 @@ class YCBGraspEnv(gym.Env):
                                                                                     else list(objects)))
         require_installed(list(self.objects))
         self.config = config
+        self.task: Task = grasp_task(config)
+        """The task whose episodes this environment runs (:mod:`sim.tasks.task`), as the benchmark's."""
         self.render_mode = render_mode
 
         H, W, n = config.camera_height, config.camera_width, config.n_points
@@ -223,7 +222,7 @@ class YCBGraspEnv(gym.Env):
     def world(self, key: str) -> TrialWorld:
         """The (cached) :class:`TrialWorld` of one object, built on first use (a scene compile, ~0.1-1 s)."""
         if key not in self._worlds:
-            self._worlds[key] = TrialWorld(key, self.config)
+            self._worlds[key] = self.task.build_world(key)
         return self._worlds[key]
 
     @property
@@ -260,7 +259,7 @@ class YCBGraspEnv(gym.Env):
         for attempt in range(1 if pinned is not None else MAX_SETUP_ATTEMPTS):
             index = int(pinned) if pinned is not None else int(rng.integers(2**31 - 1))
             try:
-                setup = world.setup(index)
+                setup = self.task.initialize_episode(world, index)
                 break
             except SimulationError:
                 if pinned is not None or attempt == MAX_SETUP_ATTEMPTS - 1:
@@ -269,14 +268,7 @@ class YCBGraspEnv(gym.Env):
         world.scene.set_state(setup.state)
         obs = setup.view.observation
         self._setup, self._done = setup, False
-        self._obs = {
-            "rgb": obs.rgb.astype(np.uint8),
-            "depth": np.clip(obs.depth, 0.0, DEPTH_LIMIT).astype(np.float32),
-            "segmentation": obs.segmentation.astype(np.int32),
-            "partial_cloud": np.clip(setup.partial, -CLOUD_LIMIT, CLOUD_LIMIT).astype(np.float32),
-            "camera_intrinsics": obs.K_depth.astype(np.float32),
-            "camera_pose": obs.T_world_camera.astype(np.float32),
-        }
+        self._obs = self.task.get_observation(setup)
         info = {
             "object": key,
             "class_index": setup.class_index,
@@ -327,11 +319,11 @@ class YCBGraspEnv(gym.Env):
                         detail="non-finite action or a quaternion too short to normalise")
             reward = 0.0
         else:
-            outcome = world.execute(setup, grasp)  # the trial's verdict, as the benchmark judges it
+            outcome = self.task.judge(world, setup, grasp)  # the trial's verdict, as the benchmark judges it
             info.update(success=bool(outcome.success), failure_mode=outcome.failure_mode.value,
                         detail=outcome.detail, grasp=json_safe(grasp.to_dict()),
                         outcome=outcome.to_dict(wall_time=False))
-            reward = 1.0 if outcome.success else 0.0
+            reward = self.task.get_reward(outcome)
         self.last_step_seconds = time.perf_counter() - t0
         return self._observation(), reward, True, False, info
 

@@ -29,7 +29,7 @@ from sim.planning.grasp import Grasp
 from sim.sensors.config import ObservationConfig, build_world
 from sim.sensors.observe import complete_cloud, resample_to
 from sim.sensors.views import View, ViewDistribution, random_rotation, sample_view, upright_rotation, ycb_occluder_pool
-from sim.tasks.execution import ExecutionConfig, FailureMode, GraspOutcome, StepCallback, execute_grasp
+from sim.tasks.execution import ExecutionConfig, GraspOutcome, StepCallback, execute_grasp
 
 if TYPE_CHECKING:
     from sim.physics.scene import Scene
@@ -117,17 +117,16 @@ def condition_rng(config: TrialConfig, class_index: int, index: int, condition: 
 
 
 class TrialWorld:
-    """One object's scene (with the gripper) and renderer, reused for all of its trials: the grasp task, in
-    dm_control's terms, that the benchmark (``benchmarks.grasp.runner``) and the Gymnasium environment
-    (:mod:`sim.tasks.env`) both run.
+    """One object's scene (with the gripper) and renderer, reused for all of its trials: the physics that the
+    grasp task (:class:`sim.tasks.task.SingleObjectGrasp`, which the benchmark and the Gymnasium environment both
+    run) sets up, observes and judges.
 
-    * :meth:`setup` initialises an episode: trial ``index`` drops and settles the object, places the camera
-      (and maybe an occluder) and observes (:class:`TrialSetup`: the RGB-D observation, its clouds and crop);
-    * :meth:`execute` judges a grasp by the protocol (``config.execution``) from the trial's settled state,
-      whoever planned it; :meth:`attempt` plans on a cloud first.
+    * :meth:`setup`: trial ``index`` drops and settles the object, places the camera (and maybe an occluder) and
+      observes (:class:`TrialSetup`: the RGB-D observation, its clouds and crop);
+    * :meth:`plan`: a planner's grasps on a cloud, with the condition's own generator;
+    * :meth:`execute`: a grasp executed by the protocol (``config.execution``) from the trial's settled state.
 
-    The trial settings of the benchmark's protocols are :mod:`sim.tasks.protocols`; a new kind of scene (clutter)
-    is a new world with these three methods."""
+    The trial settings of the benchmark's protocols are :mod:`sim.tasks.protocols`."""
 
     def __init__(self, key: str, config: TrialConfig = TrialConfig()):
         self.key, self.config = key, config
@@ -169,30 +168,6 @@ class TrialWorld:
                           complete, rgb_crop, K_crop, self.scene.get_state(), time.perf_counter() - t0,
                           self.renderer.seconds - r0, upright, self.scene.settle_seconds - s0, occluder)
 
-    def attempt(self, setup: TrialSetup, condition: str, cloud: np.ndarray, planner,
-                callback: StepCallback | None = None, viewpoint: np.ndarray | None = None,
-                scene: Scene | None = None, context=None) -> ConditionResult:
-        """Plan on ``cloud`` (world frame) with ``planner`` and execute its best grasp from the trial's state.
-
-        ``viewpoint`` (the camera position) orients normals of a single-view cloud; leave it None
-        for a complete (ground-truth or completed) cloud. ``scene``: where the grasp runs, this
-        world's scene (default) or one of its forks (``world.scene.fork()``), for grasps of one trial run
-        side by side from threads; the outcome is the same. The model is shared: nothing may edit it (a
-        :meth:`setup` does) while a fork steps. ``context``: a :class:`sim.planning.context.PlanContext` for a
-        planner that takes one (see :meth:`plan`). The result carries the planner's rejection counts when it
-        counts them.
-        """
-        scene = self.scene if scene is None else scene
-        stats: dict = {}
-        grasps, plan_seconds = self.plan(setup, condition, cloud, planner, viewpoint, context=context, stats=stats)
-        rejections = stats if "stats" in plan_options(planner) else None
-        if not grasps:
-            scene.set_state(setup.state)
-            outcome = GraspOutcome(success=False, failure_mode=FailureMode.NO_GRASP, detail="the planner found none")
-            return ConditionResult(condition, planner.name, 0, None, outcome, plan_seconds, rejections)
-        outcome = self.execute(setup, grasps[0], callback, scene=scene)
-        return ConditionResult(condition, planner.name, len(grasps), grasps[0], outcome, plan_seconds, rejections)
-
     def plan(self, setup: TrialSetup, condition: str, cloud: np.ndarray, planner,
              viewpoint: np.ndarray | None = None, context=None, stats: dict | None = None
              ) -> tuple[list[Grasp], float]:
@@ -216,7 +191,8 @@ class TrialWorld:
     def execute(self, setup: TrialSetup, grasp: Grasp, callback: StepCallback | None = None,
                 execution: ExecutionConfig | None = None, scene: Scene | None = None) -> GraspOutcome:
         """Execute ``grasp`` from the trial's saved state (``execution``: default the trial config's) on
-        ``scene`` (default this world's; or a fork of it, see :meth:`attempt`)."""
+        ``scene`` (default this world's; or a fork of it, ``world.scene.fork()``, for grasps of one trial run side
+        by side from threads: the outcome is the same)."""
         scene = self.scene if scene is None else scene
         scene.set_state(setup.state)
         return execute_grasp(scene, grasp, execution or self.config.execution, callback)
