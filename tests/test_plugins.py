@@ -110,6 +110,26 @@ def test_plugins_load_by_module_and_attribute_and_say_what_is_wrong(plugin_folde
         load_plugin("my_method:buggy_factory").make({"k": "2"})
 
 
+def test_a_plugin_travels_to_a_worker_as_its_spec_and_a_probe_refuses_a_bad_one(plugin_folder):
+    """A pool's worker gets the run's plugin pickled: it arrives loaded again from its spec, with the same target and
+    version (``--model-version`` included); :func:`hgac.plugins.probe_plugin` refuses a completer that cannot
+    complete the probe observation, naming the plugin."""
+    import pickle
+
+    from hgac.plugins import probe_plugin
+
+    for version in (None, "2.0"):
+        plugin = load_plugin("my_method:make", version)
+        again = pickle.loads(pickle.dumps(plugin))
+        assert (again.spec, again.target, again.version, again.factory) == (plugin.spec, plugin.target,
+                                                                             plugin.version, plugin.factory)
+    assert probe_plugin(plugin, {"lift": "0.5"}) is plugin
+    with pytest.raises(ValueError, match="does not take --model-arg size"):
+        probe_plugin(plugin, {"size": "3"})
+    with pytest.raises(ValueError, match=r"plugin my_method:nan_completer \(on a probe observation\) returned 10 "):
+        probe_plugin(load_plugin("my_method:nan_completer"), {})
+
+
 def test_a_plugin_without_a_version_is_identified_by_its_source(plugin_folder):
     import sys
 
@@ -224,12 +244,17 @@ def test_hgac_evaluate_scores_a_plugin_on_a_dataset_split(plugin_folder, small_d
         EvaluateConfig(data=small_dataset, model="partial", model_arg=("lift=0.0",))
 
 
-def test_export_then_completions_gives_the_outcomes_of_the_same_completer_in_process(plugin_folder, ycb):
+def test_export_then_completions_gives_the_outcomes_of_the_same_completer_in_process(plugin_folder, ycb,
+                                                                                     monkeypatch):
     """The file workflow: export the observations, complete them with the plugin's function as another environment
     would (reading only observations/), grasp on the files: the same outcomes and completion metrics, trial for
-    trial, as the plugin run in-process. Missing, extra and malformed files are refused before any trial."""
+    trial, as the plugin run in-process. Missing, extra and malformed files are refused before any trial. Each run
+    resolves its model once (benchmarks.grasp.plan): the plugin loaded once, the completion files read and hashed
+    once."""
     from my_method import make
 
+    import benchmarks.grasp.files
+    import benchmarks.grasp.plan
     from benchmarks.grasp.__main__ import ExportCommand, GraspCommand, main, run
     from benchmarks.grasp.files import export_observations, load_observation
 
@@ -246,13 +271,29 @@ def test_export_then_completions_gives_the_outcomes_of_the_same_completer_in_pro
     for f in files:
         np.save(obs_dir / "completions" / f"{f.stem}.npy", complete(load_observation(f)))
 
+    calls: dict[str, int] = {}
+
+    def counted(module, name):
+        real = getattr(module, name)
+
+        def wrapper(*args, **kwargs):
+            calls[name] = calls.get(name, 0) + 1
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(module, name, wrapper)
+
+    counted(benchmarks.grasp.plan, "load_plugin")
+    counted(benchmarks.grasp.plan, "CompletionFiles")
+    counted(benchmarks.grasp.files, "completions_fingerprint")
     in_process = _config(plugin_folder / "in-process", model_arg=("lift=0.01",))
     run(in_process)
+    assert calls == {"load_plugin": 1}
     # the same column name as the in-process run: each condition's planner draws from a generator seeded by its name
     from_files = GraspCommand(model="my_method:make", completions=obs_dir, objects=("005_tomato_soup_can",), trials=2,
                               out=plugin_folder / "from-files", planner=("one-sided",), record=False,
                               progress=False).benchmark_config()
     run(from_files)
+    assert calls == {"load_plugin": 1, "CompletionFiles": 1, "completions_fingerprint": 1}
     a, b = (json.loads((plugin_folder / name / "trials.json").read_text())["trials"]
             for name in ("in-process", "from-files"))
     for ta, tb in zip(a, b, strict=True):

@@ -28,7 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from contextlib import nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -199,16 +199,17 @@ def run(config: BenchmarkConfig) -> dict:
     # the lock first: a run refused by it writes nothing (no run.json, no recording part) in the folder; then the
     # identity (it hashes every asset and the checkpoint), computed once and read by the recording and the summary,
     # refuses another configuration before a recording is started
-    with open_run(plan) as folder, open_recorder(config, folder.identity) as recorder:
-        def on_trial(record, trace):
-            if recorder is not None:
-                recorder.log_trial(record, trace, order[(record["object"], record["trial"])])
+    with open_run(plan) as folder:
+        with open_recorder(config, folder.identity) as recorder:
+            def on_trial(record, trace):
+                if recorder is not None:
+                    recorder.log_trial(record, trace, order[(record["object"], record["trial"])])
 
-        records = run_trials_in(folder, plan, on_trial=on_trial, record_motion=recorder is not None)
-    return write_summary(config, records, folder.identity)
+            records = run_trials_in(folder, plan, on_trial=on_trial, record_motion=recorder is not None)
+        return write_summary(config, records, folder.identity)  # still the folder's one writer
 
 
-def open_recorder(config: BenchmarkConfig, identity: dict):
+def open_recorder(config: BenchmarkConfig, identity: dict) -> AbstractContextManager:
     """The run's :class:`~benchmarks.grasp.recording.TrialRecorder` (closed by ``with``; quietly when the run
     fails, so its own error is the one reported), or a ``with`` of None without ``--rerun``."""
     if config.rerun is None:

@@ -5,10 +5,10 @@
 ``--backend ray --address``, then the completion model (``--completions`` files that are missing, extra or
 malformed; a completer plugin that does not import, whose factory raises or whose output is no cloud; ``--device
 cuda`` without CUDA, a checkpoint that is missing or holds another model), then a read-only ``--rerun`` folder.
-What it resolved on the way is the plan: the trials, the assets they are made of, and the completion model as the
-trials use it (the checkpoint's path, the loaded plugin or the completion files read), so that nothing below asks
-the config again: the identity (:meth:`RunPlan.identity`), the cloud sources (:meth:`RunPlan.cloud_source`) and
-the runner (:mod:`benchmarks.grasp.runner`) take them from the plan.
+What it resolved on the way is the plan: the trials, the assets they are made of, the task they are episodes of,
+and the completion model as the trials use it (the checkpoint's path, the loaded plugin or the completion files
+read), so that nothing below asks the config again: the identity (:meth:`RunPlan.identity`), the cloud sources
+(:meth:`RunPlan.cloud_source`) and the runner (:mod:`benchmarks.grasp.runner`) take them from the plan.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from benchmarks.grasp.sources import CompletionSource, OracleSource, PartialSour
 from hgac.models.pretrained import check_model_checkpoint, model_checkpoint
 from hgac.plugins import Plugin, load_plugin, probe_plugin
 from sim.assets import asset_fingerprint, require_installed, verify_installed
+from sim.tasks.task import Task, grasp_task
 from sim.tasks.trials import trial_occluders
 from tooling.files import check_writable, config_to_dict, sha256_file
 from tooling.pool import preflight as check_backend
@@ -45,6 +46,8 @@ class RunPlan:
     """Every (object, trial index), in order."""
     assets: tuple[str, ...]
     """The objects and the occluders of their scenes, sorted: what the trials are made of."""
+    task: Task
+    """The task whose episodes the trials are (:func:`sim.tasks.task.grasp_task` of the trial settings)."""
     checkpoint: Path | None = None
     """The hgac model's checkpoint (``--checkpoint`` or the shipped one); None without one (a plugin, files)."""
     plugin: Plugin | None = None
@@ -64,7 +67,7 @@ class RunPlan:
             plugin = load_plugin(config.model, config.model_version)
         elif config.model is not None:
             checkpoint = model_checkpoint(config.model, config.checkpoint, verify=False)
-        return cls(config, trials, scene_assets(config), checkpoint, plugin, files)
+        return cls(config, trials, scene_assets(config), grasp_task(config.trial), checkpoint, plugin, files)
 
     def identity(self) -> dict:
         """What determines the results (JSON-ready), ``OUT/run.json``'s settings: the resume check compares it."""
@@ -120,6 +123,7 @@ def plan_run(config: BenchmarkConfig) -> RunPlan:
     model = config.model if config.completions is None else None
     checkpoint = plugin = files = None
     assets = scene_assets(config)
+    task = grasp_task(config.trial)
     require_installed(assets)
     for key in assets:  # a truncated or edited cache file: one error naming it, before any trial (AssetError)
         verify_installed(key)
@@ -135,4 +139,4 @@ def plan_run(config: BenchmarkConfig) -> RunPlan:
         checkpoint = check_model_checkpoint(model, config.checkpoint)
     if config.rerun is not None:  # a read-only --rerun folder is bad input, found before any trial runs
         check_writable(config.rerun.parent)
-    return RunPlan(config, trials, assets, checkpoint, plugin, files)
+    return RunPlan(config, trials, assets, task, checkpoint, plugin, files)

@@ -32,7 +32,6 @@ from sim.planning.base import plan_options
 from sim.planning.context import grasp_contacts
 from sim.sensors.render import one_rasteriser_thread_per_worker
 from sim.tasks.feasibility import grasp_feasibility
-from sim.tasks.task import grasp_task
 from tooling.pool import local_map_unordered, ray_map_shards, shards_of
 from tooling.provenance import SIMULATOR
 from tooling.runfolder import Journal, RunFolder
@@ -69,23 +68,22 @@ class TrialRunner:
         self.config = config = plan.config
         # conditions of one cloud source run in order in one task (the cloud is made once); the tasks of a
         # trial run side by side, each on its own fork of the scene, the slowest (a completion) first
-        groups: dict[str, list[Condition]] = {}
-        for cond in config.conditions:
-            groups.setdefault(cond.source, []).append(cond)
-        self.groups = sorted(groups.values(), key=lambda g: g[0].source in ("partial", "oracle"))
+        sources = dict.fromkeys(c.source for c in config.conditions)
+        groups: list[list[Condition]] = [[c for c in config.conditions if c.source == s] for s in sources]
+        self.groups = sorted(groups, key=lambda g: g[0].source in ("partial", "oracle"))
         self.threads = min(config.resolved_threads(), len(self.groups))
         self._pool = None
         self._forks: list = []
         self._world = None
-        self.task = grasp_task(config.trial)
-        """The task whose episodes are the trials (:mod:`sim.tasks.task`), as the Gymnasium environment's."""
         if config.model is not None and not config.plugin and config.completions is None:  # an hgac checkpoint
             import torch
 
             # CPU reductions may round differently with another thread count: one thread in every process
             # (pool worker, single process, replay), so results never depend on --workers
             torch.set_num_threads(1)
-        self.sources = {s: plan.cloud_source(s) for s in groups}
+        self.sources = {s: plan.cloud_source(s) for s in sources}
+        self.task = plan.task
+        """The task whose episodes are the trials (:mod:`sim.tasks.task`), as the Gymnasium environment's."""
         pregrasp = config.trial.execution.pregrasp_distance  # the planner sweeps what the executor travels
         self.planners = {p: make_planner(p, gripper=config.trial.gripper, pregrasp_distance=pregrasp)
                          for p in dict.fromkeys(c.planner for c in config.conditions)}
@@ -365,20 +363,22 @@ def run_trials_in(folder: RunFolder, plan: RunPlan,
         bar.update()
 
     on_ray = config.backend.name == "ray" and bool(todo)
+    in_process = not on_ray and (config.workers <= 1 or len(todo) <= 1)
     try:
-        if not on_ray and (config.workers <= 1 or len(todo) <= 1):  # in this process
-            with TrialRunner(plan) as runner:
+        # the runner is built here even when workers run the trials: a model that does not build fails in this
+        # process, not as workers that keep dying
+        with TrialRunner(plan) as runner:
+            if in_process:
                 for k, i in todo:
                     consume(*runner.run(k, i, record_motion))
-        elif on_ray:
-            _validate_sources(plan)
+        del runner  # with workers, its model is not kept in this process through the run
+        if on_ray:
             shards = shards_of(todo, lambda t: t[0], config.backend.shard_size)
             for _, results in ray_map_shards(_run_shard, (plan, record_motion), shards, config.backend,
                                              config.workers):
                 for record, trace in results:
                     consume(record, trace)
-        elif todo:
-            _validate_sources(plan)  # a bad checkpoint fails here, not as workers that keep dying
+        elif not in_process:
             jobs = [(k, i, record_motion) for k, i in todo]
             try:
                 for record, trace in local_map_unordered(_run_one, jobs, config.workers, _init_worker, (plan,),
@@ -389,8 +389,3 @@ def run_trials_in(folder: RunFolder, plan: RunPlan,
     finally:  # an error line starts on a line of its own, not after the bar
         bar.close()
     return [done[t] for t in wanted]
-
-
-def _validate_sources(plan: RunPlan) -> None:
-    for s in dict.fromkeys(c.source for c in plan.config.conditions):
-        plan.cloud_source(s)
