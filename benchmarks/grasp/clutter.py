@@ -26,8 +26,9 @@ import numpy as np
 from tqdm import tqdm
 
 from benchmarks.grasp.config import Condition
-from benchmarks.grasp.sources import checkpoint_fingerprint, make_source
+from benchmarks.grasp.sources import make_source
 from benchmarks.grasp.stats import N_BOOTSTRAP, bootstrap_indices
+from hgac.models.pretrained import model_checkpoint
 from hgac.models.registry import shipped_model
 from hgac.plugins import is_plugin_name, load_plugin
 from sim.assets import asset_fingerprint, require_installed
@@ -35,7 +36,7 @@ from sim.physics.scene import SimulationError
 from sim.planning import make_planner
 from sim.tasks.clutter import ClutterConfig, ClutterTask
 from tooling.cli import CLI_ERRORS, interrupt_exit_code, raise_on_sigterm, report_error
-from tooling.files import config_to_dict
+from tooling.files import config_to_dict, sha256_file
 from tooling.runfolder import RunFolder
 
 TIMING_KEYS = ("seconds", "wall_s")
@@ -74,7 +75,7 @@ class ClutterBenchmark:
         if model is not None and is_plugin_name(model) and shipped_model(model) is None:
             out["plugin"] = load_plugin(model, self.model_version).identity(dict(self.model_args))
         elif model is not None:
-            out["checkpoint_sha256"] = checkpoint_fingerprint(model, self.checkpoint)
+            out["checkpoint_sha256"] = sha256_file(model_checkpoint(model, self.checkpoint, verify=False))
         return out
 
 
