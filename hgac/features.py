@@ -153,7 +153,7 @@ def build_feature_cache(data: str | Path, encoder: nn.Module, cache_root: str | 
     # rounding
     with RunFolder(folder, busy=f"another hgac.features run is writing to {folder}: wait for it, or choose "
                    "another --out") as run:
-        run.settle(MANIFEST, identity, what=f"feature cache {folder}",
+        run.settle_identity(MANIFEST, identity, what=f"feature cache {folder}",
                    fix="delete the cache folder and rerun hgac.features", keys=identity, refused=refused,
                    record={"format": CACHE_FORMAT, "version": CACHE_VERSION,
                            "token_shapes": [list(t) for t in encoder.token_shapes],

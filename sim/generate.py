@@ -504,7 +504,7 @@ HEADER = "dataset.json"
 def settle_header(folder: RunFolder, config: GenerateConfig, tasks: Sequence[SampleTask]) -> dict | None:
     """Write ``dataset.json``, or check that an existing one was made with the same settings and assets and merge
     this run's objects into it (:func:`merge_header`, the hook of the :class:`~tooling.runfolder.RunFolder`)."""
-    return folder.settle(HEADER, lambda: _dataset_header(config, tasks), what=f"dataset {config.out}",
+    return folder.settle_identity(HEADER, lambda: _dataset_header(config, tasks), what=f"dataset {config.out}",
                          fix="it describes the samples of this folder: restore it, or use another --out",
                          merge=lambda old, new: merge_header(config.out, old, new))
 

@@ -69,28 +69,28 @@ def test_the_identity_is_computed_once_written_then_checked(tmp_path):
 
     with _folder(tmp_path) as folder:
         assert folder.identity is None
-        assert folder.settle("run.json", identity, record={"note": "kept"}, **SETTLE) is None
+        assert folder.settle_identity("run.json", identity, record={"note": "kept"}, **SETTLE) is None
         assert calls == [1] and folder.identity == IDENT
         with pytest.raises(RuntimeError, match="settled once"):
-            folder.settle("run.json", identity, **SETTLE)
+            folder.settle_identity("run.json", identity, **SETTLE)
         assert calls == [1]
     doc = json.loads((tmp_path / "run.json").read_text())
     assert doc == {**IDENT, "note": "kept", "environment": environment()}
     with _folder(tmp_path) as folder:  # a resume: the recorded document comes back, the file is not rewritten
         before = (tmp_path / "run.json").read_bytes()
-        assert folder.settle("run.json", dict(IDENT), record={"note": "other"}, **SETTLE)["note"] == "kept"
+        assert folder.settle_identity("run.json", dict(IDENT), record={"note": "other"}, **SETTLE)["note"] == "kept"
         assert (tmp_path / "run.json").read_bytes() == before
 
 
 def test_other_settings_are_refused_and_the_folder_is_left_alone(tmp_path):
     with _folder(tmp_path) as folder:
-        folder.settle("run.json", IDENT, **SETTLE)
+        folder.settle_identity("run.json", IDENT, **SETTLE)
     before = (tmp_path / "run.json").read_bytes()
     with _folder(tmp_path) as folder, pytest.raises(ValueError, match=r"differs in: seed"):
-        folder.settle("run.json", {**IDENT, "seed": 1}, **SETTLE)
+        folder.settle_identity("run.json", {**IDENT, "seed": 1}, **SETTLE)
     assert folder.identity is None  # a refused folder has no identity
     with _folder(tmp_path) as folder, pytest.raises(KeyError, match="mine"):
-        folder.settle("run.json", {**IDENT, "seed": 1}, refused=lambda old, differ: KeyError(f"mine {differ}"),
+        folder.settle_identity("run.json", {**IDENT, "seed": 1}, refused=lambda old, differ: KeyError(f"mine {differ}"),
                       **SETTLE)
     assert (tmp_path / "run.json").read_bytes() == before
 
@@ -99,16 +99,16 @@ def test_another_simulator_version_is_refused_another_environment_warned_about(t
     path = tmp_path / "run.json"
     path.write_text(json.dumps({**IDENT, "environment": {**environment(), SIMULATOR: "0.0.1", "numpy": "0.0.1"}}))
     with _folder(tmp_path) as folder, pytest.raises(ValueError, match=rf"{SIMULATOR} 0.0.1 \(here: "):
-        folder.settle("run.json", IDENT, same_environment=(SIMULATOR,), **SETTLE)
+        folder.settle_identity("run.json", IDENT, same_environment=(SIMULATOR,), **SETTLE)
     path.write_text(json.dumps({**IDENT, "environment": {**environment(), "numpy": "0.0.1"}}))
     with _folder(tmp_path) as folder, pytest.warns(EnvironmentMismatchWarning, match="numpy"):
-        assert folder.settle("run.json", IDENT, same_environment=(SIMULATOR,), **SETTLE) is not None
+        assert folder.settle_identity("run.json", IDENT, same_environment=(SIMULATOR,), **SETTLE) is not None
 
 
 def test_a_damaged_identity_file_is_named(tmp_path):
     (tmp_path / "run.json").write_text('{"seed": 0')
     with _folder(tmp_path) as folder, pytest.raises(ValueError, match=r"run.json is damaged.*restore it"):
-        folder.settle("run.json", IDENT, **SETTLE)
+        folder.settle_identity("run.json", IDENT, **SETTLE)
 
 
 def test_a_merge_hook_owns_the_document(tmp_path):
@@ -119,20 +119,21 @@ def test_a_merge_hook_owns_the_document(tmp_path):
         return None if items == old["items"] else {**new, "items": items}
 
     with _folder(tmp_path) as folder:  # first write: the document as given (no environment added)
-        assert folder.settle("dataset.json", {"kind": "a", "items": [1]}, merge=merge, **SETTLE) is None
+        assert folder.settle_identity("dataset.json", {"kind": "a", "items": [1]}, merge=merge, **SETTLE) is None
     assert json.loads((tmp_path / "dataset.json").read_text()) == {"kind": "a", "items": [1]}
     first = (tmp_path / "dataset.json").read_bytes()
     assert first == json.dumps({"kind": "a", "items": [1]}, indent=1, sort_keys=True).encode()
     with _folder(tmp_path) as folder:  # nothing new: the bytes stay
-        assert folder.settle("dataset.json", {"kind": "a", "items": [1]}, merge=merge, **SETTLE)["items"] == [1]
+        kept = folder.settle_identity("dataset.json", {"kind": "a", "items": [1]}, merge=merge, **SETTLE)
+        assert kept["items"] == [1]
     assert (tmp_path / "dataset.json").read_bytes() == first
     with _folder(tmp_path) as folder:
-        folder.settle("dataset.json", {"kind": "a", "items": [2]}, merge=merge, **SETTLE)
+        folder.settle_identity("dataset.json", {"kind": "a", "items": [2]}, merge=merge, **SETTLE)
         assert folder.identity == {"kind": "a", "items": [1, 2]}  # what the file now holds
     assert json.loads((tmp_path / "dataset.json").read_text())["items"] == [1, 2]
     grown = (tmp_path / "dataset.json").read_bytes()
     with _folder(tmp_path) as folder, pytest.raises(ValueError, match="another kind"):
-        folder.settle("dataset.json", {"kind": "b", "items": [3]}, merge=merge, **SETTLE)
+        folder.settle_identity("dataset.json", {"kind": "b", "items": [3]}, merge=merge, **SETTLE)
     assert (tmp_path / "dataset.json").read_bytes() == grown
 
 

@@ -5,7 +5,7 @@ A :class:`RunFolder` is used as ``with RunFolder(out, busy=...) as folder:`` and
 
 - **one writer**: ``OUT/.lock`` is held for the block (:func:`tooling.files.folder_lock`); a second run into the
   folder is refused with ``busy`` before it writes anything;
-- **refuse or resume**: :meth:`RunFolder.settle` computes the identity (what the results depend on) *once*, and
+- **refuse or resume**: :meth:`RunFolder.settle_identity` computes the identity (what the results depend on) *once*, and
   writes it to the folder's identity file or checks it against the one there
   (:func:`tooling.files.check_or_write_identity`: another setting or simulator version refused, another machine
   warned about), or hands the file to the job's own ``merge`` hook (``sim.generate``'s ``dataset.json``, which
@@ -113,8 +113,8 @@ class RunFolder:
     def __init__(self, path: str | Path, *, busy: str, lock: bool = True):
         self.path, self.busy, self.lock = Path(path), busy, lock
         self.identity: dict | None = None
-        """The identity :meth:`settle` computed (None before, and after a refusal): what the job's other outputs
-        record of it."""
+        """The identity :meth:`settle_identity` computed (None before, and after a refusal): what the job's other
+        outputs record of it."""
         self._stack: ExitStack | None = None
 
     def __enter__(self) -> RunFolder:
@@ -132,7 +132,7 @@ class RunFolder:
             stack.close()
 
     # ------------------------------------------------------------------ refuse or resume
-    def settle(self, name: str, identity: dict | Callable[[], dict], *, what: str, fix: str,
+    def settle_identity(self, name: str, identity: dict | Callable[[], dict], *, what: str, fix: str,
                keys: Iterable[str] | None = None, record: dict | None = None,
                refused: Callable[[dict, list[str]], Exception] | None = None, same_environment: Iterable[str] = (),
                merge: Callable[[dict, dict], dict | None] | None = None) -> dict | None:

@@ -92,7 +92,7 @@ def run_rounds(config: ClutterBenchmark, on_round: Callable[[dict], None] | None
     config.task.check()
     require_installed(sorted(config.task.objects))
     with RunFolder(config.out, busy=f"another benchmark run is writing to {config.out}") as folder:
-        folder.settle("run.json", config.identity, what=f"the run in {config.out}",
+        folder.settle_identity("run.json", config.identity, what=f"the run in {config.out}",
                       fix="it names the run this folder holds: restore it, or use another --out",
                       refused=lambda _old, differ: ValueError(
                           f"{config.out} holds results of another configuration (differs in: {', '.join(differ)}); "

@@ -283,7 +283,7 @@ def open_run(plan: RunPlan) -> Iterator[RunFolder]:
                           "same settings to resume, or another --out")
 
     with run_folder(out) as folder:
-        folder.settle("run.json", plan.identity, what=f"the run in {out}", refused=refused,
+        folder.settle_identity("run.json", plan.identity, what=f"the run in {out}", refused=refused,
                       fix="it names the run this folder holds: restore it, or use another --out",
                       same_environment=(SIMULATOR,))
         yield folder
