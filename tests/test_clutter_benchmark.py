@@ -16,10 +16,10 @@ pytestmark = pytest.mark.ycb
 POOL = ("005_tomato_soup_can", "009_gelatin_box", "025_mug", "061_foam_brick", "010_potted_meat_can")
 
 
-def _config(out, rounds=2, scene="packed") -> ClutterBenchmark:
+def _config(out, rounds=2, scene="packed", workers=1) -> ClutterBenchmark:
     task = ClutterConfig(scene=scene, n_objects=3, pool=POOL, camera_height=240, camera_width=320)
     return ClutterBenchmark(task=task, conditions=(Condition("partial", "antipodal"), Condition("oracle", "antipodal")),
-                            rounds=rounds, out=out, progress=False)
+                            rounds=rounds, out=out, progress=False, workers=workers)
 
 
 class _Killed(Exception):
@@ -33,7 +33,7 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(ycb_all, tmp_path):
 
     cut = _config(tmp_path / "cut")
 
-    def die(record):
+    def die(record, trace):
         raise _Killed  # after the first round is journalled: what a kill -9 leaves
 
     with pytest.raises(_Killed):
@@ -51,6 +51,12 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(ycb_all, tmp_path):
             assert c["gsr"] == pytest.approx(c["successes"] / c["attempts"])
             assert c["gsr_ci95"][0] <= c["gsr"] <= c["gsr_ci95"][1]
     assert "GSR" in (whole.out / "summary.md").read_text()
+
+    # two workers: each round in a process of the pool, journalled as it finishes; the same bytes
+    par = _config(tmp_path / "par", workers=2)
+    run_rounds(par)
+    assert (par.out / "rounds.json").read_bytes() == (whole.out / "rounds.json").read_bytes()
+    assert (par.out / "summary.md").read_bytes() != b""
 
 
 def test_other_settings_are_refused_in_the_folder(ycb_all, tmp_path):
@@ -87,8 +93,8 @@ def test_rates_are_ratios_of_sums_and_the_interval_brackets_them(tmp_path):
 def test_the_command_line_refuses_bad_clutter_input_with_one_line(ycb_all, tmp_path, capsys):
     from benchmarks.grasp.__main__ import main
 
-    assert main(["--scene", "pile", "--model", "partial", "--workers", "2", "--out", str(tmp_path)]) == 2
-    assert "--workers: not available with --scene pile" in capsys.readouterr().err
+    assert main(["--scene", "pile", "--model", "partial", "--trials", "2", "--out", str(tmp_path)]) == 2
+    assert "--trials: not available with --scene pile" in capsys.readouterr().err
     assert main(["--scene", "packed", "--model", "partial", "--scene-objects", "3", "--objects", "025_mug",
                  "061_foam_brick", "--out", str(tmp_path)]) == 2
     assert "holds 2 objects, fewer than the 3" in capsys.readouterr().err

@@ -133,22 +133,24 @@ class GraspCommand:
         """The clutter run (``--scene packed|pile``) this command stands for. ``KeyError`` for an unknown key; a
         ``ValueError`` for a flag of the single-object benchmark that clutter rounds do not have yet."""
         unsupported = [flag for flag, given in (
-            ("--workers", self.workers != 1), ("--trials", self.trials is not None),
+            ("--trials", self.trials is not None),
             ("--completions", self.completions is not None),
             ("--completions-per-trial", self.completions_per_trial != 1),
-            ("--rerun", self.rerun is not None), ("--threads", self.threads is not None),
+            ("--threads", self.threads is not None),
             ("--backend", self.backend != BackendConfig())) if given]
         if unsupported:
             raise ValueError(f"{', '.join(unsupported)}: not available with --scene {self.scene} (clutter rounds run "
-                             "in one process, one completion per object, no recording yet)")
+                             "in local processes, --workers, one completion per object)")
         pool = tuple(e.key for e in load_catalog().resolve(self.objects)) if self.objects else ()
         extra = {"gripper": gripper_from_file(self.gripper)} if self.gripper is not None else {}
         task = ClutterConfig(scene=self.scene, n_objects=self.scene_objects, pool=pool, seed=self.seed, **extra)
+        out = self.out or Path("runs/grasp") / f"{self.model}-{self.scene}"
         return ClutterBenchmark(task=task, conditions=conditions_for(self.model, self.planner), rounds=self.rounds,
-                                out=self.out or Path("runs/grasp") / f"{self.model}-{self.scene}",
+                                out=out,
                                 checkpoint=self.checkpoint, device=self.device,
                                 model_args=tuple(parse_model_args(self.model_arg).items()),
-                                model_version=self.model_version, progress=self.progress)
+                                model_version=self.model_version, progress=self.progress, workers=self.workers,
+                                rerun=(self.rerun or out / "recording.rrd") if self.record else None)
 
     def benchmark_config(self) -> BenchmarkConfig:
         """The run this command stands for: the protocol's objects, trials and trial settings, with the

@@ -33,9 +33,11 @@ from hgac.plugins import is_plugin_name, load_plugin
 from sim.assets import asset_fingerprint, require_installed
 from sim.physics.scene import SimulationError
 from sim.planning import make_planner
+from sim.sensors.render import one_rasteriser_thread_per_worker
 from sim.tasks.clutter import ClutterConfig, ClutterTask
 from tooling.cli import CLI_ERRORS, interrupt_exit_code, raise_on_sigterm, report_error
 from tooling.files import config_to_dict
+from tooling.pool import local_map_unordered
 from tooling.runfolder import RunFolder
 
 TIMING_KEYS = ("seconds", "wall_s")
@@ -55,10 +57,16 @@ class ClutterBenchmark:
     model_args: tuple[tuple[str, str], ...] = ()
     model_version: str | None = None
     progress: bool = True
+    workers: int = 1
+    """Processes running rounds side by side (never changes a result)."""
+    rerun: Path | None = None
+    """Where to write the Rerun recording of every round (None: no recording)."""
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise ValueError(f"--rounds must be >= 1, got {self.rounds}")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
 
     @property
     def model(self) -> str | None:
@@ -85,9 +93,122 @@ def _cloud_of(source) -> Callable:
     return cloud_of
 
 
-def run_rounds(config: ClutterBenchmark, on_round: Callable[[dict], None] | None = None) -> list[dict]:
-    """Run every round not yet in the journal; all round records, sorted by round. Refuses bad input (a pool too
-    small, an object too large) before any round."""
+class RoundRunner:
+    """Runs rounds of one clutter run in one process: the task (scene, renderer), the cloud sources and the
+    planners are built once. What a round gives never depends on the process it runs in (seeded by its index;
+    torch on one thread everywhere, as the single-object :class:`~benchmarks.grasp.runner.TrialRunner`)."""
+
+    def __init__(self, config: ClutterBenchmark):
+        self.config = config
+        sources = dict.fromkeys(c.source for c in config.conditions)
+        model = config.model
+        if model is not None and not (is_plugin_name(model) and shipped_model(model) is None):
+            import torch
+
+            torch.set_num_threads(1)  # CPU reductions may round differently with another thread count
+        self.sources = {s: make_source(s, config.checkpoint, config.device, config.model_args, config.model_version,
+                                       config.task.seed) for s in sources}
+        self.planners = {p: make_planner(p, gripper=config.task.gripper)
+                         for p in dict.fromkeys(c.planner for c in config.conditions)}
+        self.task = ClutterTask(config.task)
+
+    def close(self) -> None:
+        self.task.close()
+
+    def run(self, r: int, record_trace: bool = False) -> tuple[dict, dict | None]:
+        """Round ``r``: its record (JSON-ready) and, with ``record_trace``, what a recording of it needs (per
+        condition label, its steps' :class:`StepTrace`)."""
+        config, task = self.config, self.task
+        t0 = time.perf_counter()
+        start = task.initialize_episode(r)
+        record = {"round": r, "scene": config.task.scene, "objects": list(start.objects),
+                  "present": list(start.present), "object_draws": start.object_draws,
+                  "poses": start.poses.tolist(), "conditions": {}}
+        trace: dict | None = {} if record_trace else None
+        for cond in config.conditions:
+            steps: list[StepTrace] = []
+            callback = None
+            if trace is not None:
+                trace[cond.label] = steps
+                callback = _StepLog(task, steps)
+            try:
+                rec = task.run_round(cond.label, _cloud_of(self.sources[cond.source]), self.planners[cond.planner],
+                                     callback=callback)
+            except SimulationError as exc:
+                rec = {"condition": cond.label, "steps": [], "attempts": 0, "successes": 0,
+                       "lenient_successes": 0, "removed": 0, "objects": len(start.present),
+                       "end": "physics_unstable", "error": str(exc)}
+            record["conditions"][cond.label] = rec
+        record["wall_s"] = time.perf_counter() - t0
+        return record, trace
+
+
+@dataclass
+class StepTrace:
+    """What a recording shows of one step of a round (kept out of the results): the view at half resolution, the
+    objects' poses, every seen object's cloud of the condition's source and the grasp executed."""
+
+    step: int
+    rgb: np.ndarray
+    """(H/2, W/2, 3) uint8."""
+    depth: np.ndarray
+    """(h/2, w/2) float32 metres (0: no reading)."""
+    instances: np.ndarray
+    """(h/2, w/2) uint8: the instance labels of :class:`~sim.sensors.instances.InstanceRenderer`."""
+    K: np.ndarray
+    """(3, 3) intrinsics of the half-resolution depth image."""
+    T_world_camera: np.ndarray
+    poses: np.ndarray
+    """(N, 7) every object's position and quaternion wxyz (world), as the step starts."""
+    present: tuple[int, ...]
+    clouds: dict[int, np.ndarray]
+    """Per seen object index, its cloud (M, 3) world metres, float32."""
+    object_index: int
+    grasp: dict
+
+
+class _StepLog:
+    """``run_round``'s callback: the step's frame, poses, clouds and grasp into ``steps``."""
+
+    def __init__(self, task: ClutterTask, steps: list[StepTrace]):
+        self.task, self.steps = task, steps
+
+    def __call__(self, step, setups, clouds, object_index, grasp) -> None:
+        frame, scene = self.task.frame, self.task.scene
+        k = 2  # half resolution keeps the recording small; the clouds carry the detail
+        K = frame.K_depth.copy()
+        K[:2, :2] /= k
+        K[:2, 2] = K[:2, 2] / k + 0.5 * (1 - 1 / k)
+        self.steps.append(StepTrace(
+            step, np.ascontiguousarray(frame.rgb[::k, ::k]), np.ascontiguousarray(frame.depth[::k, ::k]),
+            np.clip(frame.instances[::k, ::k], 0, 255).astype(np.uint8), K, frame.T_world_camera.copy(),
+            scene.object_poses(), tuple(scene.present()),
+            {i: np.asarray(c, dtype=np.float32) for (i, _), (c, _) in zip(setups, clouds, strict=True)},
+            int(object_index), grasp.to_dict()))
+
+
+_RUNNER: RoundRunner | None = None
+
+
+def _init_worker(config: ClutterBenchmark) -> None:
+    global _RUNNER
+    one_rasteriser_thread_per_worker()
+    _RUNNER = RoundRunner(config)
+
+
+def _run_one(args: tuple[int, bool]) -> tuple[dict, dict | None]:
+    r, record_trace = args
+    assert _RUNNER is not None
+    return _RUNNER.run(r, record_trace)
+
+
+def run_rounds(config: ClutterBenchmark, on_round: Callable[[dict, dict | None], None] | None = None,
+               record_trace: bool = False) -> list[dict]:
+    """Run every round not yet in the journal (``config.workers`` processes of the project's pool,
+    :func:`tooling.pool.local_map_unordered`, each round journalled as it finishes); all round records, sorted by
+    round. Refuses bad input (a pool too small, an object too large) before any round. ``on_round(record,
+    trace)`` sees each finished round (``trace``: with ``record_trace``, per condition its :class:`StepTrace`
+    list)."""
     config.task.check()
     require_installed(sorted(config.task.objects))
     with RunFolder(config.out, busy=f"another benchmark run is writing to {config.out}") as folder:
@@ -99,34 +220,35 @@ def run_rounds(config: ClutterBenchmark, on_round: Callable[[dict], None] | None
         journal = folder.journal("rounds.jsonl", key=lambda r: int(r["round"]), kind="a round record")
         done = {k: r for k, r in journal.load().items()}
         todo = [r for r in range(config.rounds) if r not in done]
-        sources = {s: make_source(s, config.checkpoint, config.device, config.model_args, config.model_version,
-                                  config.task.seed) for s in dict.fromkeys(c.source for c in config.conditions)}
-        planners = {p: make_planner(p, gripper=config.task.gripper)
-                    for p in dict.fromkeys(c.planner for c in config.conditions)}
         bar = tqdm(total=config.rounds, initial=config.rounds - len(todo), desc="clutter rounds", unit="round",
                    disable=not config.progress)
+
+        def consume(record: dict, trace: dict | None) -> None:
+            journal.append(record)
+            done[record["round"]] = record
+            if on_round is not None:
+                on_round(record, trace)
+            bar.update()
+
         try:
-            with ClutterTask(config.task) as task:
-                for r in todo:
-                    t0 = time.perf_counter()
-                    start = task.initialize_episode(r)
-                    record = {"round": r, "scene": config.task.scene, "objects": list(start.objects),
-                              "present": list(start.present), "object_draws": start.object_draws,
-                              "poses": start.poses.tolist(), "conditions": {}}
-                    for cond in config.conditions:
-                        try:
-                            rec = task.run_round(cond.label, _cloud_of(sources[cond.source]), planners[cond.planner])
-                        except SimulationError as exc:
-                            rec = {"condition": cond.label, "steps": [], "attempts": 0, "successes": 0,
-                                   "lenient_successes": 0, "removed": 0, "objects": len(start.present),
-                                   "end": "physics_unstable", "error": str(exc)}
-                        record["conditions"][cond.label] = rec
-                    record["wall_s"] = time.perf_counter() - t0
-                    journal.append(record)
-                    done[r] = record
-                    if on_round is not None:
-                        on_round(record)
-                    bar.update()
+            if config.workers <= 1 or len(todo) <= 1:
+                runner = RoundRunner(config)
+                try:
+                    for r in todo:
+                        consume(*runner.run(r, record_trace))
+                finally:
+                    runner.close()
+            elif todo:
+                for s in dict.fromkeys(c.source for c in config.conditions):  # a bad checkpoint fails here, once
+                    make_source(s, config.checkpoint, config.device, config.model_args, config.model_version,
+                                config.task.seed)
+                try:
+                    for record, trace in local_map_unordered(_run_one, [(r, record_trace) for r in todo],
+                                                             config.workers, _init_worker, (config,),
+                                                             what="clutter benchmark"):
+                        consume(record, trace)
+                except RuntimeError as exc:
+                    raise RuntimeError(f"{exc} (finished rounds are in {journal.path})") from exc.__cause__
         finally:
             bar.close()
         records = [done[r] for r in sorted(done) if r < config.rounds]

@@ -43,7 +43,7 @@ from sim.physics.scene import SimulationError
 from sim.physics.settings import PhysicsConfig
 from sim.planning.base import plan_options
 from sim.planning.grasp import Grasp
-from sim.sensors.instances import SIDE_VIEW, InstanceRenderer, observe_clutter
+from sim.sensors.instances import SIDE_VIEW, ClutterObservation, InstanceRenderer, observe_clutter
 from sim.sensors.noise import DepthNoiseConfig
 from sim.sensors.observe import object_cloud, resample_to
 from sim.sensors.render import RenderConfig
@@ -153,6 +153,8 @@ class ClutterTask:
         self.scene: ClutterScene | None = None
         self.renderer: InstanceRenderer | None = None
         self.start: RoundStart | None = None
+        self.frame: ClutterObservation | None = None
+        """The last frame :meth:`get_observation` observed (RGB-D and instance masks)."""
 
     def close(self) -> None:
         if self.renderer is not None:
@@ -210,6 +212,7 @@ class ClutterTask:
         rng = np.random.default_rng([c.seed, start.round, step, 7])
         noise = c.noise if c.depth_noise == "realsense" else None
         frame = observe_clutter(scene, self.renderer, SIDE_VIEW, noise, rng)
+        self.frame = frame  # the step's whole frame, for recordings
         state = scene.get_state()
         out = []
         for i in scene.present():
