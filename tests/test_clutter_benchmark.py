@@ -99,3 +99,46 @@ def test_the_command_line_refuses_bad_clutter_input_with_one_line(ycb_all, tmp_p
                  "061_foam_brick", "--out", str(tmp_path)]) == 2
     assert "holds 2 objects, fewer than the 3" in capsys.readouterr().err
     assert not (tmp_path / "run.json").exists()  # refused before any round
+
+
+def test_every_round_is_recorded_and_a_round_replays_to_its_record(ycb_all, tmp_path, capsys):
+    from rerun.chunk import RrdReader
+
+    from benchmarks.grasp.__main__ import main
+    from benchmarks.grasp.recording import read_entity
+
+    out = tmp_path / "run"
+    args = ["--scene", "packed", "--scene-objects", "3", "--objects", *POOL, "--model", "partial", "--planner",
+            "antipodal", "--rounds", "1", "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    (record,) = json.loads((out / "rounds.json").read_text())
+    lines = [r["TextLog:text"][0].split(" | ") for r in read_entity([out / "recording.rrd"], "trial/info")]
+    labels = ("partial/antipodal", "oracle/antipodal")  # --model partial: partial and oracle
+    # one line per step, condition by condition, each starting with the step's outcome
+    assert [(line[0], line[1]) for line in lines] == [(s["outcome"], label) for label in labels
+                                                      for s in record["conditions"][label]["steps"]]
+    entities = {c.entity_path for c in RrdReader(out / "recording.rrd").stream()}
+    assert {"/world/camera/rgb", "/world/camera/depth", "/world/camera/segmentation"} <= entities
+    for label in labels:  # each seen object's cloud of the condition's source, each object's mesh, the grasps
+        source = label.split("/")[0]
+        steps = record["conditions"][label]["steps"]
+        for s in steps:
+            for key in s["seen"]:
+                i = record["objects"].index(key)
+                assert {f"/world/clouds/{source}/{i}", f"/world/objects/{i}/mesh"} <= entities
+        if any("grasp" in s for s in steps):
+            assert f"/world/grasps/{source}_antipodal" in entities
+    capsys.readouterr()
+
+    assert main(["replay", str(out), "--round", "0", "--rrd", str(tmp_path / "r0.rrd")]) == 0
+    assert "replay matches the recorded round" in capsys.readouterr().out
+    assert (tmp_path / "r0.rrd").stat().st_size > 0
+    # a journal edited after the run: the replay says it differs
+    journal = out / "rounds.jsonl"
+    rec = json.loads(journal.read_text().splitlines()[0])
+    rec["conditions"]["partial/antipodal"]["removed"] += 1
+    journal.write_text(json.dumps(rec) + "\n")
+    assert main(["replay", str(out), "--round", "0"]) == 1
+    assert "REPLAY DIFFERS" in capsys.readouterr().out
+    assert main(["replay", str(out), "--round", "5"]) == 2
+    assert "has no finished round 5" in capsys.readouterr().err

@@ -6,6 +6,7 @@
         [--device cpu|cuda|cuda:N]
         [--rerun PATH | --no-rerun] [--backend local|ray [--address ADDR]]
     python -m benchmarks.grasp replay OUT --trial OBJECT:INDEX [--rrd PATH | --spawn]
+    python -m benchmarks.grasp replay OUT --round INDEX [--rrd PATH | --spawn]   (a --scene packed|pile run)
     python -m benchmarks.grasp export --out OBS [--protocol P] [--objects KEY ...] [--trials N] [--seed S]
     python -m benchmarks.grasp --model NAME --completions OBS ...   (completions computed elsewhere)
 
@@ -31,7 +32,7 @@ import sys
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from benchmarks.grasp.clutter import ClutterBenchmark
+from benchmarks.grasp.clutter import ClutterBenchmark, replay_round
 from benchmarks.grasp.clutter import main as clutter_main
 from benchmarks.grasp.config import BenchmarkConfig, Condition
 from benchmarks.grasp.files import CompletionFiles, Export, export_observations, manifest_trials
@@ -208,10 +209,12 @@ class ExportCommand:
 
 @dataclass(frozen=True)
 class ReplayCommand:
-    """``python -m benchmarks.grasp replay``: re-simulate one trial of a results folder and check its outcome."""
+    """``python -m benchmarks.grasp replay``: re-simulate one trial (or, in a ``--scene packed|pile`` folder, one
+    round) of a results folder and check its outcome."""
 
     out: Path = option(None, "results folder of a benchmark run", positional=True)
-    trial: str = option(None, "OBJECT:INDEX, e.g. 025_mug:3", required=True)
+    trial: str | None = option(None, "OBJECT:INDEX, e.g. 025_mug:3 (single-object runs)")
+    round: int | None = option(None, "INDEX of a clutter round (--scene packed|pile runs)")
     rrd: Path | None = option(None, "write the replay's recording here")
     spawn: bool = option(False, "log to a live Rerun viewer")
 
@@ -298,6 +301,8 @@ def load_run_config(out: Path) -> BenchmarkConfig:
     if not path.is_file():
         raise ValueError(f"{out} is not a grasp benchmark output folder (no run.json)")
     ident = json.loads(path.read_text())
+    if "trial" not in ident and "task" in ident:
+        raise ValueError(f"{out} holds clutter rounds (--scene packed|pile): replay one with --round INDEX")
     plugin = ident.get("plugin") or {}
     return BenchmarkConfig(conditions=tuple(Condition.parse(c) for c in ident["conditions"]), objects=(),
                            trials_per_object=1, trial=trial_config_from_dict(ident["trial"]),
@@ -350,6 +355,23 @@ def outcomes(record: dict) -> dict[str, tuple]:
     return out
 
 
+def _replay_round(a: ReplayCommand) -> int:
+    """``replay OUT --round INDEX``: re-simulate a clutter round; 0 when every condition's steps (objects, grasps,
+    outcomes) are those recorded."""
+    try:
+        new, old = replay_round(a.out, a.round, a.rrd, a.spawn)
+    except CLI_ERRORS as exc:
+        return report_error(exc)
+    for label, c in new["conditions"].items():
+        was = old["conditions"].get(label, {})
+        print(f"{label}: {c['successes']}/{c['attempts']} grasps, {c['removed']}/{c['objects']} removed, ends "
+              f"{c['end']} (recorded: {was.get('successes')}/{was.get('attempts')}, {was.get('removed')}/"
+              f"{was.get('objects')}, {was.get('end')})")
+    same = new["conditions"] == old["conditions"]
+    print("replay matches the recorded round" if same else "REPLAY DIFFERS from the recorded round")
+    return 0 if same else EXIT_RUNTIME
+
+
 def main(argv=None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -375,6 +397,10 @@ def main(argv=None) -> int:
     if argv and argv[0] == "replay":
         p = build_config_parser(ReplayCommand, "python -m benchmarks.grasp replay", ReplayCommand.__doc__)
         a = ReplayCommand(**parsed_fields(ReplayCommand, p.parse_args(argv[1:])))
+        if (a.trial is None) == (a.round is None):
+            p.error("name one trial (--trial OBJECT:INDEX) or one clutter round (--round INDEX)")
+        if a.round is not None:
+            return _replay_round(a)
         try:
             new, old = replay(a.out, a.trial, a.rrd, a.spawn)
         except CLI_ERRORS as exc:

@@ -34,11 +34,11 @@ from sim.assets import asset_fingerprint, require_installed
 from sim.physics.scene import SimulationError
 from sim.planning import make_planner
 from sim.sensors.render import one_rasteriser_thread_per_worker
-from sim.tasks.clutter import ClutterConfig, ClutterTask
+from sim.tasks.clutter import ClutterConfig, ClutterTask, clutter_config_from_dict
 from tooling.cli import CLI_ERRORS, interrupt_exit_code, raise_on_sigterm, report_error
-from tooling.files import config_to_dict
+from tooling.files import config_to_dict, read_json
 from tooling.pool import local_map_unordered
-from tooling.runfolder import RunFolder
+from tooling.runfolder import Journal, RunFolder
 
 TIMING_KEYS = ("seconds", "wall_s")
 """Keys of a round record that differ between identical runs (left out of ``rounds.json``)."""
@@ -77,6 +77,8 @@ class ClutterBenchmark:
         """What determines the results (JSON-ready); ``rounds`` may grow on resume."""
         out = {"task": config_to_dict(self.task), "conditions": [c.label for c in self.conditions],
                "device": self.device}
+        if self.checkpoint is not None:
+            out["checkpoint"] = self.checkpoint
         out["assets_sha256"] = {k: asset_fingerprint(k) for k in sorted(self.task.objects)}
         model = self.model
         if model is not None and is_plugin_name(model) and shipped_model(model) is None:
@@ -153,7 +155,7 @@ class StepTrace:
     """(H/2, W/2, 3) uint8."""
     depth: np.ndarray
     """(h/2, w/2) float32 metres (0: no reading)."""
-    instances: np.ndarray
+    segmentation: np.ndarray
     """(h/2, w/2) uint8: the instance labels of :class:`~sim.sensors.instances.InstanceRenderer`."""
     K: np.ndarray
     """(3, 3) intrinsics of the half-resolution depth image."""
@@ -163,8 +165,9 @@ class StepTrace:
     present: tuple[int, ...]
     clouds: dict[int, np.ndarray]
     """Per seen object index, its cloud (M, 3) world metres, float32."""
-    object_index: int
-    grasp: dict
+    object_index: int | None
+    grasp: dict | None
+    """The grasp executed (:meth:`Grasp.to_dict`); None where no grasp was found."""
 
 
 class _StepLog:
@@ -184,7 +187,7 @@ class _StepLog:
             np.clip(frame.instances[::k, ::k], 0, 255).astype(np.uint8), K, frame.T_world_camera.copy(),
             scene.object_poses(), tuple(scene.present()),
             {i: np.asarray(c, dtype=np.float32) for (i, _), (c, _) in zip(setups, clouds, strict=True)},
-            int(object_index), grasp.to_dict()))
+            None if grasp is None else int(object_index), None if grasp is None else grasp.to_dict()))
 
 
 _RUNNER: RoundRunner | None = None
@@ -368,19 +371,85 @@ def markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def load_clutter_config(out: Path) -> ClutterBenchmark:
+    """The clutter run a results folder was written with (from its ``run.json``)."""
+    path = Path(out) / "run.json"
+    if not path.is_file():
+        raise ValueError(f"{out} is not a grasp benchmark output folder (no run.json)")
+    ident = read_json(path, fix="it names the run this folder holds: restore it")
+    if "task" not in ident:
+        raise ValueError(f"{out} holds single-object trials, not clutter rounds: replay one with --trial OBJECT:INDEX")
+    plugin = ident.get("plugin") or {}
+    return ClutterBenchmark(task=clutter_config_from_dict(ident["task"]),
+                            conditions=tuple(Condition.parse(c) for c in ident["conditions"]), rounds=1, out=Path(out),
+                            checkpoint=ident.get("checkpoint"), device=ident.get("device", "cpu"),
+                            model_args=tuple(plugin.get("args", {}).items()), progress=False)
+
+
+def replay_round(out: Path, index: int, rrd: Path | None = None, spawn: bool = False) -> tuple[dict, dict]:
+    """Re-simulate round ``index`` of a clutter results folder from its seed; ``(replayed, recorded)`` records,
+    timings left out. The replay is logged to ``rrd`` or a spawned viewer when asked."""
+    config = load_clutter_config(out)
+    recorded_ident = read_json(Path(out) / "run.json")
+    for key in ("checkpoint_sha256", "plugin", "assets_sha256"):
+        if key in recorded_ident and config.identity().get(key) != recorded_ident[key]:
+            raise ValueError(f"the {key.replace('_sha256', '')} of {out} has changed since the run ({key} differs): "
+                             "a replay would not reproduce it")
+    recorded = Journal(Path(out) / "rounds.jsonl", key=lambda r: int(r["round"]), kind="a round record").load()
+    if index not in recorded:
+        raise ValueError(f"{out} has no finished round {index} (it has {len(recorded)})")
+    record_trace = rrd is not None or spawn
+    runner = RoundRunner(config)
+    try:
+        record, trace = runner.run(index, record_trace)
+    finally:
+        runner.close()
+    if record_trace:
+        from benchmarks.grasp.recording import RoundRecorder
+
+        recorder = RoundRecorder(rrd, config.identity(), config.task.gripper, config.task.n_objects, spawn=spawn)
+        recorder.log_round(record, trace)
+        recorder.close()
+    return strip_timings(record), strip_timings(recorded[index])
+
+
 def main(config: ClutterBenchmark) -> int:
     """Run the clutter benchmark ``config``; print the summary. The exit status of the command."""
+    recorder = None
     try:
         with raise_on_sigterm():
-            run_rounds(config)
+            if config.rerun is not None:
+                from benchmarks.grasp.recording import RoundRecorder
+
+                recorder = RoundRecorder(config.rerun, config.identity(), config.task.gripper, config.task.n_objects)
+            run_rounds(config, on_round=None if recorder is None else recorder.log_round,
+                       record_trace=recorder is not None)
+            if recorder is not None:
+                recorder.close()
+                recorder = None
     except CLI_ERRORS as exc:
         return report_error(exc)
     except KeyboardInterrupt as exc:
         print(f"interrupted: the finished rounds are kept in {config.out}; run the same command again to go on",
               file=sys.stderr)
         return interrupt_exit_code(exc)
+    finally:
+        if recorder is not None:
+            recorder.close(quiet=True)
     print((config.out / "summary.md").read_text())
-    print(f"outputs in {config.out}")
+    recording = f"; recording {recorder_path}" if (recorder_path := _recording_of(config)) else ""
+    print(f"outputs in {config.out}{recording}")
     return 0
+
+
+def _recording_of(config: ClutterBenchmark) -> str:
+    if config.rerun is None:
+        return ""
+    parts = [config.rerun, *sorted(config.rerun.parent.glob(f"{config.rerun.stem}.[0-9]*{config.rerun.suffix}"))]
+    parts = [p for p in parts if p.exists()]
+    if len(parts) <= 1:
+        return str(config.rerun)
+    return (f"in {len(parts)} parts (open together: rerun "
+            f"{config.rerun.parent / config.rerun.stem}*{config.rerun.suffix})")
 
 

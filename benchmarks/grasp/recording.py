@@ -263,9 +263,10 @@ class TrialRecorder:
         s.log("world/gripper/left", rr.Transform3D(translation=[half, 0, 0]))
         s.log("world/gripper/right", rr.Transform3D(translation=[-half, 0, 0]))
 
-    def _log_observation(self, trace: TrialTrace) -> None:
+    def _log_observation(self, trace: TrialTrace, step: int = 2) -> None:
+        """The camera and its images, subsampled by ``step`` (2: half resolution keeps the file small; the clouds
+        carry the full detail; 1 for images subsampled already, with their own ``K``)."""
         rr, s = self.rr, self.stream
-        step = 2  # half resolution keeps the file small; the clouds carry the full detail
         h, w = trace.depth.shape
         K = trace.K.copy()
         # pixel u of the subsampled image is pixel step*u of the full one (centres at u + 0.5)
@@ -327,6 +328,75 @@ class TrialRecorder:
             s.log(f"{plots}/{series}", rr.Clear(recursive=False))
         self._park_hand()
         self.slot += 1
+
+
+class RoundRecorder(TrialRecorder):
+    """Logs clutter rounds (``benchmarks.grasp --scene packed|pile``) with the trials' stream, blueprint, camera
+    images and gripper. Per round, condition and step, one ``SLOT_SECONDS`` slot of ``replay_time`` (``trial`` is
+    the round's number) shows the step's view (``world/camera``: RGB, depth and the instance masks), every object
+    present at its pose (``world/objects/<i>``, its mesh), each seen object's cloud of the condition's source
+    (``world/clouds/<source>/<i>``), the grasp executed (``world/grasps/<source>_<planner>``, the hand posed at it)
+    and a ``trial/info`` line starting with the outcome. An object removed leaves the view; a condition's slots
+    start from the round's first scene again."""
+
+    def __init__(self, path: Path | None, identity: dict, gripper_config, n_objects: int, spawn: bool = False):
+        super().__init__(path, identity, gripper_config, spawn=spawn)
+        self.n_objects = n_objects
+        self.steps_per_condition = 2 * n_objects + 2  # a round's most steps (sim.tasks.clutter)
+
+    def log_round(self, record: dict, trace: dict | None) -> None:
+        """Round ``record`` with its ``trace`` (per condition label, its steps' ``StepTrace``)."""
+        rr, s = self.rr, self.stream
+        r = int(record["round"])
+        s.set_time("trial", sequence=r)
+        s.set_time("sim_time", duration=0.0)
+        objects = record["objects"]
+        for c, label in enumerate(sorted(record["conditions"], key=self._slot_order)):
+            rec = record["conditions"][label]
+            steps = {t.step: t for t in (trace or {}).get(label, [])}
+            source = label.split("/")[0]
+            entity = "world/grasps/" + label.replace("/", "_")
+            first = (r * len(self.labels) + c) * self.steps_per_condition
+            s.set_time("replay_time", duration=first * SLOT_SECONDS)
+            for i, key in enumerate(objects):  # every condition starts from the round's saved scene
+                if i in record["present"]:
+                    v, f = self._object_mesh(key)
+                    s.log(f"world/objects/{i}/mesh", rr.Mesh3D(vertex_positions=v, triangle_indices=f,
+                                                               albedo_factor=[200, 200, 200, 140]))
+            for k, step in enumerate(rec["steps"]):
+                s.set_time("replay_time", duration=(first + k) * SLOT_SECONDS)
+                for other in self.labels:
+                    for e in ("world/grasps/" + other.replace("/", "_"),
+                              "world/grasps/" + other.replace("/", "_") + "/axes"):
+                        s.log(e, rr.Clear(recursive=False))
+                for src in dict.fromkeys(lab.split("/")[0] for lab in self.labels):
+                    for i in range(len(objects)):
+                        s.log(f"world/clouds/{src}/{i}", rr.Clear(recursive=False))
+                self._park_hand()
+                t = steps.get(step["step"])
+                header = f"{record['scene']} round {r} step {step['step']}"
+                detail = step.get("object") or "no grasp found"
+                s.log("trial/info", rr.TextLog(f"{step['outcome']} | {label} | {header} | {detail}",
+                                               level="INFO" if step.get("success") else "WARN"))
+                if t is None:
+                    continue
+                self._log_observation(t, step=1)
+                for i in range(len(objects)):
+                    if i in t.present:
+                        q = t.poses[i, 3:]
+                        s.log(f"world/objects/{i}", rr.Transform3D(
+                            translation=t.poses[i, :3], quaternion=rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])))
+                    else:
+                        for e in (f"world/objects/{i}", f"world/objects/{i}/mesh"):
+                            s.log(e, rr.Clear(recursive=False))
+                for i, cloud in t.clouds.items():
+                    s.log(f"world/clouds/{source}/{i}", rr.Points3D(cloud, colors=_COLORS.get(source, _MODEL_COLOR),
+                                                                    radii=_RADII.get(source, _MODEL_RADIUS)))
+                g = t.grasp
+                if g is None:
+                    continue
+                s.log(entity, rr.Transform3D(translation=g["position"], mat3x3=np.array(g["rotation"])))
+                s.log(f"{entity}/axes", rr.TransformAxes3D(0.04))
 
 
 # ------------------------------------------------------------------------------------------- reading back

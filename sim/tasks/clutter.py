@@ -49,7 +49,7 @@ from sim.sensors.observe import object_cloud, resample_to
 from sim.sensors.render import RenderConfig
 from sim.sensors.views import View
 from sim.tasks.execution import ExecutionConfig, FailureMode, GraspOutcome, execute_grasp
-from sim.tasks.trials import TrialSetup
+from sim.tasks.trials import TrialSetup, _from_dict
 
 LENIENT_LIFT = 0.10
 """VGN's success test: after the hand has retreated 10 cm ..."""
@@ -99,6 +99,11 @@ class ClutterConfig:
     def check(self) -> None:
         """Refuse a pool that cannot make the scenes (:func:`sim.physics.clutter.check_pool`): a ``SceneError``."""
         check_pool(self.objects, self.n_objects)
+
+
+def clutter_config_from_dict(data: dict) -> ClutterConfig:
+    """The :class:`ClutterConfig` whose ``dataclasses.asdict`` (through JSON) is ``data`` (a run's ``run.json``)."""
+    return _from_dict(ClutterConfig, data)
 
 
 @dataclass
@@ -243,7 +248,7 @@ class ClutterTask:
         """Run the round from its saved start with ``cloud_of`` and ``planner``; its record (JSON-ready).
 
         ``callback(step, setups, clouds, object_index, grasp)`` (optional) sees every step before its grasp runs
-        (for recordings)."""
+        (for recordings); a step where no grasp was found passes ``None, None``."""
         c, scene, start = self.config, self.scene, self.start
         assert scene is not None and start is not None, "initialize_episode first"
         scene.set_state(start.state)
@@ -267,6 +272,8 @@ class ClutterTask:
             best = self._plan(condition, start.round, step, setups, clouds, planner)
             t_plan = time.perf_counter() - t0
             if best is None:
+                if callback is not None:
+                    callback(step, setups, clouds, None, None)
                 end = "no_grasp_found"
                 steps.append({"step": step, "object": None, "outcome": FailureMode.NO_GRASP.value,
                               "seen": [s.key for _, s in setups], "seconds": {"observe": t_obs, "cloud": t_cloud,
