@@ -3,6 +3,7 @@
     python -m sim.generate --out DIR [--objects KEY ...] [--samples-per-object N] [--seed S] [--workers W]
         [--backend local|ray] [--address ADDR]
     python -m sim.generate --out DIR --sequences K --frames T ...     # sequences, as YCB-Complete is made
+    python -m sim.generate --out DIR --scene packed|pile [--scene-objects N] [--scenes M]   # objects in clutter
 
 Each sample is one settled pose of one YCB object seen by one camera (sometimes behind an
 occluder): a 224x224 RGB crop around the object, the partial cloud back-projected from the (optionally noisy)
@@ -19,6 +20,10 @@ camera on a smooth hand-held-like path (:mod:`sim.sensors.camera_path`) for T fr
 ``t`` of sequence ``k``. The ground truth is one point set per object, posed per scene, and the dataset records two
 train/test rules: ``frame`` (20% of an object's frames at random) and ``sequence`` (20% of its sequences whole).
 
+With ``--scene packed|pile`` scene ``s`` (a clutter benchmark round's start, :mod:`sim.tasks.clutter`) gives
+sample ``s`` of every object it shows, occluded by its neighbours (:class:`ClutterSampleWriter`; docs/dataset.md,
+"Clutter datasets").
+
 Backends (:mod:`tooling.pool`): ``local`` (default) runs ``--workers`` spawned processes that write
 samples themselves; ``ray`` runs (object, index-range) shards as Ray tasks that return the encoded
 samples to this process, which writes them (a Ray worker that dies is rerun; nothing is written
@@ -29,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import json
 import sys
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -40,6 +46,7 @@ from tqdm import tqdm
 
 from sim.assets import asset_fingerprint, load_catalog, require_installed
 from sim.geometry.camera import object_crop, transform_points
+from sim.physics.clutter import SCENE_KINDS
 from sim.physics.scene import SimulationError
 from sim.sensors.camera_path import CameraPathConfig
 from sim.sensors.config import DEPTH_NOISE_MODELS, ObservationConfig, build_world
@@ -68,6 +75,11 @@ from tooling.pool import (
 from tooling.provenance import environment, warn_if_different
 from tooling.runfolder import RunFolder
 
+DEFAULT_SCENES = 200
+"""Clutter scenes of a clutter dataset unless ``--scenes`` says otherwise."""
+CLUTTER_MIN_POINTS = 256
+"""An object of a clutter scene gives a sample when it shows at least this many valid depth pixels (the single
+samples' rule: views with fewer are redrawn there)."""
 POOL_RUN = 8
 """Samples per task of the local process pool (one object's, in index order): long enough for the
 observe/finish overlap of :meth:`SampleWriter.encode_many`, short enough to spread the work."""
@@ -139,15 +151,24 @@ class GenerateConfig(ObservationConfig):
     """Where samples are made (local processes or Ray); never changes a sample."""
     camera_path: CameraPathConfig = field(default_factory=CameraPathConfig)
     """With ``sequences``: how the camera moves between frames (:mod:`sim.sensors.camera_path`)."""
+    scene: str = option("single", "single: one object per sample (above); packed / pile: clutter scenes of "
+                        "--scene-objects objects (sim.physics.clutter), one sample per object seen, occluded by its "
+                        "neighbours (docs/dataset.md, 'Clutter datasets')", choices=("single", *SCENE_KINDS))
+    scene_objects: int = option(5, "objects per clutter scene, drawn per scene from --objects (default the 21)")
+    scenes: int | None = option(None, f"clutter scenes to make (default {DEFAULT_SCENES}; a larger number extends "
+                                      "the dataset): scene s gives sample s of every object it shows")
 
-    RUN_FIELDS = ("out", "objects", "samples_per_object", "workers", "backend")
+    RUN_FIELDS = ("out", "objects", "samples_per_object", "workers", "backend", "scenes")
     SEQUENCE_FIELDS = ("sequences", "frames", "camera_path")
     """Recorded only in a sequence dataset's header: a single-sample one keeps the bytes it had before they existed."""
+    CLUTTER_FIELDS = ("scene", "scene_objects")
+    """Recorded only in a clutter dataset's header (the same reason)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))  # a str is welcome too
         object.__setattr__(self, "objects", (self.objects,) if isinstance(self.objects, str) else tuple(self.objects))
         super().__post_init__()
+        self._check_clutter()
         self._check_sequences()
         checks = [
             (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),
@@ -159,6 +180,30 @@ class GenerateConfig(ObservationConfig):
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+
+    def _check_clutter(self) -> None:
+        """With ``scene`` packed or pile: scenes instead of samples per object, no sequences, local processes."""
+        if self.scene == "single":
+            if self.scenes is not None:
+                raise ValueError("--scenes is for clutter datasets: add --scene packed or --scene pile")
+            return
+        if self.scene not in SCENE_KINDS:
+            raise ValueError(f"scene must be single, {' or '.join(SCENE_KINDS)}, got {self.scene!r}")
+        given = [f for f, v in (("--samples-per-object", self.samples_per_object), ("--sequences", self.sequences),
+                                ("--frames", self.frames)) if v is not None]
+        if given:
+            raise ValueError(f"{', '.join(given)}: not with --scene {self.scene} (a clutter dataset has --scenes M; "
+                             "scene s gives sample s of every object it shows)")
+        if self.backend.name != "local":
+            raise ValueError(f"--backend {self.backend.name}: clutter datasets run in local processes (--workers)")
+        if self.scene_objects < 1:
+            raise ValueError(f"scene_objects must be >= 1, got {self.scene_objects}")
+        if self.scenes is None:
+            object.__setattr__(self, "scenes", DEFAULT_SCENES)
+        if not 1 <= self.scenes <= MAX_FRAMES_PER_OBJECT:
+            raise ValueError(f"scenes must be in 1..{MAX_FRAMES_PER_OBJECT} (samples are named by a five-digit "
+                             f"index), got {self.scenes}")
+        object.__setattr__(self, "samples_per_object", self.scenes)
 
     def _check_sequences(self) -> None:
         """``sequences`` and ``frames`` together and in range; ``samples_per_object`` then follows from them."""
@@ -184,8 +229,13 @@ class GenerateConfig(ObservationConfig):
 
     def identity(self) -> dict:
         """The settings that determine the samples' content (JSON-ready), and the view sampler's version."""
-        skip = self.RUN_FIELDS + (self.SEQUENCE_FIELDS if self.sequences is None else ())
-        return {**config_to_dict(self, skip), "sampler_version": SAMPLER_VERSION}
+        skip = (self.RUN_FIELDS + (self.SEQUENCE_FIELDS if self.sequences is None else ())
+                + (self.CLUTTER_FIELDS if self.scene == "single" else ()))
+        out = {**config_to_dict(self, skip), "sampler_version": SAMPLER_VERSION}
+        if self.scene != "single":  # the pool the scenes draw from decides their content
+            out["clutter_pool"] = list(self.objects or load_catalog().shipped_keys)
+            out["clutter_min_points"] = CLUTTER_MIN_POINTS
+        return out
 
 
 @dataclass
@@ -560,7 +610,7 @@ def merge_header(out: Path, old: dict, new: dict) -> dict | None:
 def remove_stale_temporaries(out: Path) -> int:
     """Delete temporary files a killed run left behind; returns how many."""
     n = 0
-    for tmp in (out / "samples").glob("*/.*.tmp"):
+    for tmp in [*(out / "samples").glob("*/.*.tmp"), *(out / "scenes").glob(".*.tmp")]:
         tmp.unlink(missing_ok=True)
         n += 1
     return n
@@ -584,11 +634,183 @@ def plan_tasks(config: GenerateConfig) -> list[SampleTask]:
     return tasks
 
 
+# ---------------------------------------------------------------------------------------------- clutter datasets
+def scene_marker(out: Path, scene: int) -> Path:
+    """The file that says clutter scene ``scene``'s samples are all written (the keys it gave, JSON)."""
+    return out / "scenes" / f"{scene:05d}.json"
+
+
+class ClutterSampleWriter:
+    """Writes the samples of clutter scenes (``--scene packed|pile``): scene ``s`` is round ``s`` of
+    :class:`sim.tasks.clutter.ClutterTask` (seeded by the dataset's seed, the scene index and kind), observed once
+    from its side view; every object with at least :data:`CLUTTER_MIN_POINTS` valid depth pixels gives sample ``s``
+    of that object. One per worker process."""
+
+    def __init__(self, config: GenerateConfig):
+        from sim.tasks.clutter import ClutterConfig, ClutterTask  # here: a single-object run never loads it
+
+        c = self.config = config
+        self.task = ClutterTask(ClutterConfig(
+            scene=c.scene, n_objects=c.scene_objects, pool=tuple(c.objects), seed=c.seed, n_points=c.n_points,
+            rgb_size=c.rgb_size, camera_height=c.camera_height, camera_width=c.camera_width,
+            camera_fovy_deg=c.camera_fovy_deg, depth_noise=c.depth_noise, noise=c.noise,
+            min_points=CLUTTER_MIN_POINTS, physics=c.physics))
+
+    def close(self) -> None:
+        self.task.close()
+
+    def samples(self, scene_index: int) -> list[dict[str, np.ndarray]]:
+        """The samples of scene ``scene_index`` (docs/dataset.md), one per object seen, in body order."""
+        from sim.sensors.instances import LABEL_INSTANCE0
+
+        c, task = self.config, self.task
+        start = task.initialize_episode(scene_index)
+        setups = task.get_observation(0, scene_index)
+        scene, frame = task.scene, task.frame
+        state = scene.get_state()
+        catalog = load_catalog()
+        poses = np.full((len(start.objects), 7), np.nan)
+        poses[list(start.present)] = scene.object_poses()[list(start.present)]
+        out = []
+        for i, setup in setups:
+            obs = setup.view.observation
+            for j in scene.present():  # the object alone: its silhouette unoccluded, to say how much is hidden
+                if j != i:
+                    scene.remove_object(j)
+            scene.forward()
+            _, alone = task.renderer.depth_and_segmentation()
+            scene.set_state(state)
+            scene.forward()
+            whole = int((alone == LABEL_INSTANCE0 + i).sum())
+            seen = int(frame.mask(i).sum())
+            rgb, K_rgb, crop_box = object_crop(obs.rgb, obs.target_mask, obs.K_rgb, out_size=c.rgb_size)
+            pos, quat = poses[i, :3].copy(), poses[i, 3:].copy()
+            sample = {
+                "rgb": rgb,
+                "partial": setup.partial,
+                "complete": setup.complete,
+                "partial_unique": np.int32(setup.partial_unique),
+                "n_visible_points": np.int32(len(obs.partial_world)),
+                "occlusion_ratio": np.float32(max(0.0, 1.0 - seen / whole) if whole else 0.0),
+                "K_rgb": K_rgb,
+                "crop_box": crop_box,
+                "K_camera": obs.K_depth,
+                "camera_size": np.array([c.camera_height, c.camera_width], dtype=np.int32),
+                "T_world_camera": obs.T_world_camera,
+                "T_world_object": obs.T_world_object,
+                "object_pos": pos,
+                "object_quat_wxyz": quat,
+                "camera_distance": np.float64(frame.camera.distance),
+                "camera_azimuth_deg": np.float64(frame.camera.azimuth_deg),
+                "camera_elevation_deg": np.float64(frame.camera.elevation_deg),
+                "camera_look_at": np.asarray(frame.camera.target, dtype=np.float64),
+                "occluder": np.str_(""),
+                "object_key": np.str_(setup.key),
+                "class_index": np.int32(catalog.index(setup.key)),
+                "sample_index": np.int32(scene_index),
+                "split": np.str_(split_of(scene_index)),
+                "object_split": np.str_(catalog.get(setup.key).split),
+                "scene": np.str_(c.scene),
+                "scene_index": np.int32(scene_index),
+                "scene_object": np.int32(i),
+                "scene_object_keys": np.array(start.objects, dtype=np.str_),
+                "scene_object_poses": poses,
+            }
+            if c.save_depth:
+                sample["depth_mm"] = np.clip(np.round(obs.depth * 1000), 0, 65535).astype(np.uint16)
+                sample["segmentation"] = obs.segmentation.astype(np.uint8)
+            out.append(sample)
+        return out
+
+    def write_scene(self, scene_index: int) -> int:
+        """Write scene ``scene_index``'s samples (each atomically), then its marker; how many samples."""
+        out = self.config.out
+        samples = self.samples(scene_index)
+        for sample in samples:
+            write_sample(sample_path(out, str(sample["object_key"]), scene_index), _npz_bytes(sample))
+        marker = scene_marker(out, scene_index)
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            with atomic_write(marker, "w") as fh:
+                fh.write(json.dumps([str(x["object_key"]) for x in samples]) + "\n")
+        except OSError as exc:
+            raise write_error(marker, exc, "the scenes written before are kept; free some space and run the same "
+                              "command again to resume") from exc
+        return len(samples)
+
+
+_CLUTTER_WORKER: ClutterSampleWriter | None = None
+
+
+def _clutter_worker_init(config: GenerateConfig) -> None:
+    global _CLUTTER_WORKER
+    one_rasteriser_thread_per_worker()
+    _CLUTTER_WORKER = ClutterSampleWriter(config)
+
+
+def _clutter_worker_write(scene_index: int) -> int:
+    assert _CLUTTER_WORKER is not None
+    return _CLUTTER_WORKER.write_scene(scene_index)
+
+
+def _clutter_header(config: GenerateConfig) -> dict:
+    from hgac.data.ycb_complete import SCHEMA_VERSION  # here, not at the top: workers need no torch
+
+    catalog = load_catalog()
+    pool = list(config.objects or catalog.shipped_keys)
+    objects = sorted(({"key": k, "class_index": catalog.index(k), "split": catalog.get(k).split,
+                       "mass_kg": catalog.get(k).mass_kg, "occluders": [],
+                       "assets_sha256": {k: asset_fingerprint(k)}} for k in pool), key=lambda o: o["class_index"])
+    return {"schema_version": SCHEMA_VERSION, "format": "hgac-ycb-complete-sim", "generator": config.identity(),
+            "catalog": catalog_prefix(catalog, [o["class_index"] for o in objects]), "test_every": TEST_EVERY,
+            "objects": objects, "created_with": environment()}
+
+
+def generate_clutter(config: GenerateConfig, progress: bool = True) -> list[Path]:
+    """Write every clutter scene of ``config`` not yet marked done (``scenes/<s>.json``); the paths of all the
+    samples. Refuses a pool that cannot make the scenes before writing anything."""
+    from sim.physics.clutter import check_pool
+
+    pool = tuple(config.objects or load_catalog().shipped_keys)
+    require_installed(sorted(pool))
+    check_pool(pool, config.scene_objects)
+    with RunFolder(config.out, busy=f"another sim.generate run is writing to {config.out}") as folder:
+        folder.settle(HEADER, lambda: _clutter_header(config), what=f"dataset {config.out}",
+                      fix="it describes the samples of this folder: restore it, or use another --out",
+                      merge=lambda old, new: merge_header(config.out, old, new))
+        remove_stale_temporaries(config.out)
+        todo = [s for s in range(config.scenes) if not scene_marker(config.out, s).is_file()]
+        bar = tqdm(total=config.scenes, initial=config.scenes - len(todo), desc="generating clutter scenes",
+                   unit="scene", disable=not progress)
+        try:
+            if config.workers <= 1 or len(todo) <= 1:
+                writer = ClutterSampleWriter(config)
+                try:
+                    for s in todo:
+                        writer.write_scene(s)
+                        bar.update()
+                finally:
+                    writer.close()
+            else:
+                for _ in local_map_unordered(_clutter_worker_write, todo, config.workers, _clutter_worker_init,
+                                             (config,), what="sim.generate"):
+                    bar.update()
+        finally:
+            bar.close()
+        paths = []
+        for s in range(config.scenes):
+            keys = json.loads(scene_marker(config.out, s).read_text())
+            paths += [sample_path(config.out, k, s) for k in keys]
+        return paths
+
+
 def generate(config: GenerateConfig, progress: bool = True) -> list[Path]:
     """Write every missing sample of ``config``; returns the paths of all its samples.
 
     Holds an exclusive lock on ``out/.lock`` while it runs: two runs cannot share a folder.
     """
+    if config.scene != "single":
+        return generate_clutter(config, progress)
     tasks = plan_tasks(config)
     require_installed(sorted({t.key for t in tasks} | {k for t in tasks for k in t.occluders}))
     with RunFolder(config.out, busy=f"another sim.generate run is writing to {config.out}") as folder:
