@@ -299,7 +299,7 @@ class ClutterTask:
             else:
                 failures += 1
             try:
-                self._tidy(i if outcome.success else None)
+                self.tidy(i if outcome.success else None)
             except SimulationError as exc:
                 steps[-1]["after"] = str(exc)
                 end = "physics_unstable"
@@ -342,7 +342,7 @@ class ClutterTask:
         outcome = execute_grasp(scene, grasp, self.config.execution, check)
         return outcome, check.result
 
-    def _tidy(self, held: int | None) -> None:
+    def tidy(self, held: int | None) -> None:
         """After a grasp: remove the held object, park the gripper, settle, remove objects outside the workspace."""
         scene = self.scene
         if held is not None:

@@ -1,5 +1,8 @@
 """A Gymnasium environment for single-shot grasping of YCB objects: one observation, one grasp.
 
+``scene="packed"`` or ``"pile"`` (``gymnasium.make(ENV_ID, scene="pile")``) makes the clutter-removal
+environment of :mod:`sim.tasks.clutter_env` instead: an episode is a round of the clutter benchmark.
+
 ``import sim.tasks.env`` registers :data:`ENV_ID` (``hgac/YCBGrasp-v0``); without the import,
 ``gymnasium.make("sim.tasks.env:hgac/YCBGrasp-v0")`` imports it on the fly. (Gymnasium 1.x no longer
 loads third-party environments from package entry points, so there is no plugin hook to rely on.)
@@ -144,12 +147,24 @@ class YCBGraspEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
+    def __new__(cls, *args, scene: str = "single", **kwargs):
+        """``scene="packed"`` or ``"pile"`` makes the clutter-removal environment instead
+        (:class:`sim.tasks.clutter_env.ClutterGraspEnv`, with its own arguments); ``"single"`` (the default) this
+        one."""
+        if scene != "single":
+            from sim.tasks.clutter_env import ClutterGraspEnv
+
+            return ClutterGraspEnv(scene, *args, **kwargs)
+        return super().__new__(cls)
+
     def __init__(self, objects: Sequence[str] | None = None, config: TrialConfig | None = None,
                  occluder_probability: float | None = None, depth_noise: str | None = None,
                  render_mode: str | None = None, camera_size: tuple[int, int] | None = None,
-                 protocol: str | None = None):
+                 protocol: str | None = None, scene: str = "single"):
         """
         Args:
+            scene: ``single`` (this environment: one object, one grasp); ``packed`` or ``pile`` give the clutter
+                removal environment (:mod:`sim.tasks.clutter_env`: an episode is a benchmark round).
             objects: catalog keys (or bare names/ids) of the objects episodes draw from; all 21 when None (the
                 protocol's with ``protocol``).
             config: trial settings (seed of the trials, image size, cloud size, physics, gripper, execution);
