@@ -162,3 +162,32 @@ def test_a_round_runs_and_every_condition_starts_from_the_same_scene(ycb_all):
     assert strip == [{k: v for k, v in s.items() if k != "seconds"} for s in repeat["steps"]]  # seeded round
     if oracle["end"] == "cleared":
         assert oracle["removed"] == oracle["objects"]
+
+
+def test_vgns_six_views_see_each_object_from_around_and_the_side_view_is_kept(ycb_all):
+    from sim.tasks.clutter import ClutterConfig, ClutterTask
+
+    configs = {v: ClutterConfig(scene="packed", n_objects=3, pool=OBJECTS, camera_height=120, camera_width=160,
+                                depth_noise="none", view=v) for v in ("side", "vgn")}
+    setups = {}
+    for v, config in configs.items():
+        with ClutterTask(config) as task:
+            task.initialize_episode(0)
+            setups[v] = dict(task.get_observation(0, 0))
+            scene = task.scene
+            for i, s in setups[v].items():  # the fused cloud lies on object i alone
+                T = scene.object_transform(i)
+                local = (s.partial[: s.partial_unique] - T[:3, 3]) @ T[:3, :3]
+                lo, hi = scene.object_assets[i].bounds
+                assert np.all((local >= lo - 0.004) & (local <= hi + 0.004))
+    assert set(setups["side"]) <= set(setups["vgn"])
+    def coverage(setup) -> float:  # the fraction of the object's surface within 5 mm of its partial cloud
+        d = np.linalg.norm(setup.complete[:, None] - setup.partial[None, : setup.partial_unique], axis=2).min(axis=1)
+        return float((d < 0.005).mean())
+
+    gains = []
+    for i, s in setups["side"].items():  # six views around it see it from more sides than the one
+        gains.append(coverage(setups["vgn"][i]) - coverage(s))
+    assert min(gains) > -0.02 and max(gains) > 0.1, gains
+    with pytest.raises(ValueError, match="view must be side or vgn"):
+        ClutterConfig(view="top")

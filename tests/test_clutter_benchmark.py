@@ -98,6 +98,8 @@ def test_the_command_line_refuses_bad_clutter_input_with_one_line(ycb_all, tmp_p
     assert main(["--scene", "packed", "--model", "partial", "--scene-objects", "3", "--objects", "025_mug",
                  "061_foam_brick", "--out", str(tmp_path)]) == 2
     assert "holds 2 objects, fewer than the 3" in capsys.readouterr().err
+    assert main(["--model", "partial", "--view", "vgn", "--out", str(tmp_path)]) == 2
+    assert "--view vgn is a clutter view" in capsys.readouterr().err
     assert not (tmp_path / "run.json").exists()  # refused before any round
 
 

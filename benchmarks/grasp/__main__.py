@@ -51,6 +51,7 @@ from sim.assets import load_catalog, require_installed, verify_installed
 from sim.physics.clutter import SCENE_KINDS
 from sim.physics.gripper import GripperConfig
 from sim.planning import is_planner_name
+from sim.sensors.instances import VIEWS
 from sim.tasks.clutter import ClutterConfig
 from sim.tasks.protocols import PROTOCOLS, protocol_settings
 from sim.tasks.trials import trial_config_from_dict, trial_occluders
@@ -121,6 +122,8 @@ class GraspCommand:
                         choices=("single", *SCENE_KINDS))
     scene_objects: int = option(5, "objects per clutter scene, drawn from --objects (default: the 21)")
     rounds: int = option(10, "clutter rounds (each a seeded scene every condition clears from the same start)")
+    view: str = option("side", "clutter view: side (GIGA's one side view) or vgn (VGN's six views on a circle, each "
+                       "object's cloud the union of its points in them)", choices=VIEWS)
 
     def __post_init__(self) -> None:
         if self.trials is not None and self.trials < 1:
@@ -144,7 +147,8 @@ class GraspCommand:
                              "in local processes, --workers, one completion per object)")
         pool = tuple(e.key for e in load_catalog().resolve(self.objects)) if self.objects else ()
         extra = {"gripper": gripper_from_file(self.gripper)} if self.gripper is not None else {}
-        task = ClutterConfig(scene=self.scene, n_objects=self.scene_objects, pool=pool, seed=self.seed, **extra)
+        task = ClutterConfig(scene=self.scene, n_objects=self.scene_objects, pool=pool, seed=self.seed,
+                             view=self.view, **extra)
         out = self.out or Path("runs/grasp") / f"{self.model}-{self.scene}"
         return ClutterBenchmark(task=task, conditions=conditions_for(self.model, self.planner), rounds=self.rounds,
                                 out=out,
@@ -156,6 +160,8 @@ class GraspCommand:
     def benchmark_config(self) -> BenchmarkConfig:
         """The run this command stands for: the protocol's objects, trials and trial settings, with the
         command's changes. ``KeyError`` for an unknown ``--objects`` key."""
+        if self.view != "side":
+            raise ValueError(f"--view {self.view} is a clutter view: add --scene packed or --scene pile")
         proto = protocol_settings(self.protocol)
         objects = (tuple(e.key for e in load_catalog().resolve(self.objects)) if self.objects
                    else tuple(proto["objects"]))

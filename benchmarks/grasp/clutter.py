@@ -75,8 +75,10 @@ class ClutterBenchmark:
 
     def identity(self) -> dict:
         """What determines the results (JSON-ready); ``rounds`` may grow on resume."""
-        out = {"task": config_to_dict(self.task), "conditions": [c.label for c in self.conditions],
-               "device": self.device}
+        task = config_to_dict(self.task)
+        if task.get("view") == "side":  # runs made before VGN's view existed keep their identity
+            del task["view"]
+        out = {"task": task, "conditions": [c.label for c in self.conditions], "device": self.device}
         if self.checkpoint is not None:
             out["checkpoint"] = self.checkpoint
         out["assets_sha256"] = {k: asset_fingerprint(k) for k in sorted(self.task.objects)}

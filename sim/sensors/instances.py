@@ -29,6 +29,15 @@ SIDE_VIEW = CameraPose(distance=0.6, azimuth_deg=-90.0, elevation_deg=30.0, targ
 """The clutter view: GIGA's single side view (r = 2 x the 0.30 m workspace = 0.6 m, 60 degrees from the vertical),
 looking at the workspace's centre on the table."""
 
+VGN_VIEWS = tuple(CameraPose(distance=0.6, azimuth_deg=60.0 * k, elevation_deg=60.0, target=(0.0, 0.0, 0.0))
+                  for k in range(6))
+"""VGN's views (ethz-asl/vgn, ``simulation.py``, ``acquire_tsdf(n=6)``): six cameras equally spaced on a circle of
+radius 2 x the workspace (0.6 m) at 30 degrees from the vertical, looking at the workspace's centre on the table.
+VGN fuses their depth into a TSDF; here each object's partial cloud is the union of its points in the six views."""
+
+VIEWS = ("side", "vgn")
+"""The clutter views: ``side`` (:data:`SIDE_VIEW`, GIGA's one view) or ``vgn`` (:data:`VGN_VIEWS`, fused)."""
+
 
 class InstanceRenderer(SceneRenderer):
     """A :class:`SceneRenderer` of a clutter scene whose segmentation labels each object apart (instance masks):

@@ -43,7 +43,14 @@ from sim.physics.scene import SimulationError
 from sim.physics.settings import PhysicsConfig
 from sim.planning.base import plan_options
 from sim.planning.grasp import Grasp
-from sim.sensors.instances import SIDE_VIEW, ClutterObservation, InstanceRenderer, observe_clutter
+from sim.sensors.instances import (
+    SIDE_VIEW,
+    VGN_VIEWS,
+    VIEWS,
+    ClutterObservation,
+    InstanceRenderer,
+    observe_clutter,
+)
 from sim.sensors.noise import DepthNoiseConfig
 from sim.sensors.observe import object_cloud, resample_to
 from sim.sensors.render import RenderConfig
@@ -77,6 +84,9 @@ class ClutterConfig:
     depth_noise: str = "realsense"
     """``realsense`` (the full protocol's noise) or ``none``."""
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    view: str = "side"
+    """``side``: GIGA's one side view (:data:`sim.sensors.instances.SIDE_VIEW`); ``vgn``: VGN's six views fused
+    (:data:`sim.sensors.instances.VGN_VIEWS`: each object's cloud the union of its points in them)."""
     min_points: int = 32
     """Objects with fewer distinct observed points are not planned on (too little of them is seen)."""
     max_failures: int = 2
@@ -87,6 +97,8 @@ class ClutterConfig:
     def __post_init__(self) -> None:
         if self.scene not in SCENE_KINDS:
             raise ValueError(f"scene must be {' or '.join(SCENE_KINDS)}, got {self.scene!r}")
+        if self.view not in VIEWS:
+            raise ValueError(f"view must be {' or '.join(VIEWS)}, got {self.view!r}")
         if self.depth_noise not in ("none", "realsense"):
             raise ValueError(f"depth_noise must be none or realsense, got {self.depth_noise!r}")
         if self.max_failures < 1:
@@ -216,22 +228,25 @@ class ClutterTask:
         assert scene is not None and start is not None
         rng = np.random.default_rng([c.seed, start.round, step, 7])
         noise = c.noise if c.depth_noise == "realsense" else None
-        frame = observe_clutter(scene, self.renderer, SIDE_VIEW, noise, rng)
-        self.frame = frame  # the step's whole frame, for recordings
+        cameras = (SIDE_VIEW,) if c.view == "side" else VGN_VIEWS
+        frames = [observe_clutter(scene, self.renderer, camera, noise, rng) for camera in cameras]
+        self.frame = frames[0]  # the step's (first) whole frame, for recordings
         state = scene.get_state()
         out = []
         for i in scene.present():
-            obs = frame.object_observation(scene, i)
-            if len(obs.partial_world) < c.min_points:
+            seen = [f.object_observation(scene, i) for f in frames]
+            points = seen[0].partial_world if len(seen) == 1 else np.concatenate([o.partial_world for o in seen])
+            if len(points) < c.min_points:
                 continue
+            best = int(np.argmax([o.visible_pixels for o in seen]))  # the image and camera a completer is given
+            obs = seen[best]
             key = start.objects[i]
-            partial = resample_to(obs.partial_world, c.n_points, rng).astype(np.float32)
+            partial = resample_to(points, c.n_points, rng).astype(np.float32)
             complete = transform_points(scene.object_transform(i), self._object_cloud(i)).astype(np.float32)
             crop, K_crop, _ = object_crop(obs.rgb, obs.target_mask, obs.K_rgb, out_size=c.rgb_size)
-            view = View(obs, SIDE_VIEW, None, None, 0.0)
+            view = View(obs, cameras[best], None, None, 0.0)
             out.append((i, TrialSetup(key, self.catalog.index(key), setup_index, view, partial,
-                                      min(len(obs.partial_world), c.n_points), complete, crop, K_crop, state, 0.0,
-                                      0.0)))
+                                      min(len(points), c.n_points), complete, crop, K_crop, state, 0.0, 0.0)))
         return out
 
     def _object_cloud(self, index: int) -> np.ndarray:

@@ -79,7 +79,7 @@ class ClutterGraspEnv(gym.Env):
     def __init__(self, scene: str = "packed", objects: Sequence[str] | None = None,
                  config: ClutterConfig | None = None, scene_objects: int | None = None,
                  depth_noise: str | None = None, camera_size: tuple[int, int] | None = None,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, view: str | None = None):
         if scene not in SCENE_KINDS:
             raise ValueError(f"scene must be single, {' or '.join(SCENE_KINDS)}, got {scene!r}")
         if render_mode is not None:
@@ -95,6 +95,8 @@ class ClutterGraspEnv(gym.Env):
             config = replace(config, n_objects=int(scene_objects))
         if depth_noise is not None:
             config = replace(config, depth_noise=depth_noise)
+        if view is not None:  # side or vgn (ClutterConfig.view)
+            config = replace(config, view=view)
         if camera_size is not None:
             if len(camera_size) != 2 or not all(isinstance(v, (int, np.integer)) and v >= 16 for v in camera_size):
                 raise ValueError(f"camera_size must be (height, width), two ints >= 16 pixels, got {camera_size!r}")
