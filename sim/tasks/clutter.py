@@ -3,8 +3,9 @@
 A **round** starts from a seeded scene (:mod:`sim.physics.clutter`), saved once: every condition starts the round
 from that same state. Then, step by step:
 
-1. observe: one side view (:data:`sim.sensors.instances.SIDE_VIEW`, the depth noise of the config), the instance
-   masks of a perfect segmenter (the renderer's own: :mod:`sim.sensors.instances`);
+1. observe: one side view (:data:`sim.sensors.instances.SIDE_VIEW`, the depth noise of the config; or VGN's six,
+   ``view="vgn"``, each object's points united over them), the instance masks of a perfect segmenter (the
+   renderer's own: :mod:`sim.sensors.instances`);
 2. each visible object's partial cloud, occluded by its neighbours, as a single-object
    :class:`~sim.tasks.trials.TrialSetup` (the same type the single-object trials hand to cloud sources, so every
    source works unchanged: its ``complete`` is that object's ground-truth cloud, what the oracle plans on);
