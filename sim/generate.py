@@ -155,13 +155,15 @@ class GenerateConfig(ObservationConfig):
                         "--scene-objects objects (sim.physics.clutter), one sample per object seen, occluded by its "
                         "neighbours (docs/dataset.md, 'Clutter datasets')", choices=("single", *SCENE_KINDS))
     scene_objects: int = option(5, "objects per clutter scene, drawn per scene from --objects (default the 21)")
+    clutter_view: str = option("side", "clutter view: side (GIGA's one side view) or vgn (VGN's six views, each "
+                               "object's cloud the union of its points in them)", choices=("side", "vgn"))
     scenes: int | None = option(None, f"clutter scenes to make (default {DEFAULT_SCENES}; a larger number extends "
                                       "the dataset): scene s gives sample s of every object it shows")
 
     RUN_FIELDS = ("out", "objects", "samples_per_object", "workers", "backend", "scenes")
     SEQUENCE_FIELDS = ("sequences", "frames", "camera_path")
     """Recorded only in a sequence dataset's header: a single-sample one keeps the bytes it had before they existed."""
-    CLUTTER_FIELDS = ("scene", "scene_objects")
+    CLUTTER_FIELDS = ("scene", "scene_objects", "clutter_view")
     """Recorded only in a clutter dataset's header (the same reason)."""
 
     def __post_init__(self) -> None:
@@ -654,7 +656,7 @@ class ClutterSampleWriter:
             scene=c.scene, n_objects=c.scene_objects, pool=tuple(c.objects), seed=c.seed, n_points=c.n_points,
             rgb_size=c.rgb_size, camera_height=c.camera_height, camera_width=c.camera_width,
             camera_fovy_deg=c.camera_fovy_deg, depth_noise=c.depth_noise, noise=c.noise,
-            min_points=CLUTTER_MIN_POINTS, physics=c.physics))
+            min_points=CLUTTER_MIN_POINTS, physics=c.physics, view=c.clutter_view))
 
     def close(self) -> None:
         self.task.close()
@@ -666,7 +668,7 @@ class ClutterSampleWriter:
         c, task = self.config, self.task
         start = task.initialize_episode(scene_index)
         setups = task.get_observation(0, scene_index)
-        scene, frame = task.scene, task.frame
+        scene = task.scene
         state = scene.get_state()
         catalog = load_catalog()
         poses = np.full((len(start.objects), 7), np.nan)
@@ -674,15 +676,17 @@ class ClutterSampleWriter:
         out = []
         for i, setup in setups:
             obs = setup.view.observation
+            camera = setup.view.camera  # the view the sample's image and camera are those of
             for j in scene.present():  # the object alone: its silhouette unoccluded, to say how much is hidden
                 if j != i:
                     scene.remove_object(j)
             scene.forward()
+            scene.set_camera(camera)
             _, alone = task.renderer.depth_and_segmentation()
             scene.set_state(state)
             scene.forward()
             whole = int((alone == LABEL_INSTANCE0 + i).sum())
-            seen = int(frame.mask(i).sum())
+            seen = int(obs.visible_pixels)
             rgb, K_rgb, crop_box = object_crop(obs.rgb, obs.target_mask, obs.K_rgb, out_size=c.rgb_size)
             pos, quat = poses[i, :3].copy(), poses[i, 3:].copy()
             sample = {
@@ -700,10 +704,10 @@ class ClutterSampleWriter:
                 "T_world_object": obs.T_world_object,
                 "object_pos": pos,
                 "object_quat_wxyz": quat,
-                "camera_distance": np.float64(frame.camera.distance),
-                "camera_azimuth_deg": np.float64(frame.camera.azimuth_deg),
-                "camera_elevation_deg": np.float64(frame.camera.elevation_deg),
-                "camera_look_at": np.asarray(frame.camera.target, dtype=np.float64),
+                "camera_distance": np.float64(camera.distance),
+                "camera_azimuth_deg": np.float64(camera.azimuth_deg),
+                "camera_elevation_deg": np.float64(camera.elevation_deg),
+                "camera_look_at": np.asarray(camera.target, dtype=np.float64),
                 "occluder": np.str_(""),
                 "object_key": np.str_(setup.key),
                 "class_index": np.int32(catalog.index(setup.key)),

@@ -74,3 +74,17 @@ def test_bad_clutter_settings_are_refused(ycb_all, tmp_path, capsys):
                  "061_foam_brick", "--no-progress"]) == 2
     assert "holds 2 objects, fewer than the 3" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_vgns_view_gives_samples_of_the_view_that_sees_most(ycb_all, tmp_path):
+    config = GenerateConfig(out=tmp_path / "vgn", objects=POOL, scene="packed", scene_objects=3, scenes=1,
+                            clutter_view="vgn", camera_height=120, camera_width=160)
+    paths = generate(config, progress=False)
+    assert paths and len(YCBCompleteDataset(config.out, split="all")) == len(paths)
+    for path in paths:
+        z = load_sample(path)
+        assert float(z["camera_elevation_deg"]) == 60.0 and float(z["camera_azimuth_deg"]) % 60.0 == 0.0
+        cam = z["T_world_camera"][:3, 3]  # the pose recorded is the camera the crop was cut from
+        az = np.degrees(np.arctan2(cam[1], cam[0])) % 360.0
+        assert az == pytest.approx(float(z["camera_azimuth_deg"]) % 360.0, abs=1e-6)
+    assert json.loads((config.out / "dataset.json").read_text())["generator"]["clutter_view"] == "vgn"
