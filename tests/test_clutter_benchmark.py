@@ -16,10 +16,10 @@ pytestmark = pytest.mark.ycb
 POOL = ("005_tomato_soup_can", "009_gelatin_box", "025_mug", "061_foam_brick", "010_potted_meat_can")
 
 
-def _config(out, rounds=2, scene="packed") -> ClutterBenchmark:
+def _config(out, rounds=2, scene="packed", workers=1) -> ClutterBenchmark:
     task = ClutterConfig(scene=scene, n_objects=3, pool=POOL, camera_height=240, camera_width=320)
     return ClutterBenchmark(task=task, conditions=(Condition("partial", "antipodal"), Condition("oracle", "antipodal")),
-                            rounds=rounds, out=out, progress=False)
+                            rounds=rounds, out=out, progress=False, workers=workers)
 
 
 class _Killed(Exception):
@@ -33,7 +33,7 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(ycb_all, tmp_path):
 
     cut = _config(tmp_path / "cut")
 
-    def die(record):
+    def die(record, trace):
         raise _Killed  # after the first round is journalled: what a kill -9 leaves
 
     with pytest.raises(_Killed):
@@ -51,6 +51,12 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(ycb_all, tmp_path):
             assert c["gsr"] == pytest.approx(c["successes"] / c["attempts"])
             assert c["gsr_ci95"][0] <= c["gsr"] <= c["gsr_ci95"][1]
     assert "GSR" in (whole.out / "summary.md").read_text()
+
+    # two workers: each round in a process of the pool, journalled as it finishes; the same bytes
+    par = _config(tmp_path / "par", workers=2)
+    run_rounds(par)
+    assert (par.out / "rounds.json").read_bytes() == (whole.out / "rounds.json").read_bytes()
+    assert (par.out / "summary.md").read_bytes() != b""
 
 
 def test_other_settings_are_refused_in_the_folder(ycb_all, tmp_path):
@@ -87,9 +93,54 @@ def test_rates_are_ratios_of_sums_and_the_interval_brackets_them(tmp_path):
 def test_the_command_line_refuses_bad_clutter_input_with_one_line(ycb_all, tmp_path, capsys):
     from benchmarks.grasp.__main__ import main
 
-    assert main(["--scene", "pile", "--model", "partial", "--workers", "2", "--out", str(tmp_path)]) == 2
-    assert "--workers: not available with --scene pile" in capsys.readouterr().err
+    assert main(["--scene", "pile", "--model", "partial", "--trials", "2", "--out", str(tmp_path)]) == 2
+    assert "--trials: not available with --scene pile" in capsys.readouterr().err
     assert main(["--scene", "packed", "--model", "partial", "--scene-objects", "3", "--objects", "025_mug",
                  "061_foam_brick", "--out", str(tmp_path)]) == 2
     assert "holds 2 objects, fewer than the 3" in capsys.readouterr().err
+    assert main(["--model", "partial", "--view", "vgn", "--out", str(tmp_path)]) == 2
+    assert "--view vgn is a clutter view" in capsys.readouterr().err
     assert not (tmp_path / "run.json").exists()  # refused before any round
+
+
+def test_every_round_is_recorded_and_a_round_replays_to_its_record(ycb_all, tmp_path, capsys):
+    from rerun.chunk import RrdReader
+
+    from benchmarks.grasp.__main__ import main
+    from benchmarks.grasp.recording import read_entity
+
+    out = tmp_path / "run"
+    args = ["--scene", "packed", "--scene-objects", "3", "--objects", *POOL, "--model", "partial", "--planner",
+            "antipodal", "--rounds", "1", "--no-progress", "--out", str(out)]
+    assert main(args) == 0
+    (record,) = json.loads((out / "rounds.json").read_text())
+    lines = [r["TextLog:text"][0].split(" | ") for r in read_entity([out / "recording.rrd"], "trial/info")]
+    labels = ("partial/antipodal", "oracle/antipodal")  # --model partial: partial and oracle
+    # one line per step, condition by condition, each starting with the step's outcome
+    assert [(line[0], line[1]) for line in lines] == [(s["outcome"], label) for label in labels
+                                                      for s in record["conditions"][label]["steps"]]
+    entities = {c.entity_path for c in RrdReader(out / "recording.rrd").stream()}
+    assert {"/world/camera/rgb", "/world/camera/depth", "/world/camera/segmentation"} <= entities
+    for label in labels:  # each seen object's cloud of the condition's source, each object's mesh, the grasps
+        source = label.split("/")[0]
+        steps = record["conditions"][label]["steps"]
+        for s in steps:
+            for key in s["seen"]:
+                i = record["objects"].index(key)
+                assert {f"/world/clouds/{source}/{i}", f"/world/objects/{i}/mesh"} <= entities
+        if any("grasp" in s for s in steps):
+            assert f"/world/grasps/{source}_antipodal" in entities
+    capsys.readouterr()
+
+    assert main(["replay", str(out), "--round", "0", "--rrd", str(tmp_path / "r0.rrd")]) == 0
+    assert "replay matches the recorded round" in capsys.readouterr().out
+    assert (tmp_path / "r0.rrd").stat().st_size > 0
+    # a journal edited after the run: the replay says it differs
+    journal = out / "rounds.jsonl"
+    rec = json.loads(journal.read_text().splitlines()[0])
+    rec["conditions"]["partial/antipodal"]["removed"] += 1
+    journal.write_text(json.dumps(rec) + "\n")
+    assert main(["replay", str(out), "--round", "0"]) == 1
+    assert "REPLAY DIFFERS" in capsys.readouterr().out
+    assert main(["replay", str(out), "--round", "5"]) == 2
+    assert "has no finished round 5" in capsys.readouterr().err

@@ -15,6 +15,7 @@ import math
 import os
 import shutil
 import tempfile
+import typing
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path, PurePath
@@ -213,6 +214,24 @@ def config_to_dict(config, skip: tuple[str, ...] = ()) -> dict:
     checkpoint's training state) and what its output folder's identity file holds, so that a resume with other
     settings can be refused."""
     return {f.name: _json_ready(getattr(config, f.name)) for f in dataclasses.fields(config) if f.name not in skip}
+
+
+def config_from_dict(cls: type, data: dict):
+    """A (nested, frozen) config dataclass ``cls`` rebuilt from its :func:`config_to_dict` form: nested configs from
+    their dicts, lists back to tuples; fields ``data`` lacks keep their defaults (a record written before a field
+    existed)."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        v, hint = data[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            v = config_from_dict(hint, v)
+        elif isinstance(v, list):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        kwargs[f.name] = v
+    return cls(**kwargs)
 
 
 def _json_ready(value):

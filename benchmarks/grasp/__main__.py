@@ -6,6 +6,7 @@
         [--device cpu|cuda|cuda:N]
         [--rerun PATH | --no-rerun] [--backend local|ray [--address ADDR]]
     python -m benchmarks.grasp replay OUT --trial OBJECT:INDEX [--rrd PATH | --spawn]
+    python -m benchmarks.grasp replay OUT --round INDEX [--rrd PATH | --spawn]   (a --scene packed|pile run)
     python -m benchmarks.grasp export --out OBS [--protocol P] [--objects KEY ...] [--trials N] [--seed S]
     python -m benchmarks.grasp --model NAME --completions OBS ...   (completions computed elsewhere)
 
@@ -32,7 +33,7 @@ from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from benchmarks.grasp.clutter import ClutterBenchmark
+from benchmarks.grasp.clutter import ClutterBenchmark, replay_round
 from benchmarks.grasp.clutter import main as clutter_main
 from benchmarks.grasp.config import BenchmarkConfig, Condition
 from benchmarks.grasp.files import Export, export_observations, manifest_trials
@@ -44,6 +45,7 @@ from sim.assets import load_catalog, require_installed
 from sim.physics.clutter import SCENE_KINDS
 from sim.physics.gripper import GripperConfig
 from sim.planning import is_planner_name
+from sim.sensors.instances import VIEWS
 from sim.tasks.clutter import ClutterConfig
 from sim.tasks.protocols import PROTOCOLS, protocol_settings
 from sim.tasks.trials import trial_config_from_dict, trial_occluders
@@ -114,6 +116,8 @@ class GraspCommand:
                         choices=("single", *SCENE_KINDS))
     scene_objects: int = option(5, "objects per clutter scene, drawn from --objects (default: the 21)")
     rounds: int = option(10, "clutter rounds (each a seeded scene every condition clears from the same start)")
+    view: str = option("side", "clutter view: side (GIGA's one side view) or vgn (VGN's six views on a circle, each "
+                       "object's cloud the union of its points in them)", choices=VIEWS)
 
     def __post_init__(self) -> None:
         if self.trials is not None and self.trials < 1:
@@ -127,26 +131,31 @@ class GraspCommand:
         """The clutter run (``--scene packed|pile``) this command stands for. ``KeyError`` for an unknown key; a
         ``ValueError`` for a flag of the single-object benchmark that clutter rounds do not have yet."""
         unsupported = [flag for flag, given in (
-            ("--workers", self.workers != 1), ("--trials", self.trials is not None),
+            ("--trials", self.trials is not None),
             ("--completions", self.completions is not None),
             ("--completions-per-trial", self.completions_per_trial != 1),
-            ("--rerun", self.rerun is not None), ("--threads", self.threads is not None),
+            ("--threads", self.threads is not None),
             ("--backend", self.backend != BackendConfig())) if given]
         if unsupported:
             raise ValueError(f"{', '.join(unsupported)}: not available with --scene {self.scene} (clutter rounds run "
-                             "in one process, one completion per object, no recording yet)")
+                             "in local processes, --workers, one completion per object)")
         pool = tuple(e.key for e in load_catalog().resolve(self.objects)) if self.objects else ()
         extra = {"gripper": gripper_from_file(self.gripper)} if self.gripper is not None else {}
-        task = ClutterConfig(scene=self.scene, n_objects=self.scene_objects, pool=pool, seed=self.seed, **extra)
+        task = ClutterConfig(scene=self.scene, n_objects=self.scene_objects, pool=pool, seed=self.seed,
+                             view=self.view, **extra)
+        out = self.out or Path("runs/grasp") / f"{self.model}-{self.scene}"
         return ClutterBenchmark(task=task, conditions=conditions_for(self.model, self.planner), rounds=self.rounds,
-                                out=self.out or Path("runs/grasp") / f"{self.model}-{self.scene}",
+                                out=out,
                                 checkpoint=self.checkpoint, device=self.device,
                                 model_args=tuple(parse_model_args(self.model_arg).items()),
-                                model_version=self.model_version, progress=self.progress)
+                                model_version=self.model_version, progress=self.progress, workers=self.workers,
+                                rerun=(self.rerun or out / "recording.rrd") if self.record else None)
 
     def benchmark_config(self) -> BenchmarkConfig:
         """The run this command stands for: the protocol's objects, trials and trial settings, with the
         command's changes. ``KeyError`` for an unknown ``--objects`` key."""
+        if self.view != "side":
+            raise ValueError(f"--view {self.view} is a clutter view: add --scene packed or --scene pile")
         proto = protocol_settings(self.protocol)
         objects = (tuple(e.key for e in load_catalog().resolve(self.objects)) if self.objects
                    else tuple(proto["objects"]))
@@ -200,10 +209,12 @@ class ExportCommand:
 
 @dataclass(frozen=True)
 class ReplayCommand:
-    """``python -m benchmarks.grasp replay``: re-simulate one trial of a results folder and check its outcome."""
+    """``python -m benchmarks.grasp replay``: re-simulate one trial (or, in a ``--scene packed|pile`` folder, one
+    round) of a results folder and check its outcome."""
 
     out: Path = option(None, "results folder of a benchmark run", positional=True)
-    trial: str = option(None, "OBJECT:INDEX, e.g. 025_mug:3", required=True)
+    trial: str | None = option(None, "OBJECT:INDEX, e.g. 025_mug:3 (single-object runs)")
+    round: int | None = option(None, "INDEX of a clutter round (--scene packed|pile runs)")
     rrd: Path | None = option(None, "write the replay's recording here")
     spawn: bool = option(False, "log to a live Rerun viewer")
 
@@ -270,6 +281,8 @@ def load_run_config(out: Path) -> BenchmarkConfig:
     if not path.is_file():
         raise ValueError(f"{out} is not a grasp benchmark output folder (no run.json)")
     ident = json.loads(path.read_text())
+    if "trial" not in ident and "task" in ident:
+        raise ValueError(f"{out} holds clutter rounds (--scene packed|pile): replay one with --round INDEX")
     plugin = ident.get("plugin") or {}
     return BenchmarkConfig(conditions=tuple(Condition.parse(c) for c in ident["conditions"]), objects=(),
                            trials_per_object=1, trial=trial_config_from_dict(ident["trial"]),
@@ -323,6 +336,23 @@ def outcomes(record: dict) -> dict[str, tuple]:
     return out
 
 
+def _replay_round(a: ReplayCommand) -> int:
+    """``replay OUT --round INDEX``: re-simulate a clutter round; 0 when every condition's steps (objects, grasps,
+    outcomes) are those recorded."""
+    try:
+        new, old = replay_round(a.out, a.round, a.rrd, a.spawn)
+    except CLI_ERRORS as exc:
+        return report_error(exc)
+    for label, c in new["conditions"].items():
+        was = old["conditions"].get(label, {})
+        print(f"{label}: {c['successes']}/{c['attempts']} grasps, {c['removed']}/{c['objects']} removed, ends "
+              f"{c['end']} (recorded: {was.get('successes')}/{was.get('attempts')}, {was.get('removed')}/"
+              f"{was.get('objects')}, {was.get('end')})")
+    same = new["conditions"] == old["conditions"]
+    print("replay matches the recorded round" if same else "REPLAY DIFFERS from the recorded round")
+    return 0 if same else EXIT_RUNTIME
+
+
 def main(argv=None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -348,6 +378,10 @@ def main(argv=None) -> int:
     if argv and argv[0] == "replay":
         p = build_config_parser(ReplayCommand, "python -m benchmarks.grasp replay", ReplayCommand.__doc__)
         a = ReplayCommand(**parsed_fields(ReplayCommand, p.parse_args(argv[1:])))
+        if (a.trial is None) == (a.round is None):
+            p.error("name one trial (--trial OBJECT:INDEX) or one clutter round (--round INDEX)")
+        if a.round is not None:
+            return _replay_round(a)
         try:
             new, old = replay(a.out, a.trial, a.rrd, a.spawn)
         except CLI_ERRORS as exc:

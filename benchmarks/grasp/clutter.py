@@ -34,10 +34,12 @@ from hgac.plugins import is_plugin_name, load_plugin
 from sim.assets import asset_fingerprint, require_installed
 from sim.physics.scene import SimulationError
 from sim.planning import make_planner
-from sim.tasks.clutter import ClutterConfig, ClutterTask
+from sim.sensors.render import one_rasteriser_thread_per_worker
+from sim.tasks.clutter import ClutterConfig, ClutterTask, clutter_config_from_dict
 from tooling.cli import CLI_ERRORS, interrupt_exit_code, raise_on_sigterm, report_error
-from tooling.files import config_to_dict, sha256_file
-from tooling.runfolder import RunFolder
+from tooling.files import config_to_dict, read_json, sha256_file
+from tooling.pool import local_map_unordered
+from tooling.runfolder import Journal, RunFolder
 
 TIMING_KEYS = ("seconds", "wall_s")
 """Keys of a round record that differ between identical runs (left out of ``rounds.json``)."""
@@ -56,10 +58,16 @@ class ClutterBenchmark:
     model_args: tuple[tuple[str, str], ...] = ()
     model_version: str | None = None
     progress: bool = True
+    workers: int = 1
+    """Processes running rounds side by side (never changes a result)."""
+    rerun: Path | None = None
+    """Where to write the Rerun recording of every round (None: no recording)."""
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise ValueError(f"--rounds must be >= 1, got {self.rounds}")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
 
     @property
     def model(self) -> str | None:
@@ -68,8 +76,12 @@ class ClutterBenchmark:
 
     def identity(self) -> dict:
         """What determines the results (JSON-ready); ``rounds`` may grow on resume."""
-        out = {"task": config_to_dict(self.task), "conditions": [c.label for c in self.conditions],
-               "device": self.device}
+        task = config_to_dict(self.task)
+        if task.get("view") == "side":  # runs made before VGN's view existed keep their identity
+            del task["view"]
+        out = {"task": task, "conditions": [c.label for c in self.conditions], "device": self.device}
+        if self.checkpoint is not None:
+            out["checkpoint"] = self.checkpoint
         out["assets_sha256"] = {k: asset_fingerprint(k) for k in sorted(self.task.objects)}
         model = self.model
         if model is not None and is_plugin_name(model) and shipped_model(model) is None:
@@ -86,9 +98,123 @@ def _cloud_of(source) -> Callable:
     return cloud_of
 
 
-def run_rounds(config: ClutterBenchmark, on_round: Callable[[dict], None] | None = None) -> list[dict]:
-    """Run every round not yet in the journal; all round records, sorted by round. Refuses bad input (a pool too
-    small, an object too large) before any round."""
+class RoundRunner:
+    """Runs rounds of one clutter run in one process: the task (scene, renderer), the cloud sources and the
+    planners are built once. What a round gives never depends on the process it runs in (seeded by its index;
+    torch on one thread everywhere, as the single-object :class:`~benchmarks.grasp.runner.TrialRunner`)."""
+
+    def __init__(self, config: ClutterBenchmark):
+        self.config = config
+        sources = dict.fromkeys(c.source for c in config.conditions)
+        model = config.model
+        if model is not None and not (is_plugin_name(model) and shipped_model(model) is None):
+            import torch
+
+            torch.set_num_threads(1)  # CPU reductions may round differently with another thread count
+        self.sources = {s: make_source(s, config.checkpoint, config.device, config.model_args, config.model_version,
+                                       config.task.seed) for s in sources}
+        self.planners = {p: make_planner(p, gripper=config.task.gripper)
+                         for p in dict.fromkeys(c.planner for c in config.conditions)}
+        self.task = ClutterTask(config.task)
+
+    def close(self) -> None:
+        self.task.close()
+
+    def run(self, r: int, record_trace: bool = False) -> tuple[dict, dict | None]:
+        """Round ``r``: its record (JSON-ready) and, with ``record_trace``, what a recording of it needs (per
+        condition label, its steps' :class:`StepTrace`)."""
+        config, task = self.config, self.task
+        t0 = time.perf_counter()
+        start = task.initialize_episode(r)
+        record = {"round": r, "scene": config.task.scene, "objects": list(start.objects),
+                  "present": list(start.present), "object_draws": start.object_draws,
+                  "poses": start.poses.tolist(), "conditions": {}}
+        trace: dict | None = {} if record_trace else None
+        for cond in config.conditions:
+            steps: list[StepTrace] = []
+            callback = None
+            if trace is not None:
+                trace[cond.label] = steps
+                callback = _StepLog(task, steps)
+            try:
+                rec = task.run_round(cond.label, _cloud_of(self.sources[cond.source]), self.planners[cond.planner],
+                                     callback=callback)
+            except SimulationError as exc:
+                rec = {"condition": cond.label, "steps": [], "attempts": 0, "successes": 0,
+                       "lenient_successes": 0, "removed": 0, "objects": len(start.present),
+                       "end": "physics_unstable", "error": str(exc)}
+            record["conditions"][cond.label] = rec
+        record["wall_s"] = time.perf_counter() - t0
+        return record, trace
+
+
+@dataclass
+class StepTrace:
+    """What a recording shows of one step of a round (kept out of the results): the view at half resolution, the
+    objects' poses, every seen object's cloud of the condition's source and the grasp executed."""
+
+    step: int
+    rgb: np.ndarray
+    """(H/2, W/2, 3) uint8."""
+    depth: np.ndarray
+    """(h/2, w/2) float32 metres (0: no reading)."""
+    segmentation: np.ndarray
+    """(h/2, w/2) uint8: the instance labels of :class:`~sim.sensors.instances.InstanceRenderer`."""
+    K: np.ndarray
+    """(3, 3) intrinsics of the half-resolution depth image."""
+    T_world_camera: np.ndarray
+    poses: np.ndarray
+    """(N, 7) every object's position and quaternion wxyz (world), as the step starts."""
+    present: tuple[int, ...]
+    clouds: dict[int, np.ndarray]
+    """Per seen object index, its cloud (M, 3) world metres, float32."""
+    object_index: int | None
+    grasp: dict | None
+    """The grasp executed (:meth:`Grasp.to_dict`); None where no grasp was found."""
+
+
+class _StepLog:
+    """``run_round``'s callback: the step's frame, poses, clouds and grasp into ``steps``."""
+
+    def __init__(self, task: ClutterTask, steps: list[StepTrace]):
+        self.task, self.steps = task, steps
+
+    def __call__(self, step, setups, clouds, object_index, grasp) -> None:
+        frame, scene = self.task.frame, self.task.scene
+        k = 2  # half resolution keeps the recording small; the clouds carry the detail
+        K = frame.K_depth.copy()
+        K[:2, :2] /= k
+        K[:2, 2] = K[:2, 2] / k + 0.5 * (1 - 1 / k)
+        self.steps.append(StepTrace(
+            step, np.ascontiguousarray(frame.rgb[::k, ::k]), np.ascontiguousarray(frame.depth[::k, ::k]),
+            np.clip(frame.instances[::k, ::k], 0, 255).astype(np.uint8), K, frame.T_world_camera.copy(),
+            scene.object_poses(), tuple(scene.present()),
+            {i: np.asarray(c, dtype=np.float32) for (i, _), (c, _) in zip(setups, clouds, strict=True)},
+            None if grasp is None else int(object_index), None if grasp is None else grasp.to_dict()))
+
+
+_RUNNER: RoundRunner | None = None
+
+
+def _init_worker(config: ClutterBenchmark) -> None:
+    global _RUNNER
+    one_rasteriser_thread_per_worker()
+    _RUNNER = RoundRunner(config)
+
+
+def _run_one(args: tuple[int, bool]) -> tuple[dict, dict | None]:
+    r, record_trace = args
+    assert _RUNNER is not None
+    return _RUNNER.run(r, record_trace)
+
+
+def run_rounds(config: ClutterBenchmark, on_round: Callable[[dict, dict | None], None] | None = None,
+               record_trace: bool = False) -> list[dict]:
+    """Run every round not yet in the journal (``config.workers`` processes of the project's pool,
+    :func:`tooling.pool.local_map_unordered`, each round journalled as it finishes); all round records, sorted by
+    round. Refuses bad input (a pool too small, an object too large) before any round. ``on_round(record,
+    trace)`` sees each finished round (``trace``: with ``record_trace``, per condition its :class:`StepTrace`
+    list)."""
     config.task.check()
     require_installed(sorted(config.task.objects))
     with RunFolder(config.out, busy=f"another benchmark run is writing to {config.out}") as folder:
@@ -100,34 +226,35 @@ def run_rounds(config: ClutterBenchmark, on_round: Callable[[dict], None] | None
         journal = folder.journal("rounds.jsonl", key=lambda r: int(r["round"]), kind="a round record")
         done = {k: r for k, r in journal.load().items()}
         todo = [r for r in range(config.rounds) if r not in done]
-        sources = {s: make_source(s, config.checkpoint, config.device, config.model_args, config.model_version,
-                                  config.task.seed) for s in dict.fromkeys(c.source for c in config.conditions)}
-        planners = {p: make_planner(p, gripper=config.task.gripper)
-                    for p in dict.fromkeys(c.planner for c in config.conditions)}
         bar = tqdm(total=config.rounds, initial=config.rounds - len(todo), desc="clutter rounds", unit="round",
                    disable=not config.progress)
+
+        def consume(record: dict, trace: dict | None) -> None:
+            journal.append(record)
+            done[record["round"]] = record
+            if on_round is not None:
+                on_round(record, trace)
+            bar.update()
+
         try:
-            with ClutterTask(config.task) as task:
-                for r in todo:
-                    t0 = time.perf_counter()
-                    start = task.initialize_episode(r)
-                    record = {"round": r, "scene": config.task.scene, "objects": list(start.objects),
-                              "present": list(start.present), "object_draws": start.object_draws,
-                              "poses": start.poses.tolist(), "conditions": {}}
-                    for cond in config.conditions:
-                        try:
-                            rec = task.run_round(cond.label, _cloud_of(sources[cond.source]), planners[cond.planner])
-                        except SimulationError as exc:
-                            rec = {"condition": cond.label, "steps": [], "attempts": 0, "successes": 0,
-                                   "lenient_successes": 0, "removed": 0, "objects": len(start.present),
-                                   "end": "physics_unstable", "error": str(exc)}
-                        record["conditions"][cond.label] = rec
-                    record["wall_s"] = time.perf_counter() - t0
-                    journal.append(record)
-                    done[r] = record
-                    if on_round is not None:
-                        on_round(record)
-                    bar.update()
+            if config.workers <= 1 or len(todo) <= 1:
+                runner = RoundRunner(config)
+                try:
+                    for r in todo:
+                        consume(*runner.run(r, record_trace))
+                finally:
+                    runner.close()
+            elif todo:
+                for s in dict.fromkeys(c.source for c in config.conditions):  # a bad checkpoint fails here, once
+                    make_source(s, config.checkpoint, config.device, config.model_args, config.model_version,
+                                config.task.seed)
+                try:
+                    for record, trace in local_map_unordered(_run_one, [(r, record_trace) for r in todo],
+                                                             config.workers, _init_worker, (config,),
+                                                             what="clutter benchmark"):
+                        consume(record, trace)
+                except RuntimeError as exc:
+                    raise RuntimeError(f"{exc} (finished rounds are in {journal.path})") from exc.__cause__
         finally:
             bar.close()
         records = [done[r] for r in sorted(done) if r < config.rounds]
@@ -247,19 +374,85 @@ def markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def load_clutter_config(out: Path) -> ClutterBenchmark:
+    """The clutter run a results folder was written with (from its ``run.json``)."""
+    path = Path(out) / "run.json"
+    if not path.is_file():
+        raise ValueError(f"{out} is not a grasp benchmark output folder (no run.json)")
+    ident = read_json(path, fix="it names the run this folder holds: restore it")
+    if "task" not in ident:
+        raise ValueError(f"{out} holds single-object trials, not clutter rounds: replay one with --trial OBJECT:INDEX")
+    plugin = ident.get("plugin") or {}
+    return ClutterBenchmark(task=clutter_config_from_dict(ident["task"]),
+                            conditions=tuple(Condition.parse(c) for c in ident["conditions"]), rounds=1, out=Path(out),
+                            checkpoint=ident.get("checkpoint"), device=ident.get("device", "cpu"),
+                            model_args=tuple(plugin.get("args", {}).items()), progress=False)
+
+
+def replay_round(out: Path, index: int, rrd: Path | None = None, spawn: bool = False) -> tuple[dict, dict]:
+    """Re-simulate round ``index`` of a clutter results folder from its seed; ``(replayed, recorded)`` records,
+    timings left out. The replay is logged to ``rrd`` or a spawned viewer when asked."""
+    config = load_clutter_config(out)
+    recorded_ident = read_json(Path(out) / "run.json")
+    for key in ("checkpoint_sha256", "plugin", "assets_sha256"):
+        if key in recorded_ident and config.identity().get(key) != recorded_ident[key]:
+            raise ValueError(f"the {key.replace('_sha256', '')} of {out} has changed since the run ({key} differs): "
+                             "a replay would not reproduce it")
+    recorded = Journal(Path(out) / "rounds.jsonl", key=lambda r: int(r["round"]), kind="a round record").load()
+    if index not in recorded:
+        raise ValueError(f"{out} has no finished round {index} (it has {len(recorded)})")
+    record_trace = rrd is not None or spawn
+    runner = RoundRunner(config)
+    try:
+        record, trace = runner.run(index, record_trace)
+    finally:
+        runner.close()
+    if record_trace:
+        from benchmarks.grasp.recording import RoundRecorder
+
+        recorder = RoundRecorder(rrd, config.identity(), config.task.gripper, config.task.n_objects, spawn=spawn)
+        recorder.log_round(record, trace)
+        recorder.close()
+    return strip_timings(record), strip_timings(recorded[index])
+
+
 def main(config: ClutterBenchmark) -> int:
     """Run the clutter benchmark ``config``; print the summary. The exit status of the command."""
+    recorder = None
     try:
         with raise_on_sigterm():
-            run_rounds(config)
+            if config.rerun is not None:
+                from benchmarks.grasp.recording import RoundRecorder
+
+                recorder = RoundRecorder(config.rerun, config.identity(), config.task.gripper, config.task.n_objects)
+            run_rounds(config, on_round=None if recorder is None else recorder.log_round,
+                       record_trace=recorder is not None)
+            if recorder is not None:
+                recorder.close()
+                recorder = None
     except CLI_ERRORS as exc:
         return report_error(exc)
     except KeyboardInterrupt as exc:
         print(f"interrupted: the finished rounds are kept in {config.out}; run the same command again to go on",
               file=sys.stderr)
         return interrupt_exit_code(exc)
+    finally:
+        if recorder is not None:
+            recorder.close(quiet=True)
     print((config.out / "summary.md").read_text())
-    print(f"outputs in {config.out}")
+    recording = f"; recording {recorder_path}" if (recorder_path := _recording_of(config)) else ""
+    print(f"outputs in {config.out}{recording}")
     return 0
+
+
+def _recording_of(config: ClutterBenchmark) -> str:
+    if config.rerun is None:
+        return ""
+    parts = [config.rerun, *sorted(config.rerun.parent.glob(f"{config.rerun.stem}.[0-9]*{config.rerun.suffix}"))]
+    parts = [p for p in parts if p.exists()]
+    if len(parts) <= 1:
+        return str(config.rerun)
+    return (f"in {len(parts)} parts (open together: rerun "
+            f"{config.rerun.parent / config.rerun.stem}*{config.rerun.suffix})")
 
 

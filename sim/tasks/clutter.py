@@ -3,8 +3,9 @@
 A **round** starts from a seeded scene (:mod:`sim.physics.clutter`), saved once: every condition starts the round
 from that same state. Then, step by step:
 
-1. observe: one side view (:data:`sim.sensors.instances.SIDE_VIEW`, the depth noise of the config), the instance
-   masks of a perfect segmenter (the renderer's own: :mod:`sim.sensors.instances`);
+1. observe: one side view (:data:`sim.sensors.instances.SIDE_VIEW`, the depth noise of the config; or VGN's six,
+   ``view="vgn"``, each object's points united over them), the instance masks of a perfect segmenter (the
+   renderer's own: :mod:`sim.sensors.instances`);
 2. each visible object's partial cloud, occluded by its neighbours, as a single-object
    :class:`~sim.tasks.trials.TrialSetup` (the same type the single-object trials hand to cloud sources, so every
    source works unchanged: its ``complete`` is that object's ground-truth cloud, what the oracle plans on);
@@ -43,13 +44,21 @@ from sim.physics.scene import SimulationError
 from sim.physics.settings import PhysicsConfig
 from sim.planning.base import plan_options
 from sim.planning.grasp import Grasp
-from sim.sensors.instances import SIDE_VIEW, InstanceRenderer, observe_clutter
+from sim.sensors.instances import (
+    SIDE_VIEW,
+    VGN_VIEWS,
+    VIEWS,
+    ClutterObservation,
+    InstanceRenderer,
+    observe_clutter,
+)
 from sim.sensors.noise import DepthNoiseConfig
 from sim.sensors.observe import object_cloud, resample_to
 from sim.sensors.render import RenderConfig
 from sim.sensors.views import View
 from sim.tasks.execution import ExecutionConfig, FailureMode, GraspOutcome, execute_grasp
 from sim.tasks.trials import TrialSetup
+from tooling.files import config_from_dict
 
 LENIENT_LIFT = 0.10
 """VGN's success test: after the hand has retreated 10 cm ..."""
@@ -77,6 +86,9 @@ class ClutterConfig:
     depth_noise: str = "realsense"
     """``realsense`` (the full protocol's noise) or ``none``."""
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+    view: str = "side"
+    """``side``: GIGA's one side view (:data:`sim.sensors.instances.SIDE_VIEW`); ``vgn``: VGN's six views fused
+    (:data:`sim.sensors.instances.VGN_VIEWS`: each object's cloud the union of its points in them)."""
     min_points: int = 32
     """Objects with fewer distinct observed points are not planned on (too little of them is seen)."""
     max_failures: int = 2
@@ -87,6 +99,8 @@ class ClutterConfig:
     def __post_init__(self) -> None:
         if self.scene not in SCENE_KINDS:
             raise ValueError(f"scene must be {' or '.join(SCENE_KINDS)}, got {self.scene!r}")
+        if self.view not in VIEWS:
+            raise ValueError(f"view must be {' or '.join(VIEWS)}, got {self.view!r}")
         if self.depth_noise not in ("none", "realsense"):
             raise ValueError(f"depth_noise must be none or realsense, got {self.depth_noise!r}")
         if self.max_failures < 1:
@@ -99,6 +113,11 @@ class ClutterConfig:
     def check(self) -> None:
         """Refuse a pool that cannot make the scenes (:func:`sim.physics.clutter.check_pool`): a ``SceneError``."""
         check_pool(self.objects, self.n_objects)
+
+
+def clutter_config_from_dict(data: dict) -> ClutterConfig:
+    """The :class:`ClutterConfig` whose ``dataclasses.asdict`` (through JSON) is ``data`` (a run's ``run.json``)."""
+    return config_from_dict(ClutterConfig, data)
 
 
 @dataclass
@@ -153,6 +172,8 @@ class ClutterTask:
         self.scene: ClutterScene | None = None
         self.renderer: InstanceRenderer | None = None
         self.start: RoundStart | None = None
+        self.frame: ClutterObservation | None = None
+        """The last frame :meth:`get_observation` observed (RGB-D and instance masks)."""
 
     def close(self) -> None:
         if self.renderer is not None:
@@ -209,21 +230,25 @@ class ClutterTask:
         assert scene is not None and start is not None
         rng = np.random.default_rng([c.seed, start.round, step, 7])
         noise = c.noise if c.depth_noise == "realsense" else None
-        frame = observe_clutter(scene, self.renderer, SIDE_VIEW, noise, rng)
+        cameras = (SIDE_VIEW,) if c.view == "side" else VGN_VIEWS
+        frames = [observe_clutter(scene, self.renderer, camera, noise, rng) for camera in cameras]
+        self.frame = frames[0]  # the step's (first) whole frame, for recordings
         state = scene.get_state()
         out = []
         for i in scene.present():
-            obs = frame.object_observation(scene, i)
-            if len(obs.partial_world) < c.min_points:
+            seen = [f.object_observation(scene, i) for f in frames]
+            points = seen[0].partial_world if len(seen) == 1 else np.concatenate([o.partial_world for o in seen])
+            if len(points) < c.min_points:
                 continue
+            best = int(np.argmax([o.visible_pixels for o in seen]))  # the image and camera a completer is given
+            obs = seen[best]
             key = start.objects[i]
-            partial = resample_to(obs.partial_world, c.n_points, rng).astype(np.float32)
+            partial = resample_to(points, c.n_points, rng).astype(np.float32)
             complete = transform_points(scene.object_transform(i), self._object_cloud(i)).astype(np.float32)
             crop, K_crop, _ = object_crop(obs.rgb, obs.target_mask, obs.K_rgb, out_size=c.rgb_size)
-            view = View(obs, SIDE_VIEW, None, None, 0.0)
+            view = View(obs, cameras[best], None, None, 0.0)
             out.append((i, TrialSetup(key, self.catalog.index(key), setup_index, view, partial,
-                                      min(len(obs.partial_world), c.n_points), complete, crop, K_crop, state, 0.0,
-                                      0.0)))
+                                      min(len(points), c.n_points), complete, crop, K_crop, state, 0.0, 0.0)))
         return out
 
     def _object_cloud(self, index: int) -> np.ndarray:
@@ -240,7 +265,7 @@ class ClutterTask:
         """Run the round from its saved start with ``cloud_of`` and ``planner``; its record (JSON-ready).
 
         ``callback(step, setups, clouds, object_index, grasp)`` (optional) sees every step before its grasp runs
-        (for recordings)."""
+        (for recordings); a step where no grasp was found passes ``None, None``."""
         c, scene, start = self.config, self.scene, self.start
         assert scene is not None and start is not None, "initialize_episode first"
         scene.set_state(start.state)
@@ -264,6 +289,8 @@ class ClutterTask:
             best = self._plan(condition, start.round, step, setups, clouds, planner)
             t_plan = time.perf_counter() - t0
             if best is None:
+                if callback is not None:
+                    callback(step, setups, clouds, None, None)
                 end = "no_grasp_found"
                 steps.append({"step": step, "object": None, "outcome": FailureMode.NO_GRASP.value,
                               "seen": [s.key for _, s in setups], "seconds": {"observe": t_obs, "cloud": t_cloud,
@@ -289,7 +316,7 @@ class ClutterTask:
             else:
                 failures += 1
             try:
-                self._tidy(i if outcome.success else None)
+                self.tidy(i if outcome.success else None)
             except SimulationError as exc:
                 steps[-1]["after"] = str(exc)
                 end = "physics_unstable"
@@ -332,7 +359,7 @@ class ClutterTask:
         outcome = execute_grasp(scene, grasp, self.config.execution, check)
         return outcome, check.result
 
-    def _tidy(self, held: int | None) -> None:
+    def tidy(self, held: int | None) -> None:
         """After a grasp: remove the held object, park the gripper, settle, remove objects outside the workspace."""
         scene = self.scene
         if held is not None:

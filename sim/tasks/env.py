@@ -1,5 +1,8 @@
 """A Gymnasium environment for single-shot grasping of YCB objects: one observation, one grasp.
 
+``scene="packed"`` or ``"pile"`` (``gymnasium.make(ENV_ID, scene="pile")``) makes the clutter-removal
+environment of :mod:`sim.tasks.clutter_env` instead: an episode is a round of the clutter benchmark.
+
 ``import sim.tasks.env`` registers :data:`ENV_ID` (``hgac/YCBGrasp-v0``); without the import,
 ``gymnasium.make("sim.tasks.env:hgac/YCBGrasp-v0")`` imports it on the fly. (Gymnasium 1.x no longer
 loads third-party environments from package entry points, so there is no plugin hook to rely on.)
@@ -26,7 +29,17 @@ from gymnasium import spaces
 
 from sim.assets import load_catalog, require_installed
 from sim.physics.scene import COLLISION_GROUP, SimulationError
-from sim.planning.grasp import Grasp
+from sim.tasks.actions import (  # the action space is part of this module's API: re-exported
+    ACTION_XY_LIMIT,
+    ACTION_Z_RANGE,
+    INVALID_ACTION,
+    MAX_SETUP_ATTEMPTS,
+    MIN_QUAT_NORM,
+    MIN_WIDTH,
+    action_from_grasp,
+    grasp_from_action,
+)
+from sim.tasks.clutter_env import ClutterGraspEnv
 from sim.tasks.protocols import protocol_settings
 from sim.tasks.task import CLOUD_LIMIT, DEPTH_LIMIT, Task, grasp_task
 from sim.tasks.trials import TrialConfig, TrialSetup, TrialWorld, with_occluders
@@ -34,53 +47,13 @@ from tooling.files import json_safe
 
 ENV_ID = "hgac/YCBGrasp-v0"
 
-ACTION_XY_LIMIT = 0.3
-"""The TCP's x and y are bounded to [-0.3, 0.3] m around the table centre (targets land within 3 cm of it)."""
-ACTION_Z_RANGE = (0.0, 0.5)
-"""Bounds of the TCP's height above the table top, metres."""
-MIN_QUAT_NORM = 1e-3
-"""Quaternions shorter than this have no direction worth normalising: the action is invalid."""
-MIN_WIDTH = 1e-4
-"""Openings below this (metres) are raised to it: a :class:`Grasp` needs a positive width."""
-MAX_SETUP_ATTEMPTS = 5
-"""Trial indices drawn per reset before giving up on an object that has no acceptable view."""
-INVALID_ACTION = "invalid_action"
-"""``info["failure_mode"]`` of an action that is no grasp (non-finite, or a quaternion near zero)."""
+__all__ = ["ACTION_XY_LIMIT", "ACTION_Z_RANGE", "ENV_ID", "INVALID_ACTION", "MAX_SETUP_ATTEMPTS", "MIN_QUAT_NORM",
+           "MIN_WIDTH", "YCBGraspEnv", "action_from_grasp", "grasp_from_action"]
 
 RENDER_LOOKAT = (0.0, 0.0, 0.12)
 """Look-at point of the third-person render camera (world, metres): the table centre, raised so a lifted
 object stays in the frame."""
 RENDER_DISTANCE, RENDER_AZIMUTH_DEG, RENDER_ELEVATION_DEG = 0.75, 135.0, -20.0
-
-
-def action_from_grasp(grasp: Grasp) -> np.ndarray:
-    """The (8,) float32 action ``[x, y, z, qw, qx, qy, qz, width]`` of a grasp (TCP in the world frame, metres;
-    hand orientation as a unit quaternion with ``qw >= 0``; opening in metres). Not clipped to the action
-    space: :meth:`YCBGraspEnv.step` clips the position and the width."""
-    q = grasp.quat_wxyz()
-    if q[0] < 0:
-        q = -q
-    return np.concatenate([grasp.position, q, [grasp.width]]).astype(np.float32)
-
-
-def grasp_from_action(action: np.ndarray) -> Grasp:
-    """The :class:`Grasp` of an (8,) action (see :func:`action_from_grasp`); the quaternion is normalised.
-
-    Raises ``ValueError`` for a non-finite action, a quaternion shorter than :data:`MIN_QUAT_NORM` or a
-    width <= 0 m. No clipping happens here.
-    """
-    a = np.asarray(action, dtype=np.float64)
-    if a.shape != (8,):
-        raise ValueError(f"a grasp action has shape (8,), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError("the action has non-finite values")
-    q = a[3:7]
-    norm = float(np.linalg.norm(q))
-    if norm < MIN_QUAT_NORM:
-        raise ValueError(f"the orientation quaternion has norm {norm:.2e} < {MIN_QUAT_NORM}: no orientation")
-    rot = np.zeros(9)
-    mujoco.mju_quat2Mat(rot, q / norm)
-    return Grasp(a[:3].copy(), rot.reshape(3, 3), float(a[7]), planner="action")
 
 
 class YCBGraspEnv(gym.Env):
@@ -141,12 +114,22 @@ class YCBGraspEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
+    def __new__(cls, *args, scene: str = "single", **kwargs):
+        """``scene="packed"`` or ``"pile"`` makes the clutter-removal environment instead
+        (:class:`sim.tasks.clutter_env.ClutterGraspEnv`, with its own arguments); ``"single"`` (the default) this
+        one."""
+        if scene != "single":
+            return ClutterGraspEnv(scene, *args, **kwargs)
+        return super().__new__(cls)
+
     def __init__(self, objects: Sequence[str] | None = None, config: TrialConfig | None = None,
                  occluder_probability: float | None = None, depth_noise: str | None = None,
                  render_mode: str | None = None, camera_size: tuple[int, int] | None = None,
-                 protocol: str | None = None):
+                 protocol: str | None = None, scene: str = "single"):
         """
         Args:
+            scene: ``single`` (this environment: one object, one grasp); ``packed`` or ``pile`` give the clutter
+                removal environment (:mod:`sim.tasks.clutter_env`: an episode is a benchmark round).
             objects: catalog keys (or bare names/ids) of the objects episodes draw from; all 21 when None (the
                 protocol's with ``protocol``).
             config: trial settings (seed of the trials, image size, cloud size, physics, gripper, execution);

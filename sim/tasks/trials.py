@@ -11,9 +11,7 @@ failure is always about the grasp and never about an obstacle the planner was no
 
 from __future__ import annotations
 
-import dataclasses
 import time
-import typing
 import zlib
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
@@ -30,6 +28,7 @@ from sim.sensors.config import ObservationConfig, build_world
 from sim.sensors.observe import complete_cloud, resample_to
 from sim.sensors.views import View, ViewDistribution, random_rotation, sample_view, upright_rotation, ycb_occluder_pool
 from sim.tasks.execution import ExecutionConfig, GraspOutcome, StepCallback, execute_grasp
+from tooling.files import config_from_dict
 
 if TYPE_CHECKING:
     from sim.physics.scene import Scene
@@ -212,22 +211,6 @@ def with_occluders(config: TrialConfig, probability: float) -> TrialConfig:
     return replace(config, view=replace(config.view, occluder_probability=float(probability)))
 
 
-def _from_dict(cls, data: dict):
-    """Rebuild a (nested, frozen) config dataclass from its ``asdict`` JSON form (lists back to tuples)."""
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in data:
-            continue
-        v, hint = data[f.name], hints[f.name]
-        if dataclasses.is_dataclass(hint):
-            v = _from_dict(hint, v)
-        elif isinstance(v, list):
-            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-        kwargs[f.name] = v
-    return cls(**kwargs)
-
-
 def trial_config_from_dict(data: dict) -> TrialConfig:
     """The :class:`TrialConfig` whose ``dataclasses.asdict`` (through JSON) is ``data``."""
-    return _from_dict(TrialConfig, data)
+    return config_from_dict(TrialConfig, data)
