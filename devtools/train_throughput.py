@@ -1,7 +1,8 @@
-"""Training throughput levers side by side, in one run: threads, bf16 autocast, ``torch.compile`` and 2-process DDP.
+"""Training throughput levers side by side, in one run: threads, bf16 autocast, ``torch.compile``, 2-process DDP
+and the cached input geometry.
 
     python -m devtools.train_throughput [--model hgacnet-cpu] [--batch-size 32] [--steps 5] [--warmup 1]
-                                          [--variants eager-1t eager-2t bf16-1t compile-1t ddp-2x1t]
+                                          [--variants eager-1t eager-2t bf16-1t compile-1t ddp-2x1t geo-1t]
                                           [--image cached|live] [--model-overrides JSON] [--json FILE]
 
 Every variant trains its own copy of ONE seeded model (the same initial weights) on the same global batches
@@ -10,7 +11,10 @@ of 2048 points, in the network frame; with ``--image cached`` the frozen encoder
 as the trainer's feature cache serves them), one step being what :mod:`hgac.train` does per batch: forward,
 :func:`hgac.losses.total_loss`, backward, Adam step on the trainable parameters. Variants:
 
-* ``eager-Nt``: plain eager PyTorch on N torch threads (``torch.set_num_threads``);
+* ``eager-Nt``: plain eager PyTorch on N torch threads (``torch.set_num_threads``), the model computing its input
+  geometry (the decoder's FPS, HGACNet's first kNN graph) every step, as ``hgac.train --no-geometry-cache`` does;
+* ``geo-Nt``: eager, with that geometry computed once beforehand (``model.input_geometry``, untimed) and passed to
+  every step, as ``hgac.train``'s default ``--geometry-cache`` serves it from the second epoch on;
 * ``bf16-Nt``: the forward pass under :func:`hgac.precision.autocast` (``hgac.train --precision bf16``), losses in
   float32;
 * ``compile-Nt``: the model wrapped in ``torch.compile`` (default mode); its first call (the compilation) is
@@ -57,13 +61,13 @@ from devtools.model_speed import unit_ball_clouds
 from tooling.cli import build_parser, option, parsed_fields
 from tooling.provenance import environment
 
-VARIANT = re.compile(r"^(eager|bf16|compile)-(\d+)t$|^ddp-(\d+)x(\d+)t$")
-DEFAULT_VARIANTS = ("eager-1t", "eager-2t", "bf16-1t", "compile-1t", "ddp-2x1t")
+VARIANT = re.compile(r"^(eager|bf16|compile|geo)-(\d+)t$|^ddp-(\d+)x(\d+)t$")
+DEFAULT_VARIANTS = ("eager-1t", "eager-2t", "bf16-1t", "compile-1t", "ddp-2x1t", "geo-1t")
 
 
 @dataclass(frozen=True)
 class Variant:
-    """One way of running a training step: ``kind`` (eager / bf16 / compile / ddp), ``threads`` per process and
+    """One way of running a training step: ``kind`` (eager / bf16 / compile / geo / ddp), ``threads`` per process and
     ``processes``."""
 
     name: str
@@ -73,14 +77,14 @@ class Variant:
 
 
 def parse_variant(name: str) -> Variant:
-    """``eager-1t``, ``bf16-2t``, ``compile-1t``, ``ddp-2x1t`` ... as a :class:`Variant`.
+    """``eager-1t``, ``bf16-2t``, ``compile-1t``, ``geo-1t``, ``ddp-2x1t`` ... as a :class:`Variant`.
 
     Raises:
         ValueError: a name of another form, or zero threads / fewer than 2 DDP processes.
     """
     m = VARIANT.match(name)
     if m is None:
-        raise ValueError(f"unknown variant {name!r}: expected eager-Nt, bf16-Nt, compile-Nt or ddp-PxNt "
+        raise ValueError(f"unknown variant {name!r}: expected eager-Nt, bf16-Nt, compile-Nt, geo-Nt or ddp-PxNt "
                          "(e.g. eager-1t, ddp-2x1t)")
     if m.group(1):
         variant = Variant(name, m.group(1), int(m.group(2)))
@@ -137,6 +141,8 @@ class _Stepper:
         self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad], lr=1e-3)
         precision = "bf16" if variant.kind == "bf16" else "fp32"
         kwargs = {k: v for k, v in inputs.items() if k != "partial"}
+        if variant.kind == "geo":  # computed once, as the trainer's geometry cache does
+            kwargs.update(self.model.input_geometry(inputs["partial"]))
 
         def step() -> float:
             self.optimizer.zero_grad(set_to_none=True)
@@ -301,7 +307,7 @@ class TrainThroughputCommand:
     steps: int = option(5, "timed steps per variant")
     warmup: int = option(1, "untimed steps per variant before timing (at least 1: it holds a compiled variant's "
                          "compilation)")
-    variants: tuple[str, ...] = option(DEFAULT_VARIANTS, "eager-Nt, bf16-Nt, compile-Nt, ddp-PxNt")
+    variants: tuple[str, ...] = option(DEFAULT_VARIANTS, "eager-Nt, bf16-Nt, compile-Nt, geo-Nt, ddp-PxNt")
     image: str = option("cached", "image path of an image model: cached tokens (as the feature cache) or the live "
                         "frozen Swin", choices=("cached", "live"))
     json: Path | None = option(None, "also write the results here")

@@ -28,6 +28,7 @@ def test_variant_names():
     assert parse_variant("bf16-2t") == Variant("bf16-2t", "bf16", 2, 1)
     assert parse_variant("compile-1t") == Variant("compile-1t", "compile", 1, 1)
     assert parse_variant("ddp-2x1t") == Variant("ddp-2x1t", "ddp", 1, 2)
+    assert parse_variant("geo-1t") == Variant("geo-1t", "geo", 1, 1)
     for bad in ("eager", "fast-1t", "ddp-1x1t", "eager-0t", "ddp-2x"):
         with pytest.raises(ValueError, match=bad):
             parse_variant(bad)
@@ -69,6 +70,17 @@ def test_single_process_variants_train_the_same_model_on_the_same_batch():
     assert not any(p.grad is not None for p in model.parameters())  # every variant trained its own copy
     table = format_table(rows)
     assert table.count("\n") == 4 and "| eager-1t | 1 x 1 |" in table and "| 1.00 | +0.0e+00 | +0.0e+00 |" in table
+
+
+def test_cached_geometry_variant_follows_eager_exactly():
+    """``geo-1t`` passes the input geometry computed once (as hgac.train's geometry cache serves it): the same
+    indices, so every step's loss is eager-1t's, bit for bit, after the updates too."""
+    model, inputs, gt = _setup("hgacnet-cpu", TINY, 4, "cached")
+    rows = run_single([parse_variant("eager-1t"), parse_variant("geo-1t")], model, inputs, gt, steps=2, warmup=1,
+                      progress=False)
+    eager, geo = rows
+    assert geo["variant"] == "geo-1t" and geo["losses"] == eager["losses"] and len(geo["losses"]) == 3
+    assert geo["losses"][0] != geo["losses"][-1]
 
 
 def test_ddp_variant_reproduces_the_single_process_training():

@@ -383,10 +383,13 @@ class HGAEncoder(nn.Module):
         self.local_dim = c.local_dim if c.use_local else None
         self.global_dim = c.global_dim
 
-    def forward(self, xyz: Tensor) -> HGAEncoderOutput:
-        """``xyz`` ``[B, N_p, 3]`` (checked by the caller) -> :class:`HGAEncoderOutput`."""
+    def forward(self, xyz: Tensor, knn_index: Tensor | None = None) -> HGAEncoderOutput:
+        """``xyz`` ``[B, N_p, 3]`` (checked by the caller) -> :class:`HGAEncoderOutput`.
+
+        ``knn_index``: optional ``[B, N_p, k]`` :func:`knn_graph` of ``xyz`` (checked by the caller), the first graph
+        descriptor's graph when the caller has it already; the later graphs are over the points GAD keeps."""
         f = self.shared_mlp(xyz)
-        h1, idx1 = self.gd1(xyz, f)
+        h1, idx1 = self.gd1(xyz, f, knn_index)
         ds1 = self.gad1(xyz, h1, idx1)
         f1 = self.pe1(ds1.features, ds1.xyz)
         h2, idx2 = self.gd2(ds1.xyz, f1)

@@ -16,7 +16,7 @@ from hgac.ops import all_finite, farthest_point_sample
 
 from .config import HGACNetConfig
 from .decoder import AttentionDecoder
-from .hga_encoder import HGAEncoder
+from .hga_encoder import HGAEncoder, knn_graph
 from .image_encoder import SwinImageEncoder
 from .mscf import MSCF, ContrastiveHead
 from .registry import register_architecture
@@ -156,6 +156,34 @@ class CompletionModel(nn.Module):
             raise ValueError(f"expected {want}, got values in [{int(fps_index.min())}, {int(fps_index.max())}]")
         return fps_index.to(device=device, dtype=torch.long)
 
+    def check_knn_index(self, knn_index: object, batch: int, device: torch.device) -> Tensor:
+        """Validate a precomputed kNN graph of the partial cloud ``[B, num_points, k]`` (integer, values in
+        ``[0, num_points)``)."""
+        n, k = self.config.num_points, self.config.k
+        want = f"knn_index of shape [{batch}, {n}, {k}], integer indices in [0, {n})"
+        if not isinstance(knn_index, Tensor):
+            raise ValueError(f"expected {want}, got {type(knn_index).__name__}")
+        if (tuple(knn_index.shape) != (batch, n, k) or knn_index.dtype.is_floating_point
+                or knn_index.dtype == torch.bool):
+            raise ValueError(f"expected {want}, got shape {tuple(knn_index.shape)} {knn_index.dtype}")
+        lo, hi = torch.aminmax(knn_index)
+        if int(lo) < 0 or int(hi) >= n:
+            raise ValueError(f"expected {want}, got values in [{int(lo)}, {int(hi)}]")
+        return knn_index.to(device=device, dtype=torch.long)
+
+    def input_geometry(self, partial: Tensor) -> dict[str, Tensor]:
+        """What ``forward`` computes from the partial cloud ``[B, num_points, 3]`` alone (no weights involved),
+        as ``forward``'s keyword arguments: here the decoder's ``fps_index`` ``[B, num_fps_points]``. A caller that
+        feeds the same cloud again (training: every epoch) computes it once and passes it back; the outputs are
+        then those of a plain call, bit for bit. Checked like ``forward``'s ``partial``. No gradient."""
+        partial = self.check_partial(partial).detach()
+        with torch.no_grad():
+            return self._input_geometry(partial)
+
+    def _input_geometry(self, partial: Tensor) -> dict[str, Tensor]:
+        """:meth:`input_geometry` of a checked cloud."""
+        return {"fps_index": farthest_point_sample(partial, self.config.num_fps_points)}
+
     def checked_inputs(self, partial: object, rgb: object | None, image_tokens: object | None,
                        fps_index: object | None) -> tuple[Tensor, tuple[Tensor, ...] | None, Tensor | None]:
         """``forward``'s inputs checked: the partial cloud, the image tokens (:meth:`image_tokens_for`) and the
@@ -215,6 +243,10 @@ class HGACNet(CompletionModel):
             prediction, when the caller has them (FPS costs ~10 ms per 2048-point cloud on CPU). A partial made
             by :func:`resample_partial` from MORE than ``num_points`` points is in exact-FPS order, so (FPS being
             greedy) its own FPS is ``arange(num_fps_points)``, exact ties aside: pass that. Default: computed.
+        knn_index: optional ``[B, num_points, k]`` kNN graph of ``partial`` (the first graph descriptor's; the
+            later ones are over the points GAD keeps, which the weights choose). Default: computed.
+        :meth:`input_geometry` computes both (what a trainer caches per sample, ``hgac.train --geometry-cache``);
+        given back, the outputs are those of a call without them, bit for bit.
 
     Returns a dict:
         ``completion`` ``[B, 2048, 3]``: ``coarse`` then the FPS subsample of ``partial``;
@@ -241,10 +273,17 @@ class HGACNet(CompletionModel):
             self.closs_point_head = self.closs_image_head = None
         self.decoder = self._build_decoder(self.fusion.out_dim)
 
+    def _input_geometry(self, partial: Tensor) -> dict[str, Tensor]:
+        """The decoder's ``fps_index`` and the encoder's first kNN graph ``knn_index`` (see
+        :meth:`CompletionModel.input_geometry`)."""
+        return {**super()._input_geometry(partial), "knn_index": knn_graph(partial, self.config.k)}
+
     def forward(self, partial: Tensor, rgb: Tensor | None = None, image_tokens: ImageTokens | None = None,
-                fps_index: Tensor | None = None) -> dict[str, Tensor]:
+                fps_index: Tensor | None = None, knn_index: Tensor | None = None) -> dict[str, Tensor]:
         partial, tokens, fps_index = self.checked_inputs(partial, rgb, image_tokens, fps_index)
-        enc = self.point_encoder(partial)
+        if knn_index is not None:
+            knn_index = self.check_knn_index(knn_index, partial.shape[0], partial.device)
+        enc = self.point_encoder(partial, knn_index)
         fused = self.fusion(enc.global_features, enc.local_features, tokens, enc.global_index)
         dec = self.decoder(fused.tokens, partial, fps_index)
         out = {"completion": dec.completion, "coarse": dec.coarse, "fps_index": dec.fps_index,

@@ -91,6 +91,8 @@ class TrainConfig:
     num_workers: int = option(0, "DataLoader worker processes")
     max_steps: int | None = option(None, "stop after this many optimizer steps in all (checkpoint kept; the lr "
                                        "schedule still spans all epochs, so a resumed run continues exactly)")
+    geometry_cache: bool = option(True, "compute each partial cloud's FPS and first kNN graph once and reuse them "
+                                  "every epoch (same outputs; --no-geometry-cache recomputes them every step)")
     progress: bool = option(True, "tqdm progress bar")
 
     def __post_init__(self) -> None:

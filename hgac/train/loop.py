@@ -28,6 +28,7 @@ from hgac.normalize import partial_frame
 from hgac.ops import chamfer_distance
 from hgac.precision import autocast, outputs_to_float32
 from hgac.train.config import TRAJECTORY_DEFAULTS, TRAJECTORY_FIELDS, RunSummary, TrainConfig
+from hgac.train.geometry import GeometryCache
 from tooling.files import atomic_write
 from tooling.provenance import warn_if_different
 from tooling.runfolder import RunFolder
@@ -79,34 +80,48 @@ def _fit_points(partial: Tensor, n: int) -> Tensor:
     return torch.stack([resample_partial(p, n) for p in partial])
 
 
-def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool, net: nn.Module | None = None,
-             precision: str = "fp32") -> tuple[dict, Tensor, Any]:
-    """Model outputs (float32), the ground truth in the network frame, and the frame (similarity) of the batch.
-
-    ``net``: what to call for the forward pass (the DDP wrapper of ``model`` in training; ``model`` when None).
-    ``precision``: ``bf16`` runs only the network under autocast; the frame and its application stay float32.
-    """
-    net = model if net is None else net
+def _network_partial(model: nn.Module, batch: dict, device: torch.device) -> tuple[Tensor, Any]:
+    """The batch's partial clouds as the model receives them (resampled to its ``num_points``, in the network
+    frame) and that frame (similarity)."""
     partial = _fit_points(batch["partial"].to(device, non_blocking=True), model.config.num_points)
     # the dataset pads sparse views with duplicates after the distinct points: keep them out of the frame
     n_valid = batch["partial_unique"].to(device, non_blocking=True).clamp(max=partial.shape[1])
     frame = partial_frame(partial, n_valid)
-    p, gt = frame.apply(partial), frame.apply(batch["complete"].to(device, non_blocking=True))
+    return frame.apply(partial), frame
+
+
+def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool, net: nn.Module | None = None,
+             precision: str = "fp32", geometry: GeometryCache | dict[str, Tensor] | None = None
+             ) -> tuple[dict, Tensor, Any]:
+    """Model outputs (float32), the ground truth in the network frame, and the frame (similarity) of the batch.
+
+    ``net``: what to call for the forward pass (the DDP wrapper of ``model`` in training; ``model`` when None).
+    ``precision``: ``bf16`` runs only the network under autocast; the frame and its application stay float32.
+    ``geometry``: the input geometry to pass (``model.input_geometry``'s keywords), or a :class:`GeometryCache`
+    to take it from (None: the model computes it).
+    """
+    net = model if net is None else net
+    p, frame = _network_partial(model, batch, device)
+    gt = frame.apply(batch["complete"].to(device, non_blocking=True))
+    if isinstance(geometry, GeometryCache):
+        geometry = geometry.for_batch(batch["path"], lambda: p, device)
+    extra = geometry or {}
     with autocast(device, precision):
         if model.image_encoder is None:
-            out = net(p)
+            out = net(p, **extra)
         elif cached:
-            out = net(p, image_tokens=tuple(t.to(device, non_blocking=True) for t in batch["image_tokens"]))
+            out = net(p, image_tokens=tuple(t.to(device, non_blocking=True) for t in batch["image_tokens"]), **extra)
         else:
-            out = net(p, rgb=batch["rgb"].to(device, non_blocking=True))
+            out = net(p, rgb=batch["rgb"].to(device, non_blocking=True), **extra)
     return (out if precision == "fp32" else outputs_to_float32(out)), gt, frame
 
 
 @torch.no_grad()
 def _evaluate_sums(model: nn.Module, dataset: Dataset, batch_size: int, device: torch.device, cached: bool,
-                   indices: Sequence[int], precision: str) -> tuple[float, float, float, int]:
+                   indices: Sequence[int], precision: str, geometry: GeometryCache | None = None
+                   ) -> tuple[float, float, float, int]:
     """(sum of ``L_CD2`` in the network frame, its sum in mm^2, the sum of F-Score@5 mm (metres, Euclidean), number
-    of samples) over ``indices`` of ``dataset``."""
+    of samples) over ``indices`` of ``dataset`` (``geometry``: a cache of the samples' input geometry, or None)."""
     was_training = model.training
     model.eval()
     total, total_mm2, total_f5, n = 0.0, 0.0, 0.0, 0
@@ -114,7 +129,7 @@ def _evaluate_sums(model: nn.Module, dataset: Dataset, batch_size: int, device: 
     loader = _loader(dataset, [indices[i:i + batch_size] for i in range(0, len(indices), batch_size)], (0, 2), 0,
                      pin_memory=device.type == "cuda")
     for batch in loader:
-        out, gt, frame = _forward(model, batch, device, cached, precision=precision)
+        out, gt, frame = _forward(model, batch, device, cached, precision=precision, geometry=geometry)
         cd = chamfer_distance(out["completion"], gt, reduction="none")
         total += float(cd.sum())
         total_mm2 += float((cd * frame.scale.reshape(-1) ** 2).sum()) * 1e6
@@ -128,12 +143,13 @@ def _evaluate_sums(model: nn.Module, dataset: Dataset, batch_size: int, device: 
 @torch.no_grad()
 def evaluate(model: nn.Module, dataset: Dataset, batch_size: int = 32, device: str | torch.device = "cpu",
              cached: bool = False, *, indices: Sequence[int] | None = None,
-             precision: str = "fp32") -> dict[str, float]:
+             precision: str = "fp32", geometry: GeometryCache | None = None) -> dict[str, float]:
     """Mean ``L_CD2`` over a dataset (or its samples ``indices``), in the network frame (``cd``, unitless: the
     partial cloud's unit ball), in mm^2 after mapping back to metres (``cd_mm2``), F-Score@5 mm in metres
-    (``fscore@5mm``, :func:`hgac.metrics.completion_metrics`, as ``hgac.evaluate`` reports it); ``n`` samples."""
+    (``fscore@5mm``, :func:`hgac.metrics.completion_metrics`, as ``hgac.evaluate`` reports it); ``n`` samples.
+    ``geometry``: a :class:`~hgac.train.geometry.GeometryCache` of ``model`` to serve the input geometry from."""
     idx = range(len(dataset)) if indices is None else indices
-    sums = _evaluate_sums(model, dataset, batch_size, torch.device(device), cached, idx, precision)
+    sums = _evaluate_sums(model, dataset, batch_size, torch.device(device), cached, idx, precision, geometry)
     return _means(*sums)
 
 
@@ -258,6 +274,8 @@ class _Run:
         self.trajectory = {k: cfg.to_dict()[k] for k in TRAJECTORY_FIELDS}
         self.trajectory["cached_image_features"] = self.cached
         self.net: nn.Module = self.model  # what the training forward pass calls: the DDP wrapper under torchrun
+        # FPS and the first kNN graph of each partial cloud, computed at its first use (hgac.train.geometry)
+        self.geometry = GeometryCache(self.model) if cfg.geometry_cache else None
 
     # ------------------------------------------------------------------ checkpoints
     def _training_state(self, full: bool) -> dict[str, Any]:
@@ -363,12 +381,12 @@ class _Run:
             return
         if self.ctx is None:
             m = evaluate(self.model, self.val_data, self.cfg.batch_size, self.device, self.cached,
-                         precision=self.cfg.precision)
+                         precision=self.cfg.precision, geometry=self.geometry)
         else:  # each rank a contiguous slice of the test split; the sums are reduced: the single-process means
             sizes = shard_sizes(len(self.val_data), self.world_size)
             start = sum(sizes[:self.rank])
             sums = _evaluate_sums(self.model, self.val_data, self.cfg.batch_size, self.device, self.cached,
-                                  range(start, start + sizes[self.rank]), self.cfg.precision)
+                                  range(start, start + sizes[self.rank]), self.cfg.precision, self.geometry)
             m = _means(*self.ctx.all_reduce_sum(sums))
         self.val_cd = m["cd"]
         self._log({"kind": "val", "epoch": self.epoch, "step": self.step, **m})
@@ -426,9 +444,17 @@ class _Run:
                        leave=False, desc=f"{self.name} epoch {self.epoch + 1}/{cfg.epochs}", dynamic_ncols=True)
             for batch, batch_sizes in zip(loader, sizes, strict=True):
                 lr = self.optimizer.param_groups[0]["lr"]
+                # FPS and kNN of the unturned clouds, cached or not: a turn keeps every distance, and the turned
+                # float32 clouds' own indices would differ only where the rounding of the turn flips a near-tie
+                geometry = None
+                if self.geometry is not None:
+                    geometry = self.geometry.for_batch(
+                        batch["path"], lambda b=batch: _network_partial(self.model, b, self.device)[0], self.device)
+                elif cfg.yaw_augmentation:
+                    geometry = self.model.input_geometry(_network_partial(self.model, batch, self.device)[0])
                 if cfg.yaw_augmentation:
                     batch = yaw_augment(batch, cfg.seed, self.epoch)
-                out, gt, _ = _forward(self.model, batch, self.device, self.cached, self.net, cfg.precision)
+                out, gt, _ = _forward(self.model, batch, self.device, self.cached, self.net, cfg.precision, geometry)
                 if self.ctx is None:
                     losses = total_loss(out, gt, self.model_config)
                     loss = losses["loss"]
