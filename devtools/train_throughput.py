@@ -13,8 +13,9 @@ as the trainer's feature cache serves them), one step being what :mod:`hgac.trai
 
 * ``eager-Nt``: plain eager PyTorch on N torch threads (``torch.set_num_threads``), the model computing its input
   geometry (the decoder's FPS, HGACNet's first kNN graph) every step, as ``hgac.train --no-geometry-cache`` does;
-* ``geo-Nt``: eager, with that geometry computed once beforehand (``model.input_geometry``, untimed) and passed to
-  every step, as ``hgac.train``'s default ``--geometry-cache`` serves it from the second epoch on;
+* ``geo-Nt``: eager, with that geometry and the copied input points' Chamfer parts computed once beforehand
+  (:class:`hgac.train.geometry.GeometryCache`, untimed) and given to every step, as ``hgac.train``'s default
+  ``--geometry-cache`` serves them from the second epoch on;
 * ``bf16-Nt``: the forward pass under :func:`hgac.precision.autocast` (``hgac.train --precision bf16``), losses in
   float32;
 * ``compile-Nt``: the model wrapped in ``torch.compile`` (default mode); its first call (the compilation) is
@@ -141,14 +142,20 @@ class _Stepper:
         self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad], lr=1e-3)
         precision = "bf16" if variant.kind == "bf16" else "fp32"
         kwargs = {k: v for k, v in inputs.items() if k != "partial"}
-        if variant.kind == "geo":  # computed once, as the trainer's geometry cache does
-            kwargs.update(self.model.input_geometry(inputs["partial"]))
+        loss_terms: dict[str, torch.Tensor] = {}
+        if variant.kind == "geo":  # computed once (untimed), as the trainer's geometry cache does
+            from hgac.train.geometry import GeometryCache
+
+            paths = [f"sample{i}" for i in range(gt.shape[0])]
+            cached = GeometryCache(self.model).for_batch(paths, lambda: (inputs["partial"], gt), torch.device("cpu"))
+            kwargs.update(cached.model)
+            loss_terms = cached.loss
 
         def step() -> float:
             self.optimizer.zero_grad(set_to_none=True)
             with autocast("cpu", precision):
                 out = self.net(inputs["partial"], **kwargs)
-            loss = total_loss(outputs_to_float32(out), gt, self.model.config)["loss"]
+            loss = total_loss({**outputs_to_float32(out), **loss_terms}, gt, self.model.config)["loss"]
             loss.backward()
             self.optimizer.step()
             return float(loss.detach())

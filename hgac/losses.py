@@ -10,9 +10,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from hgac.models.config import CD_TARGETS, HGACNetConfig
-from hgac.ops import chamfer_distance
+from hgac.ops import chamfer_distance, chamfer_from_distances, check_points, nearest_neighbor
 
-__all__ = ["CD_TARGETS", "chamfer_loss", "completion_loss", "contrastive_loss", "guidance_term", "total_loss"]
+__all__ = ["CD_TARGETS", "KEPT_TERMS", "chamfer_loss", "completion_loss", "contrastive_loss", "guidance_term",
+           "total_loss"]
 
 
 def contrastive_loss(point_emb: Tensor, image_emb: Tensor, temperature: float = 0.07) -> Tensor:
@@ -55,6 +56,38 @@ def completion_loss(pred: Tensor, gt: Tensor, metric: str = "l2") -> Tensor:
     return chamfer_distance(pred, gt, reduction="mean", metric=metric)
 
 
+#: optional output entries with the Chamfer parts of the copied input points, which the weights do not change:
+#: ``kept_gt_dist2`` ``[B, n_fps]`` (each copied point's squared distance to the nearest ground-truth point) and
+#: ``gt_kept_dist2`` ``[B, M]`` (each ground-truth point's to the nearest copied point); see :func:`chamfer_loss`
+KEPT_TERMS = ("kept_gt_dist2", "gt_kept_dist2")
+
+
+def _chamfer_with_kept_terms(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfig,
+                             reduction: str) -> Tensor:
+    """:func:`chamfer_loss` from the predicted points' distances and the copied points' given ones."""
+    coarse, completion = outputs.get("coarse"), outputs.get("completion")
+    d_kg, d_gk = (outputs[k] for k in KEPT_TERMS)
+    check_points(coarse, "outputs['coarse']", 3)
+    check_points(gt, "gt", 3)
+    b, m = gt.shape[:2]
+    if (not isinstance(completion, Tensor) or completion.shape[:2] != (b, coarse.shape[1] + d_kg.shape[-1])
+            or d_kg.shape[0] != b or tuple(d_gk.shape) != (b, m)):
+        raise ValueError(f"{KEPT_TERMS} must be [B, n_fps] and [B, M] for a completion of the predicted points then "
+                         f"n_fps copied ones: got {tuple(d_kg.shape)} and {tuple(d_gk.shape)} for coarse "
+                         f"{tuple(coarse.shape)}, completion {tuple(getattr(completion, 'shape', ()))}, gt "
+                         f"{tuple(gt.shape)}")
+    d_cg, _ = nearest_neighbor(coarse, gt)
+    d_gc, _ = nearest_neighbor(gt, coarse)
+    terms = []
+    if config.cd_target in ("completion", "both"):  # the completion's distances, assembled from the two parts
+        d_pg = torch.cat([d_cg, d_kg.to(d_cg.dtype)], dim=1)
+        terms.append(chamfer_from_distances(d_pg, torch.minimum(d_gc, d_gk.to(d_gc.dtype)), reduction,
+                                            config.cd_loss))
+    if config.cd_target in ("predicted", "both"):
+        terms.append(chamfer_from_distances(d_cg, d_gc, reduction, config.cd_loss))
+    return terms[0] if len(terms) == 1 else terms[0] + terms[1]
+
+
 def chamfer_loss(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfig,
                  reduction: str = "mean") -> Tensor:
     """The Chamfer term of the training loss as ``config.cd_target`` and ``config.cd_loss`` choose it (network
@@ -69,9 +102,16 @@ def chamfer_loss(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfi
 
     A ground-truth point near the copied input points costs the predicted points nothing under ``"completion"``;
     a hidden one whose nearest output point is a copied input point passes no gradient to the decoder either.
+
+    With the :data:`KEPT_TERMS` in ``outputs`` (the trainer's geometry cache computes them once per sample), the
+    completion's distances are assembled from the predicted points' (which ``"both"`` needs anyway) and those
+    given: the same values (a ground-truth point's nearest output point is the nearer of its nearest predicted and
+    nearest copied point), without searching the copied points again.
     """
     if config.cd_target not in CD_TARGETS:
         raise ValueError(f"cd_target must be one of {CD_TARGETS}, got {config.cd_target!r}")
+    if all(k in outputs for k in KEPT_TERMS):
+        return _chamfer_with_kept_terms(outputs, gt, config, reduction)
     terms = []
     if config.cd_target in ("completion", "both"):
         terms.append(chamfer_distance(outputs["completion"], gt, reduction=reduction, metric=config.cd_loss))

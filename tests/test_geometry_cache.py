@@ -1,6 +1,7 @@
 """The cached input geometry (``model.input_geometry``, ``hgac.train.geometry.GeometryCache``, ``hgac.train
---geometry-cache``): given back to the model it gives the outputs and gradients of a plain call, the trainer's loss
-curve and validations do not change with it, each sample's geometry is computed once, and bad indices are refused.
+--geometry-cache``): given back to the model it gives the outputs and gradients of a plain call, the Chamfer loss
+from the copied points' cached terms is the plain loss, the trainer's loss curve and validations do not change with
+it, each sample's geometry is computed once, and bad indices are refused.
 """
 
 from __future__ import annotations
@@ -13,11 +14,11 @@ from tiny_config import TINY, TINY_EGI
 from tiny_config import TINY_TRAIN as TINY_2048
 
 from hgac.augment import yaw_augment
-from hgac.losses import total_loss
+from hgac.losses import KEPT_TERMS, chamfer_loss, total_loss
 from hgac.models import create_model
 from hgac.models.hga_encoder import knn_graph
 from hgac.models.hgacnet import HGACNet
-from hgac.ops import farthest_point_sample
+from hgac.ops import farthest_point_sample, gather_points, nearest_neighbor
 from hgac.train import TrainConfig, read_metrics, train
 from hgac.train.geometry import GeometryCache
 
@@ -113,31 +114,68 @@ def test_bad_geometry_is_refused_naming_what_was_expected():
 
 def test_geometry_cache_computes_each_sample_once_and_serves_it_in_batch_order():
     model = create_model("hgacnet-cpu", seed=0, **TINY)
-    clouds = _cloud(4, TINY["num_points"])
+    clouds, gts = _cloud(4, TINY["num_points"]), _cloud(4, 192, seed=5)
     paths = [f"s{i}" for i in range(4)]
     cache, calls = GeometryCache(model), []
 
-    def partial_of(idx):
+    def clouds_of(idx):
         def get():
             calls.append(list(idx))
-            return clouds[idx]
+            return clouds[idx], gts[idx]
         return get
 
-    first = cache.for_batch([paths[i] for i in (0, 1)], partial_of([0, 1]), torch.device("cpu"))
-    mixed = cache.for_batch([paths[i] for i in (2, 0, 3, 1)], partial_of([2, 0, 3, 1]), torch.device("cpu"))
-    again = cache.for_batch([paths[i] for i in (3, 2)], partial_of([3, 2]), torch.device("cpu"))
+    cpu = torch.device("cpu")
+    first = cache.for_batch([paths[i] for i in (0, 1)], clouds_of([0, 1]), cpu)
+    mixed = cache.for_batch([paths[i] for i in (2, 0, 3, 1)], clouds_of([2, 0, 3, 1]), cpu)
+    again = cache.for_batch([paths[i] for i in (3, 2)], clouds_of([3, 2]), cpu)
     assert calls == [[0, 1], [2, 0, 3, 1]] and cache.computed == 4 and len(cache) == 4  # the last batch: no call
     direct = model.input_geometry(clouds)
-    for key, value in direct.items():
-        assert first[key].dtype == torch.long
-        assert torch.equal(first[key], value[[0, 1]])
-        assert torch.equal(mixed[key], value[[2, 0, 3, 1]])
-        assert torch.equal(again[key], value[[3, 2]])
+    kept = gather_points(clouds, direct["fps_index"])
+    terms = {KEPT_TERMS[0]: nearest_neighbor(kept, gts)[0], KEPT_TERMS[1]: nearest_neighbor(gts, kept)[0]}
+    for got, order in ((first, [0, 1]), (mixed, [2, 0, 3, 1]), (again, [3, 2])):
+        assert set(got.model) == set(direct) and set(got.loss) == set(KEPT_TERMS)
+        for key, value in direct.items():
+            assert got.model[key].dtype == torch.long and torch.equal(got.model[key], value[order])
+        for key, value in terms.items():
+            assert torch.equal(got.loss[key], value[order])
     assert cache.entries["s0"]["knn_index"].dtype == torch.int16  # 66 KB per 2048-point sample, not 264 KB
     with pytest.raises(ValueError, match="item paths"):
-        cache.for_batch("s0", partial_of([0]), torch.device("cpu"))
-    with pytest.raises(ValueError, match="gave 4 clouds for a batch of 1"):
-        cache.for_batch(["new"], lambda: clouds, torch.device("cpu"))
+        cache.for_batch("s0", clouds_of([0]), cpu)
+    with pytest.raises(ValueError, match="gave 4 clouds and 4 ground truths for a batch of 1"):
+        cache.for_batch(["new"], lambda: (clouds, gts), cpu)
+
+
+@pytest.mark.parametrize("target, metric", [("both", "l2"), ("completion", "l2"), ("completion", "l1"),
+                                            ("predicted", "l2")])
+def test_the_loss_from_the_copied_points_cached_terms_is_the_plain_loss(target, metric):
+    """``chamfer_loss`` with the KEPT_TERMS assembles the completion's Chamfer from the predicted points' and the
+    copied points' distances: the loss and its gradient are the plain ones (the nearer of two nearest points is the
+    nearest of the union; only float ties between a predicted and a copied point could pick another, equal value)."""
+    model = create_model("hgacnet-cpu", seed=0, **{**TINY, "cd_target": target, "cd_loss": metric}).train()
+    partial, image, gt = _cloud(3, TINY["num_points"]), _image(model, 3), _cloud(3, 192, seed=2)
+    cache = GeometryCache(model)
+    geometry = cache.for_batch(["a", "b", "c"], lambda: (partial, gt), torch.device("cpu"))
+    plain_out, plain_loss, plain_grads = _step(model, partial, image, gt, geometry.model)
+
+    model.zero_grad(set_to_none=True)
+    out = {**model(partial, **image, **geometry.model), **geometry.loss}
+    loss = total_loss(out, gt, model.config)
+    loss["loss"].backward()
+    assert float(loss["loss"].detach()) == pytest.approx(plain_loss, rel=1e-6)
+    # the gradients reach the predicted points through other sums, so they differ by rounding, which shows only
+    # next to zero (parameters whose gradient is zero in exact arithmetic, as in docs/training.md's DDP notes)
+    scale = max(float(g.abs().max()) for g in plain_grads.values())
+    for key, grad in plain_grads.items():
+        torch.testing.assert_close(model.get_parameter(key).grad, grad, rtol=1e-4, atol=1e-6 * scale)
+    for key in plain_out:
+        assert torch.equal(out[key], plain_out[key])
+    per_sample = chamfer_loss(out, gt, model.config, reduction="none")
+    assert per_sample.shape == (3,)
+    torch.testing.assert_close(per_sample, chamfer_loss(plain_out, gt, model.config, reduction="none"),
+                               rtol=1e-6, atol=0)
+    wrong = {**out, KEPT_TERMS[1]: out[KEPT_TERMS[1]][:, :10]}
+    with pytest.raises(ValueError, match="kept_gt_dist2.*must be"):
+        chamfer_loss(wrong, gt, model.config)
 
 
 def test_a_yaw_turn_keeps_the_distances_the_cached_geometry_rests_on():

@@ -23,7 +23,7 @@ from torch import Tensor
 
 from .knn import check_points, nearest_neighbor
 
-__all__ = ["CHAMFER_METRICS", "chamfer_distance", "f_score"]
+__all__ = ["CHAMFER_METRICS", "chamfer_distance", "chamfer_from_distances", "f_score"]
 
 _REDUCTIONS = ("mean", "sum", "none")
 CHAMFER_METRICS = ("l2", "l1")
@@ -71,6 +71,17 @@ def chamfer_distance(
     _check_pair(pred, gt)
     d_pg, _ = nearest_neighbor(pred, gt, chunk_size=chunk_size, backend=backend)  # [B, N] squared
     d_gp, _ = nearest_neighbor(gt, pred, chunk_size=chunk_size, backend=backend)  # [B, M]
+    return chamfer_from_distances(d_pg, d_gp, reduction, metric)
+
+
+def chamfer_from_distances(d_pg: Tensor, d_gp: Tensor, reduction: str = "mean", metric: str = "l2") -> Tensor:
+    """:func:`chamfer_distance` from its two directional SQUARED nearest-neighbour distances: ``d_pg`` ``[B, N]``
+    (each predicted point to the ground truth) and ``d_gp`` ``[B, M]`` (each ground-truth point to the prediction),
+    e.g. assembled from parts computed apart (``hgac.losses.chamfer_loss`` with cached terms)."""
+    if reduction not in _REDUCTIONS:
+        raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+    if metric not in CHAMFER_METRICS:
+        raise ValueError(f"metric must be one of {CHAMFER_METRICS}, got {metric!r}")
     if metric == "l1":  # the epsilon keeps the gradient of sqrt finite where a point sits on its neighbour
         cd = 0.5 * ((d_pg + _L1_EPS).sqrt().mean(dim=1) + (d_gp + _L1_EPS).sqrt().mean(dim=1))
     else:

@@ -7,10 +7,18 @@ seen and serves it afterwards, so a training step skips FPS and one kNN search (
 the default; ``docs/PERFORMANCE.md`` has what it saves). Given back to ``forward``, the stored indices give the
 outputs of a plain call bit for bit: they were computed from the same network-frame cloud by the same functions.
 
-The cache lives in the training process (keyed by the item's ``path``), is filled before augmentation, and holds
-indices only: ``int16`` when the cloud has at most 32 768 points (2048 x (16 + 0.5) x 2 bytes = 66 KB per sample
-for ``hgacnet-cpu``: 160 MB for 2400 samples). It needs no file and so cannot be stale: it is built from the very
-data it serves, for one model config, and dropped with the process (a resumed run recomputes it).
+The Chamfer loss's parts that involve only the copied input points (``partial[fps_index]``, appended to every
+completion) and the ground truth are fixed per sample too: each copied point's distance to the nearest ground-truth
+point and each ground-truth point's to the nearest copied point (:data:`hgac.losses.KEPT_TERMS`). With them the loss
+needs only the predicted points' nearest neighbours (:func:`hgac.losses.chamfer_loss`), which the default
+``cd_target="both"`` computes anyway.
+
+The cache lives in the training process (keyed by the item's ``path``) and is filled before augmentation. It holds
+the indices as ``int16`` (clouds of at most 32 768 points) and the distances as float32: 2048 x (16 + 0.5) x 2 +
+(1024 + 2048) x 4 bytes = 80 KB per sample for ``hgacnet-cpu``, 190 MB for 2400 samples. It needs no file and so
+cannot be stale: it is built from the very data it serves, for one model config, and dropped with the process (a
+resumed run recomputes it). The Chamfer parts under a yaw turn are those of the unturned clouds, equal to the turned
+ones' up to the rounding of the turn (a relative 1e-7).
 
 Yaw augmentation (``hgac.augment``) turns the clouds about the vertical axis, which preserves every distance, so in
 exact arithmetic the FPS and kNN indices of a turned cloud are those of the unturned one. In float32 the turn moves
@@ -25,20 +33,35 @@ so the geometry; none exists (it would have to bypass the cache).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["GeometryCache"]
+from hgac.losses import KEPT_TERMS
+from hgac.ops import gather_points, nearest_neighbor
+
+__all__ = ["BatchGeometry", "GeometryCache"]
 
 _INT16_MAX_POINTS = 2**15
 
 
+class BatchGeometry(NamedTuple):
+    """A batch's cached geometry: the model's keywords (``fps_index``, ``knn_index``: ``[B, ...]`` int64) and the
+    loss's (:data:`hgac.losses.KEPT_TERMS`: ``[B, n_fps]`` and ``[B, M]`` float32, squared network-frame units),
+    both on the batch's device."""
+
+    model: dict[str, Tensor]
+    loss: dict[str, Tensor]
+
+
 class GeometryCache:
-    """Input geometry of each sample, computed once by ``model.input_geometry`` and served per batch.
+    """Input geometry of each sample, computed once by ``model.input_geometry`` and served per batch, with the
+    Chamfer parts of the copied input points (:data:`hgac.losses.KEPT_TERMS`).
 
     Args:
-        model: the (unwrapped) completion model; its ``input_geometry`` says what to keep.
+        model: the (unwrapped) completion model; its ``input_geometry`` says what to keep. Its completion must be
+            its predicted points followed by ``partial[fps_index]`` (the decoder all the project's models share).
     """
 
     def __init__(self, model: nn.Module) -> None:
@@ -51,26 +74,39 @@ class GeometryCache:
     def __len__(self) -> int:
         return len(self.entries)
 
-    def for_batch(self, paths: Sequence[str], network_partial: Callable[[], Tensor],
-                  device: torch.device) -> dict[str, Tensor]:
-        """The batch's geometry, ``{name: [B, ...] int64 on device}``, in batch order.
+    def _compute(self, partial: Tensor, gt: Tensor) -> dict[str, Tensor]:
+        """The geometry of ``[b, N, 3]`` clouds and ground truths ``[b, M, 3]`` (network frame)."""
+        geometry = self.model.input_geometry(partial)
+        small = partial.shape[1] <= _INT16_MAX_POINTS
+        out = {k: v.to("cpu", torch.int16 if small else torch.int32) for k, v in geometry.items()}
+        with torch.no_grad():
+            kept = gather_points(partial.detach(), geometry["fps_index"])
+            gt = gt.detach().to(kept.dtype)
+            out[KEPT_TERMS[0]] = nearest_neighbor(kept, gt)[0].float().cpu()
+            out[KEPT_TERMS[1]] = nearest_neighbor(gt, kept)[0].float().cpu()
+        return out
 
-        ``paths``: the items' ``path`` (a sample's key); ``network_partial()``: the batch's partial clouds in the
-        network frame, exactly as the model receives them, called only when some sample is not cached yet.
+    def for_batch(self, paths: Sequence[str], network_clouds: Callable[[], tuple[Tensor, Tensor]],
+                  device: torch.device) -> BatchGeometry:
+        """The batch's geometry, in batch order.
+
+        ``paths``: the items' ``path`` (a sample's key); ``network_clouds()``: the batch's partial clouds and ground
+        truths in the network frame, exactly as the model and the loss receive them, called only when some sample
+        is not cached yet.
         """
         if isinstance(paths, str) or not all(isinstance(p, str) for p in paths):
             raise ValueError("GeometryCache needs the batch's item paths (a list of str, the dataset's 'path' key)")
         missing = [i for i, p in enumerate(paths) if p not in self.entries]
         if missing:
-            partial = network_partial()
-            if partial.shape[0] != len(paths):
-                raise ValueError(f"network_partial() gave {partial.shape[0]} clouds for a batch of {len(paths)} paths")
-            geometry = self.model.input_geometry(partial[missing])
-            small = partial.shape[1] <= _INT16_MAX_POINTS
+            partial, gt = network_clouds()
+            if partial.shape[0] != len(paths) or gt.shape[0] != len(paths):
+                raise ValueError(f"network_clouds() gave {partial.shape[0]} clouds and {gt.shape[0]} ground truths "
+                                 f"for a batch of {len(paths)} paths")
+            computed = self._compute(partial[missing], gt[missing])
             for j, i in enumerate(missing):
-                self.entries[paths[i]] = {k: v[j].to("cpu", torch.int16 if small else torch.int32).clone()
-                                          for k, v in geometry.items()}
+                self.entries[paths[i]] = {k: v[j].clone() for k, v in computed.items()}
             self.computed += len(missing)
         names = self.entries[paths[0]].keys()
-        return {k: torch.stack([self.entries[p][k] for p in paths]).to(device=device, dtype=torch.long)
-                for k in names}
+        stacked = {k: torch.stack([self.entries[p][k] for p in paths]).to(device) for k in names}
+        return BatchGeometry({k: v.long() for k, v in stacked.items() if k not in KEPT_TERMS},
+                             {k: v for k, v in stacked.items() if k in KEPT_TERMS})

@@ -28,7 +28,7 @@ from hgac.normalize import partial_frame
 from hgac.ops import chamfer_distance
 from hgac.precision import autocast, outputs_to_float32
 from hgac.train.config import TRAJECTORY_DEFAULTS, TRAJECTORY_FIELDS, RunSummary, TrainConfig
-from hgac.train.geometry import GeometryCache
+from hgac.train.geometry import BatchGeometry, GeometryCache
 from tooling.files import atomic_write
 from tooling.provenance import warn_if_different
 from tooling.runfolder import RunFolder
@@ -90,6 +90,12 @@ def _network_partial(model: nn.Module, batch: dict, device: torch.device) -> tup
     return frame.apply(partial), frame
 
 
+def _network_clouds(model: nn.Module, batch: dict, device: torch.device) -> tuple[Tensor, Tensor]:
+    """The batch's partial clouds and ground truths in the network frame, as :func:`_forward` computes them."""
+    p, frame = _network_partial(model, batch, device)
+    return p, frame.apply(batch["complete"].to(device, non_blocking=True))
+
+
 def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool, net: nn.Module | None = None,
              precision: str = "fp32", geometry: GeometryCache | dict[str, Tensor] | None = None
              ) -> tuple[dict, Tensor, Any]:
@@ -97,15 +103,15 @@ def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool, 
 
     ``net``: what to call for the forward pass (the DDP wrapper of ``model`` in training; ``model`` when None).
     ``precision``: ``bf16`` runs only the network under autocast; the frame and its application stay float32.
-    ``geometry``: the input geometry to pass (``model.input_geometry``'s keywords), or a :class:`GeometryCache`
-    to take it from (None: the model computes it).
+    ``geometry``: the input geometry to pass (``model.input_geometry``'s keywords, or a :class:`BatchGeometry`
+    whose loss terms join the outputs), or a :class:`GeometryCache` to take it from (None: the model computes it).
     """
     net = model if net is None else net
     p, frame = _network_partial(model, batch, device)
     gt = frame.apply(batch["complete"].to(device, non_blocking=True))
     if isinstance(geometry, GeometryCache):
-        geometry = geometry.for_batch(batch["path"], lambda: p, device)
-    extra = geometry or {}
+        geometry = geometry.for_batch(batch["path"], lambda: (p, gt), device)
+    extra, loss_terms = (geometry.model, geometry.loss) if isinstance(geometry, BatchGeometry) else (geometry or {}, {})
     with autocast(device, precision):
         if model.image_encoder is None:
             out = net(p, **extra)
@@ -113,7 +119,8 @@ def _forward(model: nn.Module, batch: dict, device: torch.device, cached: bool, 
             out = net(p, image_tokens=tuple(t.to(device, non_blocking=True) for t in batch["image_tokens"]), **extra)
         else:
             out = net(p, rgb=batch["rgb"].to(device, non_blocking=True), **extra)
-    return (out if precision == "fp32" else outputs_to_float32(out)), gt, frame
+    out = out if precision == "fp32" else outputs_to_float32(out)
+    return {**out, **loss_terms}, gt, frame
 
 
 @torch.no_grad()
@@ -449,7 +456,7 @@ class _Run:
                 geometry = None
                 if self.geometry is not None:
                     geometry = self.geometry.for_batch(
-                        batch["path"], lambda b=batch: _network_partial(self.model, b, self.device)[0], self.device)
+                        batch["path"], lambda b=batch: _network_clouds(self.model, b, self.device), self.device)
                 elif cfg.yaw_augmentation:
                     geometry = self.model.input_geometry(_network_partial(self.model, batch, self.device)[0])
                 if cfg.yaw_augmentation:
