@@ -13,7 +13,7 @@ as the trainer's feature cache serves them), one step being what :mod:`hgac.trai
 
 * ``eager-Nt``: plain eager PyTorch on N torch threads (``torch.set_num_threads``), the model computing its input
   geometry (the decoder's FPS, HGACNet's first kNN graph) every step, as ``hgac.train --no-geometry-cache`` does;
-* ``geo-Nt``: eager, with that geometry and the copied input points' Chamfer parts computed once beforehand
+* ``geo-Nt``: eager, with that geometry and the copied input points' Chamfer neighbours found once beforehand
   (:class:`hgac.train.geometry.GeometryCache`, untimed) and given to every step, as ``hgac.train``'s default
   ``--geometry-cache`` serves them from the second epoch on;
 * ``bf16-Nt``: the forward pass under :func:`hgac.precision.autocast` (``hgac.train --precision bf16``), losses in

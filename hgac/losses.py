@@ -10,7 +10,14 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from hgac.models.config import CD_TARGETS, HGACNetConfig
-from hgac.ops import chamfer_distance, chamfer_from_distances, check_points, nearest_neighbor
+from hgac.ops import (
+    chamfer_distance,
+    chamfer_from_distances,
+    check_points,
+    gather_points,
+    nearest_neighbor,
+    neighbour_dist2,
+)
 
 __all__ = ["CD_TARGETS", "KEPT_TERMS", "chamfer_loss", "completion_loss", "contrastive_loss", "guidance_term",
            "total_loss"]
@@ -56,33 +63,41 @@ def completion_loss(pred: Tensor, gt: Tensor, metric: str = "l2") -> Tensor:
     return chamfer_distance(pred, gt, reduction="mean", metric=metric)
 
 
-#: optional output entries with the Chamfer parts of the copied input points, which the weights do not change:
-#: ``kept_gt_dist2`` ``[B, n_fps]`` (each copied point's squared distance to the nearest ground-truth point) and
-#: ``gt_kept_dist2`` ``[B, M]`` (each ground-truth point's to the nearest copied point); see :func:`chamfer_loss`
-KEPT_TERMS = ("kept_gt_dist2", "gt_kept_dist2")
+#: optional output entries with the nearest neighbours of the copied input points, which the weights do not change:
+#: ``kept_gt_index`` ``[B, n_fps]`` (each copied point's nearest ground-truth point) and ``gt_kept_index`` ``[B, M]``
+#: (each ground-truth point's nearest copied point, an index into the copied points); see :func:`chamfer_loss`
+KEPT_TERMS = ("kept_gt_index", "gt_kept_index")
 
 
 def _chamfer_with_kept_terms(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfig,
                              reduction: str) -> Tensor:
-    """:func:`chamfer_loss` from the predicted points' distances and the copied points' given ones."""
+    """:func:`chamfer_loss` from the predicted points' nearest neighbours and the copied points' given ones."""
     coarse, completion = outputs.get("coarse"), outputs.get("completion")
-    d_kg, d_gk = (outputs[k] for k in KEPT_TERMS)
+    i_kg, i_gk = (outputs[k] for k in KEPT_TERMS)
     check_points(coarse, "outputs['coarse']", 3)
+    check_points(completion, "outputs['completion']", 3)
     check_points(gt, "gt", 3)
-    b, m = gt.shape[:2]
-    if (not isinstance(completion, Tensor) or completion.shape[:2] != (b, coarse.shape[1] + d_kg.shape[-1])
-            or d_kg.shape[0] != b or tuple(d_gk.shape) != (b, m)):
+    (b, m), n_c = gt.shape[:2], coarse.shape[1]
+    if completion.shape[:2] != (b, n_c + i_kg.shape[-1]) or i_kg.shape[0] != b or tuple(i_gk.shape) != (b, m):
         raise ValueError(f"{KEPT_TERMS} must be [B, n_fps] and [B, M] for a completion of the predicted points then "
-                         f"n_fps copied ones: got {tuple(d_kg.shape)} and {tuple(d_gk.shape)} for coarse "
-                         f"{tuple(coarse.shape)}, completion {tuple(getattr(completion, 'shape', ()))}, gt "
-                         f"{tuple(gt.shape)}")
-    d_cg, _ = nearest_neighbor(coarse, gt)
-    d_gc, _ = nearest_neighbor(gt, coarse)
+                         f"n_fps copied ones: got {tuple(i_kg.shape)} and {tuple(i_gk.shape)} for coarse "
+                         f"{tuple(coarse.shape)}, completion {tuple(completion.shape)}, gt {tuple(gt.shape)}")
+    d_cg, i_cg = nearest_neighbor(coarse, gt)
+    d_gc, i_gc = nearest_neighbor(gt, coarse)
     terms = []
-    if config.cd_target in ("completion", "both"):  # the completion's distances, assembled from the two parts
-        d_pg = torch.cat([d_cg, d_kg.to(d_cg.dtype)], dim=1)
-        terms.append(chamfer_from_distances(d_pg, torch.minimum(d_gc, d_gk.to(d_gc.dtype)), reduction,
-                                            config.cd_loss))
+    if config.cd_target in ("completion", "both"):
+        # the completion's nearest neighbours without a search: a predicted point's are its own, a copied point's
+        # are given, and a ground-truth point's is the nearer (in float64, as the search measures) of its nearest
+        # predicted and nearest copied point; the distances are then gathered from the completion as
+        # nearest_neighbor gathers them, so values and gradients are the plain Chamfer's
+        with torch.no_grad():
+            g64 = gt.detach().double()
+            d_gk64 = (g64 - gather_points(completion.detach()[:, n_c:].double(), i_gk)).square().sum(-1)
+            d_gc64 = (g64 - gather_points(coarse.detach().double(), i_gc)).square().sum(-1)
+            i_gp = torch.where(d_gk64 < d_gc64, i_gk + n_c, i_gc)
+            i_pg = torch.cat([i_cg, i_kg], dim=1)
+        d_pg, d_gp = neighbour_dist2(completion, gt, i_pg), neighbour_dist2(gt, completion, i_gp)
+        terms.append(chamfer_from_distances(d_pg, d_gp, reduction, config.cd_loss))
     if config.cd_target in ("predicted", "both"):
         terms.append(chamfer_from_distances(d_cg, d_gc, reduction, config.cd_loss))
     return terms[0] if len(terms) == 1 else terms[0] + terms[1]
@@ -103,10 +118,10 @@ def chamfer_loss(outputs: Mapping[str, Tensor], gt: Tensor, config: HGACNetConfi
     A ground-truth point near the copied input points costs the predicted points nothing under ``"completion"``;
     a hidden one whose nearest output point is a copied input point passes no gradient to the decoder either.
 
-    With the :data:`KEPT_TERMS` in ``outputs`` (the trainer's geometry cache computes them once per sample), the
-    completion's distances are assembled from the predicted points' (which ``"both"`` needs anyway) and those
-    given: the same values (a ground-truth point's nearest output point is the nearer of its nearest predicted and
-    nearest copied point), without searching the copied points again.
+    With the :data:`KEPT_TERMS` in ``outputs`` (the trainer's geometry cache finds them once per sample), the
+    completion's nearest neighbours follow from the predicted points' (which ``"both"`` needs anyway) and those
+    given, without a search over the completion: the same loss and gradients, bit for bit (a ground-truth point's
+    nearest output point is the nearer of its nearest predicted and its nearest copied point).
     """
     if config.cd_target not in CD_TARGETS:
         raise ValueError(f"cd_target must be one of {CD_TARGETS}, got {config.cd_target!r}")

@@ -131,13 +131,13 @@ def test_geometry_cache_computes_each_sample_once_and_serves_it_in_batch_order()
     assert calls == [[0, 1], [2, 0, 3, 1]] and cache.computed == 4 and len(cache) == 4  # the last batch: no call
     direct = model.input_geometry(clouds)
     kept = gather_points(clouds, direct["fps_index"])
-    terms = {KEPT_TERMS[0]: nearest_neighbor(kept, gts)[0], KEPT_TERMS[1]: nearest_neighbor(gts, kept)[0]}
+    terms = {KEPT_TERMS[0]: nearest_neighbor(kept, gts)[1], KEPT_TERMS[1]: nearest_neighbor(gts, kept)[1]}
     for got, order in ((first, [0, 1]), (mixed, [2, 0, 3, 1]), (again, [3, 2])):
         assert set(got.model) == set(direct) and set(got.loss) == set(KEPT_TERMS)
         for key, value in direct.items():
             assert got.model[key].dtype == torch.long and torch.equal(got.model[key], value[order])
         for key, value in terms.items():
-            assert torch.equal(got.loss[key], value[order])
+            assert got.loss[key].dtype == torch.long and torch.equal(got.loss[key], value[order])
     assert cache.entries["s0"]["knn_index"].dtype == torch.int16  # 66 KB per 2048-point sample, not 264 KB
     with pytest.raises(ValueError, match="item paths"):
         cache.for_batch("s0", clouds_of([0]), cpu)
@@ -148,9 +148,9 @@ def test_geometry_cache_computes_each_sample_once_and_serves_it_in_batch_order()
 @pytest.mark.parametrize("target, metric", [("both", "l2"), ("completion", "l2"), ("completion", "l1"),
                                             ("predicted", "l2")])
 def test_the_loss_from_the_copied_points_cached_terms_is_the_plain_loss(target, metric):
-    """``chamfer_loss`` with the KEPT_TERMS assembles the completion's Chamfer from the predicted points' and the
-    copied points' distances: the loss and its gradient are the plain ones (the nearer of two nearest points is the
-    nearest of the union; only float ties between a predicted and a copied point could pick another, equal value)."""
+    """``chamfer_loss`` with the KEPT_TERMS finds the completion's nearest neighbours from the predicted points' and
+    the copied points' given ones, and gathers the distances as the plain search does: the loss and its gradients
+    are the plain ones, bit for bit."""
     model = create_model("hgacnet-cpu", seed=0, **{**TINY, "cd_target": target, "cd_loss": metric}).train()
     partial, image, gt = _cloud(3, TINY["num_points"]), _image(model, 3), _cloud(3, 192, seed=2)
     cache = GeometryCache(model)
@@ -161,20 +161,16 @@ def test_the_loss_from_the_copied_points_cached_terms_is_the_plain_loss(target, 
     out = {**model(partial, **image, **geometry.model), **geometry.loss}
     loss = total_loss(out, gt, model.config)
     loss["loss"].backward()
-    assert float(loss["loss"].detach()) == pytest.approx(plain_loss, rel=1e-6)
-    # the gradients reach the predicted points through other sums, so they differ by rounding, which shows only
-    # next to zero (parameters whose gradient is zero in exact arithmetic, as in docs/training.md's DDP notes)
-    scale = max(float(g.abs().max()) for g in plain_grads.values())
+    assert float(loss["loss"].detach()) == plain_loss
     for key, grad in plain_grads.items():
-        torch.testing.assert_close(model.get_parameter(key).grad, grad, rtol=1e-4, atol=1e-6 * scale)
+        assert torch.equal(model.get_parameter(key).grad, grad), key
     for key in plain_out:
         assert torch.equal(out[key], plain_out[key])
     per_sample = chamfer_loss(out, gt, model.config, reduction="none")
     assert per_sample.shape == (3,)
-    torch.testing.assert_close(per_sample, chamfer_loss(plain_out, gt, model.config, reduction="none"),
-                               rtol=1e-6, atol=0)
+    assert torch.equal(per_sample, chamfer_loss(plain_out, gt, model.config, reduction="none"))
     wrong = {**out, KEPT_TERMS[1]: out[KEPT_TERMS[1]][:, :10]}
-    with pytest.raises(ValueError, match="kept_gt_dist2.*must be"):
+    with pytest.raises(ValueError, match="kept_gt_index.*must be"):
         chamfer_loss(wrong, gt, model.config)
 
 

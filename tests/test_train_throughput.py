@@ -73,15 +73,15 @@ def test_single_process_variants_train_the_same_model_on_the_same_batch():
 
 
 def test_cached_geometry_variant_follows_eager():
-    """``geo-1t`` gives the model the input geometry and the loss the copied points' Chamfer parts, computed once
-    (as hgac.train's geometry cache serves them): every step's loss is eager-1t's to rounding, after the updates
+    """``geo-1t`` gives the model the input geometry and the loss the copied points' nearest neighbours, found once
+    (as hgac.train's geometry cache serves them): every step's loss is eager-1t's, bit for bit, after the updates
     too."""
     model, inputs, gt = _setup("hgacnet-cpu", TINY, 4, "cached")
     rows = run_single([parse_variant("eager-1t"), parse_variant("geo-1t")], model, inputs, gt, steps=2, warmup=1,
                       progress=False)
     eager, geo = rows
     assert geo["variant"] == "geo-1t" and len(geo["losses"]) == 3
-    assert geo["losses"] == pytest.approx(eager["losses"], rel=1e-5)
+    assert geo["losses"] == eager["losses"]
     assert geo["losses"][0] != pytest.approx(geo["losses"][-1], rel=1e-3)
 
 

@@ -1,7 +1,7 @@
 """Geometry ops on batched point clouds: FPS, gathering, k-NN, Chamfer distance and F-score."""
 
 from .chamfer import chamfer_distance, chamfer_from_distances, f_score
-from .knn import all_finite, check_points, knn, knn_indices, nearest_neighbor
+from .knn import all_finite, check_points, knn, knn_indices, nearest_neighbor, neighbour_dist2
 from .sampling import farthest_point_sample, fps_numpy, gather_points
 
 __all__ = [
@@ -16,4 +16,5 @@ __all__ = [
     "knn",
     "knn_indices",
     "nearest_neighbor",
+    "neighbour_dist2",
 ]

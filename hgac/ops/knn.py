@@ -36,7 +36,7 @@ try:  # scipy is a hard dependency of the package, but keep the torch path usabl
 except ImportError:  # pragma: no cover - exercised only without scipy
     _cKDTree = None
 
-__all__ = ["all_finite", "knn", "knn_indices", "nearest_neighbor", "check_points"]
+__all__ = ["all_finite", "knn", "knn_indices", "nearest_neighbor", "neighbour_dist2", "check_points"]
 
 _BACKENDS = ("auto", "torch", "kdtree")
 # Upper bound on the number of elements of one [B, chunk, N] distance block of the torch backend
@@ -183,6 +183,13 @@ def _gather_dist2(query: Tensor, ref: Tensor, idx: Tensor) -> Tensor:
     nbr = torch.gather(ref, 1, idx.reshape(b, m * k, 1).expand(b, m * k, d)).reshape(b, m, k, d)
     diff = query.unsqueeze(2) - nbr
     return (diff * diff).sum(-1)
+
+
+def neighbour_dist2(query: Tensor, ref: Tensor, idx: Tensor) -> Tensor:
+    """Exact, differentiable squared distances ``|query[b, i] - ref[b, idx[b, i]]|^2`` -> ``[B, M]`` for given
+    neighbour indices ``idx`` ``[B, M]`` (e.g. found earlier): the same operations as :func:`nearest_neighbor`'s
+    distances, so with its indices the values and gradients are its own, bit for bit."""
+    return _gather_dist2(query, ref, idx.unsqueeze(-1)).squeeze(-1)
 
 
 def knn(

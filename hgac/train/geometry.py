@@ -7,27 +7,26 @@ seen and serves it afterwards, so a training step skips FPS and one kNN search (
 the default; ``docs/PERFORMANCE.md`` has what it saves). Given back to ``forward``, the stored indices give the
 outputs of a plain call bit for bit: they were computed from the same network-frame cloud by the same functions.
 
-The Chamfer loss's parts that involve only the copied input points (``partial[fps_index]``, appended to every
-completion) and the ground truth are fixed per sample too: each copied point's distance to the nearest ground-truth
-point and each ground-truth point's to the nearest copied point (:data:`hgac.losses.KEPT_TERMS`). With them the loss
-needs only the predicted points' nearest neighbours (:func:`hgac.losses.chamfer_loss`), which the default
-``cd_target="both"`` computes anyway.
+The Chamfer loss's nearest neighbours between the copied input points (``partial[fps_index]``, appended to every
+completion) and the ground truth are fixed per sample too: each copied point's nearest ground-truth point and each
+ground-truth point's nearest copied point (:data:`hgac.losses.KEPT_TERMS`). With them the loss needs only the
+predicted points' nearest neighbours (:func:`hgac.losses.chamfer_loss`), which the default ``cd_target="both"``
+searches anyway; the distances are still computed from the current clouds.
 
 The cache lives in the training process (keyed by the item's ``path``) and is filled before augmentation. It holds
-the indices as ``int16`` (clouds of at most 32 768 points) and the distances as float32: 2048 x (16 + 0.5) x 2 +
-(1024 + 2048) x 4 bytes = 80 KB per sample for ``hgacnet-cpu``, 190 MB for 2400 samples. It needs no file and so
-cannot be stale: it is built from the very data it serves, for one model config, and dropped with the process (a
-resumed run recomputes it). The Chamfer parts under a yaw turn are those of the unturned clouds, equal to the turned
-ones' up to the rounding of the turn (a relative 1e-7).
+indices only, as ``int16`` (clouds of at most 32 768 points): 2 x (2048 x 16 + 1024 + 1024 + 2048) bytes = 74 KB per
+sample for ``hgacnet-cpu``, 180 MB for 2400 samples. It needs no file and so cannot be stale: it is built from the
+very data it serves, for one model config, and dropped with the process (a resumed run recomputes it).
 
 Yaw augmentation (``hgac.augment``) turns the clouds about the vertical axis, which preserves every distance, so in
 exact arithmetic the FPS and kNN indices of a turned cloud are those of the unturned one. In float32 the turn moves
 each coordinate by rounding, which is enough to flip near-ties (the depth clouds' pixel grid has many: on 30 samples
 of ``data/ycb-sim-v1-depth`` turned by 3 angles each, the FPS differed somewhere in 81 of 90 turned clouds and the kNN
 sets in 1.3% of the points). The trainer therefore gives the model the geometry of the UNTURNED cloud, with or
-without this cache (the FPS of the unturned cloud breaks exact ties by its documented rule, the turn's rounding by
-chance), so the cache changes nothing but the time. A scaling or jitter augmentation would change the distances and
-so the geometry; none exists (it would have to bypass the cache).
+without this cache: the FPS of the unturned cloud breaks exact ties by its documented rule, the turn's rounding by
+chance. The cache then changes nothing but the time. Its loss neighbours are the unturned clouds' too, while the
+distances are measured on the turned clouds. A scaling or jitter augmentation would change the distances and so the
+geometry; none exists (it would have to bypass the cache).
 """
 
 from __future__ import annotations
@@ -47,9 +46,8 @@ _INT16_MAX_POINTS = 2**15
 
 
 class BatchGeometry(NamedTuple):
-    """A batch's cached geometry: the model's keywords (``fps_index``, ``knn_index``: ``[B, ...]`` int64) and the
-    loss's (:data:`hgac.losses.KEPT_TERMS`: ``[B, n_fps]`` and ``[B, M]`` float32, squared network-frame units),
-    both on the batch's device."""
+    """A batch's cached geometry: the model's keywords (``fps_index``, ``knn_index``) and the loss's
+    (:data:`hgac.losses.KEPT_TERMS`: ``[B, n_fps]`` and ``[B, M]``), int64 indices on the batch's device."""
 
     model: dict[str, Tensor]
     loss: dict[str, Tensor]
@@ -82,8 +80,9 @@ class GeometryCache:
         with torch.no_grad():
             kept = gather_points(partial.detach(), geometry["fps_index"])
             gt = gt.detach().to(kept.dtype)
-            out[KEPT_TERMS[0]] = nearest_neighbor(kept, gt)[0].float().cpu()
-            out[KEPT_TERMS[1]] = nearest_neighbor(gt, kept)[0].float().cpu()
+            small = small and gt.shape[1] <= _INT16_MAX_POINTS
+            for name, (query, ref) in zip(KEPT_TERMS, ((kept, gt), (gt, kept)), strict=True):
+                out[name] = nearest_neighbor(query, ref)[1].to("cpu", torch.int16 if small else torch.int32)
         return out
 
     def for_batch(self, paths: Sequence[str], network_clouds: Callable[[], tuple[Tensor, Tensor]],
@@ -107,6 +106,7 @@ class GeometryCache:
                 self.entries[paths[i]] = {k: v[j].clone() for k, v in computed.items()}
             self.computed += len(missing)
         names = self.entries[paths[0]].keys()
-        stacked = {k: torch.stack([self.entries[p][k] for p in paths]).to(device) for k in names}
-        return BatchGeometry({k: v.long() for k, v in stacked.items() if k not in KEPT_TERMS},
+        stacked = {k: torch.stack([self.entries[p][k] for p in paths]).to(device=device, dtype=torch.long)
+                   for k in names}
+        return BatchGeometry({k: v for k, v in stacked.items() if k not in KEPT_TERMS},
                              {k: v for k, v in stacked.items() if k in KEPT_TERMS})
