@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tiny_config import TINY
+from tiny_config import N_OUT, TINY
 
 from devtools.train_throughput import (
     Variant,
@@ -99,3 +99,23 @@ def test_ddp_variant_reproduces_the_single_process_training():
     assert single["losses"][1] != pytest.approx(single["last_loss"], rel=1e-3)  # the updates move the loss
     with pytest.raises(ValueError, match="cannot give each of 2 processes a sample"):
         run_ddp(parse_variant("ddp-2x1t"), model, _slice(inputs, 0, 1), gt[:1], steps=1, warmup=1)
+
+
+def test_step_profile_times_the_cached_parts_only_where_they_run():
+    """devtools.train_step_profile at tiny sizes: the plain step times the decoder's FPS, the first kNN graph and
+    the completion's Chamfer search; the cached step none of them, but the Chamfer with the cached neighbours, and
+    the later kNN graphs (over the points GAD keeps) in both."""
+    from devtools.train_step_profile import format_table, profile
+
+    result = profile("hgacnet-cpu", 4, steps=1, overrides=TINY)
+    plain, cached = result["plain"], result["cached"]
+    n = TINY["num_points"]
+    for key in ("decoder FPS", f"kNN graph of {n} points", f"Chamfer search, {N_OUT} output points"):
+        assert plain[key] > 0 and key not in cached, key
+    assert cached["Chamfer with the cached neighbours"] > 0 and "Chamfer with the cached neighbours" not in plain
+    later = f"kNN graph of {TINY['gad_points'][0]} points"
+    assert plain[later] > 0 and cached[later] > 0
+    for r in (plain, cached):
+        assert r["step"] == pytest.approx(r["forward"] + r["loss"] + r["backward"] + r["adam"], rel=1e-6)
+    table = format_table(result)
+    assert "| step |" in table and "| 100.0% |" in table and table.count("\n") == len(set(plain) | set(cached)) + 1
