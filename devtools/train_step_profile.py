@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import copy
 import json
 import os
 import time
@@ -67,8 +68,6 @@ def profile(model_name: str, batch_size: int, steps: int, overrides: dict[str, A
             ) -> dict[str, dict[str, float]]:
     """``{"plain": {part: s per step}, "cached": {...}}``: the phases (forward, loss, backward, adam, step, cpu) and
     the timed parts, means over ``steps`` timed steps after one untimed step each, the two variants interleaved."""
-    import copy
-
     from devtools.train_throughput import _setup
     from hgac.losses import total_loss
     from hgac.train.geometry import GeometryCache

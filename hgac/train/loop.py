@@ -281,7 +281,7 @@ class _Run:
         self.trajectory = {k: cfg.to_dict()[k] for k in TRAJECTORY_FIELDS}
         self.trajectory["cached_image_features"] = self.cached
         self.net: nn.Module = self.model  # what the training forward pass calls: the DDP wrapper under torchrun
-        # FPS and the first kNN graph of each partial cloud, computed at its first use (hgac.train.geometry)
+        # each sample's FPS, first kNN graph and the loss's copied-point neighbours, kept from its first use
         self.geometry = GeometryCache(self.model) if cfg.geometry_cache else None
 
     # ------------------------------------------------------------------ checkpoints
