@@ -10,7 +10,8 @@ points' nearest neighbours) from a :class:`hgac.train.geometry.GeometryCache` fi
 --geometry-cache`` serves it from the second epoch on. Besides the four phases, the parts the cache concerns are
 timed inside them by wrapping the functions that do them: the decoder's FPS, each kNN graph of the encoder (by its
 number of points: the first is over the input cloud, the others over the points GAD keeps), and each Chamfer
-search of the loss (over the completion, over the predicted points, or with the cached neighbours). Wall seconds
+search of the loss (over the completion or over the predicted points) and the Chamfer loss in all (with the cached
+neighbours, the cached variant searches only over the predicted points, inside it). Wall seconds
 per step (mean over the timed steps) and their share of the plain step; the CPU seconds of the step too.
 """
 
@@ -56,7 +57,7 @@ def _timed_parts(totals: dict[str, float]) -> Iterator[None]:
     undo = [wrap(decoder, "farthest_point_sample", lambda *a: "decoder FPS"),
             wrap(encoder, "knn_graph", lambda xyz, k: f"kNN graph of {xyz.shape[1]} points"),
             wrap(losses, "chamfer_distance", lambda pred, gt, *a: f"Chamfer search, {pred.shape[1]} output points"),
-            wrap(losses, "_chamfer_with_kept_terms", lambda *a: "Chamfer with the cached neighbours")]
+            wrap(losses, "chamfer_loss", lambda *a: "Chamfer loss in all")]
     try:
         yield
     finally:
@@ -68,11 +69,11 @@ def profile(model_name: str, batch_size: int, steps: int, overrides: dict[str, A
             ) -> dict[str, dict[str, float]]:
     """``{"plain": {part: s per step}, "cached": {...}}``: the phases (forward, loss, backward, adam, step, cpu) and
     the timed parts, means over ``steps`` timed steps after one untimed step each, the two variants interleaved."""
-    from devtools.train_throughput import _setup
+    from devtools.train_throughput import setup_training
     from hgac.losses import total_loss
     from hgac.train.geometry import GeometryCache
 
-    model, inputs, gt = _setup(model_name, overrides or {}, batch_size, "cached")
+    model, inputs, gt = setup_training(model_name, overrides or {}, batch_size, "cached")
     variants = {}
     for name in ("plain", "cached"):
         m = copy.deepcopy(model)

@@ -98,7 +98,7 @@ def parse_variant(name: str) -> Variant:
     return variant
 
 
-def _setup(model_name: str, overrides: dict[str, Any], batch_size: int, image: str, seed: int = 0
+def setup_training(model_name: str, overrides: dict[str, Any], batch_size: int, image: str, seed: int = 0
            ) -> tuple[torch.nn.Module, dict[str, Any], torch.Tensor]:
     """The seeded model (train mode) and the global batch: ``(model, inputs, gt)``; ``inputs`` are the model's
     keyword arguments besides the partial cloud, which is ``inputs["partial"]``."""
@@ -340,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.json is not None and not a.json.parent.is_dir():
         p.error(f"--json {a.json}: folder {a.json.parent} does not exist")
     load_before, t0 = os.getloadavg(), time.perf_counter()
-    model, inputs, gt = _setup(a.model, a.model_overrides, a.batch_size, a.image)
+    model, inputs, gt = setup_training(a.model, a.model_overrides, a.batch_size, a.image)
     single = [v for v in variants if v.kind != "ddp"]
     rows = run_single(single, model, inputs, gt, a.steps, a.warmup)
     ddp = [v for v in variants if v.kind == "ddp"]

@@ -10,13 +10,13 @@ from tiny_config import N_OUT, TINY
 
 from devtools.train_throughput import (
     Variant,
-    _setup,
     _slice,
     format_table,
     main,
     parse_variant,
     run_ddp,
     run_single,
+    setup_training,
 )
 from hgac.losses import total_loss
 
@@ -50,7 +50,7 @@ def test_command_line_errors(capsys):
 
 
 def test_single_process_variants_train_the_same_model_on_the_same_batch():
-    model, inputs, gt = _setup("hgacnet-cpu", TINY, 4, "cached")
+    model, inputs, gt = setup_training("hgacnet-cpu", TINY, 4, "cached")
     assert set(inputs) == {"partial", "image_tokens"} and inputs["partial"].shape == (4, TINY["num_points"], 3)
     with torch.no_grad():  # the first step's loss is that of the initial weights on this batch
         out = model(inputs["partial"], image_tokens=inputs["image_tokens"])
@@ -76,7 +76,7 @@ def test_cached_geometry_variant_follows_eager():
     """``geo-1t`` gives the model the input geometry and the loss the copied points' nearest neighbours, found once
     (as hgac.train's geometry cache serves them): every step's loss is eager-1t's, bit for bit, after the updates
     too."""
-    model, inputs, gt = _setup("hgacnet-cpu", TINY, 4, "cached")
+    model, inputs, gt = setup_training("hgacnet-cpu", TINY, 4, "cached")
     rows = run_single([parse_variant("eager-1t"), parse_variant("geo-1t")], model, inputs, gt, steps=2, warmup=1,
                       progress=False)
     eager, geo = rows
@@ -89,7 +89,7 @@ def test_ddp_variant_reproduces_the_single_process_training():
     """The 2-process variant (slices of 3 + 2, C-Loss over the gathered batch) ends on the single-process loss
     at step 3, after 2 updates: a wrong gradient (a missing all-reduce, a mis-scaled Chamfer share, a broken
     gather) would end elsewhere, as one fewer update does."""
-    model, inputs, gt = _setup("hgacnet-cpu", TINY, 5, "cached")
+    model, inputs, gt = setup_training("hgacnet-cpu", TINY, 5, "cached")
     single = run_single([parse_variant("eager-1t")], model, inputs, gt, steps=2, warmup=1, progress=False)[0]
     ddp = run_ddp(parse_variant("ddp-2x1t"), model, inputs, gt, steps=2, warmup=1)
     assert ddp["processes"] == 2 and ddp["threads"] == 1 and len(ddp["step_s_all"]) == 2
@@ -103,8 +103,8 @@ def test_ddp_variant_reproduces_the_single_process_training():
 
 def test_step_profile_times_the_cached_parts_only_where_they_run():
     """devtools.train_step_profile at tiny sizes: the plain step times the decoder's FPS, the first kNN graph and
-    the completion's Chamfer search; the cached step none of them, but the Chamfer with the cached neighbours, and
-    the later kNN graphs (over the points GAD keeps) in both."""
+    the completion's Chamfer search; the cached step none of them; both the Chamfer loss and the later kNN graphs
+    (over the points GAD keeps)."""
     from devtools.train_step_profile import format_table, profile
 
     result = profile("hgacnet-cpu", 4, steps=1, overrides=TINY)
@@ -112,7 +112,8 @@ def test_step_profile_times_the_cached_parts_only_where_they_run():
     n = TINY["num_points"]
     for key in ("decoder FPS", f"kNN graph of {n} points", f"Chamfer search, {N_OUT} output points"):
         assert plain[key] > 0 and key not in cached, key
-    assert cached["Chamfer with the cached neighbours"] > 0 and "Chamfer with the cached neighbours" not in plain
+    assert 0 < plain[f"Chamfer search, {N_OUT} output points"] < plain["Chamfer loss in all"]
+    assert cached["Chamfer loss in all"] > 0
     later = f"kNN graph of {TINY['gad_points'][0]} points"
     assert plain[later] > 0 and cached[later] > 0
     for r in (plain, cached):
