@@ -55,7 +55,8 @@ class BatchGeometry(NamedTuple):
 
 class GeometryCache:
     """Input geometry of each sample, computed once by ``model.input_geometry`` and served per batch, with the
-    Chamfer parts of the copied input points (:data:`hgac.losses.KEPT_TERMS`).
+    Chamfer loss's nearest neighbours between the copied input points and the ground truth
+    (:data:`hgac.losses.KEPT_TERMS`).
 
     Args:
         model: the (unwrapped) completion model; its ``input_geometry`` says what to keep. Its completion must be
