@@ -359,18 +359,7 @@ class SampleWriter:
             "partial_unique": np.int32(min(len(obs.partial_world), c.n_points)),
             "n_visible_points": np.int32(len(obs.partial_world)),
             "occlusion_ratio": np.float32(obs.occlusion_ratio),
-            "K_rgb": K_rgb,
-            "crop_box": crop_box,
-            "K_camera": obs.K_depth,
-            "camera_size": np.array([c.camera_height, c.camera_width], dtype=np.int32),
-            "T_world_camera": obs.T_world_camera,
-            "T_world_object": obs.T_world_object,
-            "object_pos": pos,
-            "object_quat_wxyz": quat,
-            "camera_distance": np.float64(view.camera.distance),
-            "camera_azimuth_deg": np.float64(view.camera.azimuth_deg),
-            "camera_elevation_deg": np.float64(view.camera.elevation_deg),
-            "camera_look_at": np.asarray(view.camera.target),
+            **view_fields(c, obs, view.camera, K_rgb, crop_box, pos, quat),
             "occluder": np.str_(view.occluder_key or ""),
             "object_key": np.str_(task.key),
             "class_index": np.int32(task.class_index),
@@ -386,8 +375,7 @@ class SampleWriter:
             for rule, split in zip(SPLIT_RULES, task.splits, strict=True):
                 sample[f"split_{rule}"] = np.str_(split)
         if c.save_depth:
-            sample["depth_mm"] = np.clip(np.round(obs.depth * 1000), 0, 65535).astype(np.uint16)
-            sample["segmentation"] = obs.segmentation.astype(np.uint8)
+            sample.update(depth_fields(obs))
         return sample
 
     def encode(self, task: SampleTask) -> bytes:
@@ -454,6 +442,33 @@ class _Observed:
     object_points: np.ndarray | None = None
     """With sequences: the object's ground-truth points in its own frame (kept here: the writer drops its copy when
     it moves on to the next object while this sample is finished)."""
+
+
+def view_fields(config: GenerateConfig, obs: Observation, camera, K_rgb: np.ndarray, crop_box: np.ndarray,
+                pos: np.ndarray, quat: np.ndarray) -> dict[str, np.ndarray]:
+    """The fields of a sample that say how it was seen (docs/dataset.md): the crop's and the camera's intrinsics,
+    the camera and object poses (world frame, metres; quaternion wxyz) and the camera's placement; the same for a
+    single-object sample and a clutter scene's, in the files' order."""
+    return {
+        "K_rgb": K_rgb,
+        "crop_box": crop_box,
+        "K_camera": obs.K_depth,
+        "camera_size": np.array([config.camera_height, config.camera_width], dtype=np.int32),
+        "T_world_camera": obs.T_world_camera,
+        "T_world_object": obs.T_world_object,
+        "object_pos": pos,
+        "object_quat_wxyz": quat,
+        "camera_distance": np.float64(camera.distance),
+        "camera_azimuth_deg": np.float64(camera.azimuth_deg),
+        "camera_elevation_deg": np.float64(camera.elevation_deg),
+        "camera_look_at": np.asarray(camera.target, dtype=np.float64),
+    }
+
+
+def depth_fields(obs: Observation) -> dict[str, np.ndarray]:
+    """``--save-depth``'s fields: the depth frame in millimetres (uint16, 0 = no return) and the segmentation."""
+    return {"depth_mm": np.clip(np.round(obs.depth * 1000), 0, 65535).astype(np.uint16),
+            "segmentation": obs.segmentation.astype(np.uint8)}
 
 
 def _npz_bytes(sample: dict[str, np.ndarray]) -> bytes:
@@ -694,18 +709,7 @@ class ClutterSampleWriter:
                 "partial_unique": np.int32(setup.partial_unique),
                 "n_visible_points": np.int32(len(obs.partial_world)),
                 "occlusion_ratio": np.float32(max(0.0, 1.0 - seen / whole) if whole else 0.0),
-                "K_rgb": K_rgb,
-                "crop_box": crop_box,
-                "K_camera": obs.K_depth,
-                "camera_size": np.array([c.camera_height, c.camera_width], dtype=np.int32),
-                "T_world_camera": obs.T_world_camera,
-                "T_world_object": obs.T_world_object,
-                "object_pos": pos,
-                "object_quat_wxyz": quat,
-                "camera_distance": np.float64(camera.distance),
-                "camera_azimuth_deg": np.float64(camera.azimuth_deg),
-                "camera_elevation_deg": np.float64(camera.elevation_deg),
-                "camera_look_at": np.asarray(camera.target, dtype=np.float64),
+                **view_fields(c, obs, camera, K_rgb, crop_box, pos, quat),
                 "occluder": np.str_(""),
                 "object_key": np.str_(setup.key),
                 "class_index": np.int32(catalog.index(setup.key)),
@@ -719,8 +723,7 @@ class ClutterSampleWriter:
                 "scene_object_poses": poses,
             }
             if c.save_depth:
-                sample["depth_mm"] = np.clip(np.round(obs.depth * 1000), 0, 65535).astype(np.uint16)
-                sample["segmentation"] = obs.segmentation.astype(np.uint8)
+                sample.update(depth_fields(obs))
             out.append(sample)
         return out
 
