@@ -159,6 +159,7 @@ def test_gap_closed_against_the_best_pipelines():
               "objects": {"k1": {"split": "known"}, "k2": {"split": "unknown"}}}
     lines = best_pipeline_gaps(merged)
     assert "(`partial/b`) and the oracle under its best planner (`oracle/b`)" in lines[0]
+    assert "pipeline `partial/a` and" in best_pipeline_gaps(merged, "partial/a")[0]
     row = [line for line in lines if line.startswith("* `m/b`")]
     assert len(row) == 1 and row[0].startswith("* `m/b`: all 0.25 [")
     assert "known 0.25" in row[0] and "unknown 0.25" in row[0]
@@ -176,3 +177,25 @@ def test_every_condition_of_a_figure_has_its_own_look():
     assert len({(colors[lab], hatches[lab]) for lab in labels}) == len(labels)
     assert len({colors[f"{s}/antipodal"] for s in sources}) == len(sources)
     assert {hatches[f"{s}/one-sided"] for s in sources} == {hatches["partial/one-sided"]}
+
+
+def test_one_row_per_condition_against_a_baseline():
+    from benchmarks.grasp.compare import by_condition
+    from benchmarks.grasp.report import paired_comparisons
+
+    rates = {"partial/a": 0.3, "partial/b": 0.5, "m/b": 0.6, "oracle/b": 0.9}
+    records = [{"object": key, "status": "ok",
+                "conditions": {lab: {"success": t < round(r * 60)} for lab, r in rates.items()}}
+               for key in ("k1", "k2") for t in range(60)]
+    labels = list(rates)
+    overall = {"all": {lab: {"n": 120, "rate": r, "ci95": [r - 0.1, r + 0.1]} for lab, r in rates.items()}}
+    merged = {"conditions": labels, "overall": overall, "paired": paired_comparisons(records, labels)}
+    rows = by_condition(merged)
+    assert rows[0] == "| condition | all | vs `partial/b`, paired | McNemar p |"
+    row = {line.split("|")[1].strip(): line for line in rows[2:] if line}
+    assert row["`m/b`"].split("|")[3].strip().startswith("+10 [")  # m/b - partial/b, whatever the pair's order
+    assert row["`partial/a`"].split("|")[3].strip().startswith("-20 [")
+    assert row["`partial/b`"].split("|")[3].strip() == ""
+    assert by_condition(merged, baseline="partial/a")[0].startswith("| condition | all | vs `partial/a`")
+    with pytest.raises(ValueError, match="--baseline m/b is not a partial-cloud condition"):
+        by_condition(merged, baseline="m/b")

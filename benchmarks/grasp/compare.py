@@ -1,7 +1,7 @@
 """One table from several benchmark runs of the same trials (one per completion model).
 
     python -m benchmarks.grasp.compare runs/grasp/hgacnet-full runs/grasp/hgacnet-no-image-full [--out-file FILE.md]
-        [--plot FILE.png] [--unpaired]
+        [--plot FILE.png] [--by-condition] [--baseline partial/PLANNER] [--unpaired]
 
 The runs must share their trials (seed, protocol, objects): their ``partial`` and ``oracle`` conditions under a
 planner two runs both ran are then the same trials with the same outcomes, which is checked, and each run adds its
@@ -26,6 +26,7 @@ from benchmarks.grasp.report import (
     paired_comparisons,
     paired_table,
     plot_success,
+    points_text,
     rate_text,
     success_table,
 )
@@ -99,23 +100,35 @@ def merge(outs: list[Path]) -> tuple[dict, list[dict]]:
     return merged, [summary for summary, _, _ in runs]
 
 
-def best_pipeline_gaps(merged: dict) -> list[str]:
+def best_partial(merged: dict, baseline: str | None = None) -> str | None:
+    """``baseline`` (checked to be a ``partial/*`` column), else the ``partial/*`` column with the highest success
+    over all trials: the best partial-only pipeline."""
+    partials = [lab for lab in merged["conditions"] if lab.startswith("partial/")]
+    if baseline is not None:
+        if baseline not in partials:
+            raise ValueError(f"--baseline {baseline} is not a partial-cloud condition of these runs "
+                             f"({', '.join(partials) or 'none'})")
+        return baseline
+    return max(partials, key=lambda lab: merged["overall"]["all"][lab]["rate"]) if partials else None
+
+
+def best_pipeline_gaps(merged: dict, baseline: str | None = None) -> list[str]:
     """Gap closed by every completion condition against the best partial-only pipeline and the oracle under its
     best planner (the ``partial/*`` and ``oracle/*`` columns with the highest success over all trials), per split,
     with paired bootstrap intervals: ``(c - best partial) / (best oracle - best partial)``."""
     overall = merged["overall"]["all"]
-    partials = [lab for lab in merged["conditions"] if lab.startswith("partial/")]
     oracles = [lab for lab in merged["conditions"] if lab.startswith("oracle/")]
-    if not partials or not oracles:
+    best_p = best_partial(merged, baseline)
+    if best_p is None or not oracles:
         return []
-    best_p = max(partials, key=lambda lab: overall[lab]["rate"])
     best_o = max(oracles, key=lambda lab: overall[lab]["rate"])
     records = merged["records"]
     split = {key: o["split"] for key, o in merged["objects"].items()}
     groups = {"all": records, **{s: [r for r in records if split.get(r["object"]) == s]
                                  for s in dict.fromkeys(split.values())}}
-    lines = [f"Gap closed against the best partial-only pipeline (`{best_p}`) and the oracle under its best planner "
-             f"(`{best_o}`), paired bootstrap 95% intervals:", ""]
+    which = f"the partial-only pipeline `{best_p}`" if baseline else f"the best partial-only pipeline (`{best_p}`)"
+    lines = [f"Gap closed against {which} and the oracle under its best planner (`{best_o}`), paired bootstrap 95% "
+             "intervals:", ""]
     for lab in merged["conditions"]:
         if lab.split("/")[0] in ("partial", "oracle"):
             continue
@@ -185,13 +198,39 @@ def unpaired(outs: list[Path]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def compare(outs: list[Path]) -> str:
+def by_condition(merged: dict, groups: tuple[str, ...] = ("all", "known", "unknown"),
+                 baseline: str | None = None) -> list[str]:
+    """One row per condition (for many runs, where the per-object table grows too wide): its success in each of
+    ``groups`` and its paired difference to the best partial-only pipeline (the ``partial/*`` column with the
+    highest success over all trials, or ``baseline``)."""
+    overall = merged["overall"]
+    groups = tuple(g for g in groups if g in overall)
+    base = best_partial(merged, baseline)
+    pairs = {(q["a"], q["b"]): q for q in merged["paired"]}
+    lines = ["| condition | " + " | ".join(groups) + f" | vs `{base}`, paired | McNemar p |",
+             "|---|" + "---|" * (len(groups) + 2)]
+    for lab in merged["conditions"]:
+        diff = p = ""
+        q = pairs.get((base, lab)) or pairs.get((lab, base))
+        if lab != base and q is not None:
+            sign = 1 if q["b"] == lab else -1  # the table's rows are always lab - base
+            diff = points_text(sign * q["diff"], sorted(sign * x for x in q["ci95"]) if q["ci95"] else None,
+                               q.get("no_interval"))
+            p = f"{q['p']:.2g}"
+        cells = " | ".join(rate_text(overall[g][lab]) for g in groups)
+        lines.append(f"| `{lab}` | {cells} | {diff} | {p} |")
+    return [*lines, ""]
+
+
+def compare(outs: list[Path], layout: str = "objects", baseline: str | None = None) -> str:
     check_same_simulator(outs)
     merged, summaries = merge(outs)
+    if layout == "conditions":
+        return "\n".join([*by_condition(merged, baseline=baseline), *best_pipeline_gaps(merged, baseline)]) + "\n"
     lines = [*success_table(merged), ""]
     lines += machine_notes(outs)
     lines += [*paired_table(merged["paired"]), ""]
-    lines += best_pipeline_gaps(merged)
+    lines += best_pipeline_gaps(merged, baseline)
     for summary in summaries:
         for planner, gaps in summary.get("gap_closed", {}).items():
             cis = summary.get("gap_closed_ci95", {}).get(planner, {})
@@ -205,6 +244,11 @@ class CompareCommand:
     runs: tuple[Path, ...] = option((), "benchmark output folders", positional=True)
     out_file: Path | None = option(None, "also write the table into this file")
     plot: Path | None = option(None, "also draw success per object per condition into this PNG file")
+    by_condition: bool = option(False, "one row per condition (success over all, known and unknown objects, the "
+                                "paired difference to the best partial-only pipeline) and the gap closed against "
+                                "the best pipelines, instead of the per-object table")
+    baseline: str | None = option(None, "the partial-cloud condition the gaps and differences are taken against "
+                                  "(e.g. partial/one-sided; default: the best partial-only pipeline of the runs)")
     unpaired: bool = option(False, "set the runs' success rates side by side without pairing their trials (for runs "
                             "made with different simulator versions, which compare refuses to pair)")
 
@@ -213,7 +257,8 @@ def main(argv=None) -> int:
     a = config_from_args(CompareCommand, argv, "python -m benchmarks.grasp.compare", __doc__)
 
     def body() -> int:
-        table = unpaired(a.runs) if a.unpaired else compare(a.runs)
+        layout = "conditions" if a.by_condition else "objects"
+        table = unpaired(a.runs) if a.unpaired else compare(a.runs, layout, a.baseline)
         if a.plot is not None and not a.unpaired:
             plot_success(merge(a.runs)[0], a.plot)
         print(table)
