@@ -90,6 +90,28 @@ def test_rates_are_ratios_of_sums_and_the_interval_brackets_them(tmp_path):
     assert x["failure_modes"] == {"success": 4} and s["conditions"]["y/p"]["failure_modes"] == {}
 
 
+def test_gsr_gap_closed_against_the_same_planner_and_the_best_pipelines(tmp_path):
+    """partial GSR 1/2, the model 3/4, the oracle 1 on every round: gap closed (3/4 - 1/2) / (1 - 1/2) = 0.5, and
+    the interval is that value (every replicate has the same rates)."""
+    def cond(attempts, successes):
+        return {"attempts": attempts, "successes": successes, "lenient_successes": successes, "removed": successes,
+                "objects": 5, "end": "failures", "steps": []}
+
+    records = [{"round": i, "wall_s": 1.0, "conditions": {"partial/p": cond(4, 2), "m/p": cond(4, 3),
+                                                          "oracle/p": cond(4, 4)}} for i in range(6)]
+    conditions = (Condition("partial", "p"), Condition("m", "p"), Condition("oracle", "p"))
+    s = summarize(ClutterBenchmark(task=ClutterConfig(), conditions=conditions, rounds=6, out=tmp_path), records)
+    gaps = {g["against"]: g for g in s["gap_closed"]}
+    assert set(gaps) == {"same planner", "best"}
+    for g in gaps.values():
+        assert g["condition"] == "m/p" and g["value"] == pytest.approx(0.5) and g["ci95"] == pytest.approx([0.5, 0.5])
+    assert "| m/p | partial/p and oracle/p | 0.50 [0.50, 0.50] |" in markdown(s)
+    no_gap = [{**r, "conditions": {**r["conditions"], "oracle/p": cond(4, 2)}} for r in records]
+    (g, _) = summarize(ClutterBenchmark(task=ClutterConfig(), conditions=conditions, rounds=6, out=tmp_path),
+                       no_gap)["gap_closed"]
+    assert np.isnan(g["value"]) and np.isnan(g["ci95"]).all()
+
+
 def test_the_command_line_refuses_bad_clutter_input_with_one_line(ycb_all, tmp_path, capsys):
     from benchmarks.grasp.__main__ import main
 

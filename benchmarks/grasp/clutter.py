@@ -328,8 +328,47 @@ def summarize(config: ClutterBenchmark, records: list[dict]) -> dict:
         paired.append(diff)
     walls = [r["wall_s"] for r in records if "wall_s" in r]
     return {"scene": config.task.scene, "scene_objects": config.task.n_objects, "rounds": n, "conditions": per,
-            "paired": paired, "median_round_s": float(np.median(walls)) if walls else float("nan"),
-            "seed": config.task.seed}
+            "paired": paired, "gap_closed": gsr_gaps(labels, per, records, idx),
+            "median_round_s": float(np.median(walls)) if walls else float("nan"), "seed": config.task.seed}
+
+
+def gsr_gaps(labels: list[str], per: dict, records: list[dict], idx: np.ndarray | None) -> list[dict]:
+    """GSR gap closed by every completion condition, ``(c - p) / (o - p)``, against the partial cloud and the oracle
+    under its own planner and against the best partial-only and oracle conditions (highest GSR), each with a
+    bootstrap 95% interval over rounds (the same resampled rounds for the three; NaN when more than 2.5% of the
+    replicates have no gap, as for the single-object gaps)."""
+    def ratios(label: str) -> np.ndarray:
+        suc = np.array([r["conditions"][label]["successes"] for r in records], dtype=np.float64)
+        att = np.array([r["conditions"][label]["attempts"] for r in records], dtype=np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return suc[idx].sum(1) / att[idx].sum(1)
+
+    partials = [lab for lab in labels if lab.startswith("partial/")]
+    oracles = [lab for lab in labels if lab.startswith("oracle/")]
+    if not partials or not oracles:
+        return []
+    best = (max(partials, key=lambda lab: np.nan_to_num(per[lab]["gsr"], nan=-1.0)),
+            max(oracles, key=lambda lab: np.nan_to_num(per[lab]["gsr"], nan=-1.0)))
+    out = []
+    for lab in labels:
+        source, planner = lab.split("/", 1)
+        if source in ("partial", "oracle"):
+            continue
+        for against, (p, o) in (("same planner", (f"partial/{planner}", f"oracle/{planner}")), ("best", best)):
+            if p not in per or o not in per:
+                continue
+            gp, gc, go = per[p]["gsr"], per[lab]["gsr"], per[o]["gsr"]
+            entry = {"condition": lab, "against": against, "partial": p, "oracle": o,
+                     "value": float((gc - gp) / (go - gp)) if go > gp else float("nan"),
+                     "ci95": [float("nan")] * 2}
+            if idx is not None:
+                rp, rc, ro = ratios(p), ratios(lab), ratios(o)
+                has_gap = np.isfinite(rp) & np.isfinite(rc) & np.isfinite(ro) & (ro > rp)
+                if has_gap.mean() >= 0.975:
+                    g = (rc[has_gap] - rp[has_gap]) / (ro[has_gap] - rp[has_gap])
+                    entry["ci95"] = [float(np.percentile(g, 2.5)), float(np.percentile(g, 97.5))]
+            out.append(entry)
+    return out
 
 
 def _count(values) -> dict[str, int]:
@@ -369,6 +408,15 @@ def markdown(summary: dict) -> str:
     for d in summary["paired"]:
         lines.append(f"| {d['a']} | {d['b']} | {_pct(d['gsr'])}{_ci(d.get('gsr_ci95'))} | "
                      f"{_pct(d['dr'])}{_ci(d.get('dr_ci95'))} |")
+    if summary.get("gap_closed"):
+        lines += ["", "GSR gap closed, (c - partial) / (oracle - partial), 95% bootstrap over rounds (`n/a`: more "
+                  "than 2.5% of the replicates have no gap):", "", "| condition | against | gap closed |",
+                  "|---|---|---|"]
+        for g in summary["gap_closed"]:
+            lo, hi = g["ci95"]
+            ci = f" [{lo:.2f}, {hi:.2f}]" if np.isfinite(lo) and np.isfinite(hi) else ""
+            value = f"{g['value']:.2f}" if np.isfinite(g["value"]) else "n/a"
+            lines.append(f"| {g['condition']} | {g['partial']} and {g['oracle']} | {value}{ci} |")
     lines += ["", f"Median round (every condition, the scene's making included): {summary['median_round_s']:.1f} s.",
               ""]
     return "\n".join(lines)
