@@ -475,8 +475,9 @@ def condition_styles(labels: list[str]) -> tuple[dict[str, tuple], dict[str, str
     sources = list(dict.fromkeys(lab.split("/")[0] for lab in labels))
     planners = list(dict.fromkeys(lab.split("/", 1)[-1] for lab in labels))
     models = [s for s in sources if s not in ("partial", "oracle")]
-    palette = matplotlib.colormaps["tab10" if len(models) <= 8 else "tab20"]
-    skip = {7}  # tab10's grey, partial's
+    name = "tab10" if len(models) <= 8 else "tab20"
+    palette = matplotlib.colormaps[name]
+    skip = {7} if name == "tab10" else {14, 15}  # the palette's greys: partial's colour
     shades = [palette(i) for i in range(palette.N) if i not in skip]
     colour = {"partial": (0.6, 0.6, 0.6, 1.0), "oracle": (0.15, 0.15, 0.15, 1.0)}
     colour.update({m: shades[i % len(shades)] for i, m in enumerate(models)})
